@@ -69,7 +69,44 @@ def record_sequence(
     return planner, sequences
 
 
-def time_osqp(planner: MPCPlanner, sequences: list[list[QPData]], warm: bool) -> dict:
+OSQP_PREVIOUS = {"eps_abs": 1e-4, "eps_rel": 1e-4, "check_termination": 25, "adaptive_rho_interval": 0}
+"""The settings before the tuning (OSQP's defaults for termination checks and rho updates)."""
+
+
+def reference_commands(planner: MPCPlanner, sequences: list[list[QPData]]) -> list[np.ndarray]:
+    """First-step accelerations of every QP solved tightly (cold OSQP, eps 1e-7, polished)."""
+    import osqp
+
+    lay = planner.layout
+    out = []
+    for seq in sequences:
+        a1 = []
+        for d in seq:
+            solver = osqp.OSQP()
+            solver.setup(
+                planner.P,
+                d.q,
+                planner.A,
+                d.lower,
+                d.upper,
+                verbose=False,
+                eps_abs=1e-7,
+                eps_rel=1e-7,
+                max_iter=200000,
+                polishing=True,
+            )
+            a1.append(solver.solve(raise_error=False).x[lay.a(1)])
+        out.append(np.asarray(a1))
+    return out
+
+
+def time_osqp(
+    planner: MPCPlanner,
+    sequences: list[list[QPData]],
+    warm: bool,
+    reference: list[np.ndarray] | None = None,
+    **override: float,
+) -> dict:
     import osqp
 
     cfg = planner.config
@@ -79,11 +116,14 @@ def time_osqp(planner: MPCPlanner, sequences: list[list[QPData]], warm: bool) ->
         "eps_rel": cfg.eps_rel,
         "max_iter": cfg.max_iter,
         "polishing": False,
+        "check_termination": cfg.check_termination,
+        "adaptive_rho_interval": cfg.adaptive_rho_interval,
     }
-    times, iters, failed = [], [], 0
-    for seq in sequences:
+    settings.update(override)
+    times, iters, failed, errors = [], [], 0, []
+    for i, seq in enumerate(sequences):
         solver = None
-        for d in seq:
+        for j, d in enumerate(seq):
             t0 = time.perf_counter()
             if warm and solver is not None:
                 solver.update(q=d.q, l=d.lower, u=d.upper)
@@ -97,7 +137,16 @@ def time_osqp(planner: MPCPlanner, sequences: list[list[QPData]], warm: bool) ->
                 osqp.SolverStatus.OSQP_SOLVED,
                 osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
             )
-    return _stats(times, iters, failed)
+            if reference is not None:
+                errors.append(abs(res.x[planner.layout.a(1)] - reference[i][j]))
+    stats = _stats(times, iters, failed)
+    stats["settings"] = {
+        k: settings[k] for k in ("eps_abs", "eps_rel", "check_termination", "adaptive_rho_interval")
+    }
+    if errors:
+        err = np.asarray(errors)
+        stats["command_error_mps2"] = {"median": float(np.median(err)), "max": float(err.max())}
+    return stats
 
 
 def time_qpsolvers(planner: MPCPlanner, sequences: list[list[QPData]], name: str) -> dict:
@@ -132,15 +181,19 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
     planner, sequences = record_sequence(args.data, args.events, args.horizon_steps)
+    reference = reference_commands(planner, sequences)
     results = {
-        "osqp_warm": time_osqp(planner, sequences, warm=True),
-        "osqp_cold": time_osqp(planner, sequences, warm=False),
+        "osqp_warm": time_osqp(planner, sequences, warm=True, reference=reference),
+        "osqp_warm_previous_settings": time_osqp(
+            planner, sequences, warm=True, reference=reference, **OSQP_PREVIOUS
+        ),
+        "osqp_cold": time_osqp(planner, sequences, warm=False, reference=reference),
     }
     import qpsolvers
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for name in ("clarabel", "piqp"):
+        for name in ("clarabel", "piqp", "daqp", "proxqp"):
             if name in qpsolvers.available_solvers:
                 results[f"qpsolvers:{name}"] = time_qpsolvers(planner, sequences, name)
     out = {
@@ -168,15 +221,22 @@ def main() -> None:
         f"{planner.layout.n_var} variables, {planner.layout.n_con} constraints; "
         f"MPC + oracle on {args.events} default events.",
         "",
-        "| strategy | solves | median [ms] | p99 [ms] | max [ms] | mean iterations | failed |",
-        "|---|---|---|---|---|---|---|",
+        "| strategy | solves | median [ms] | p99 [ms] | max [ms] | mean iterations | failed "
+        "| max error of a_1 [m/s²] |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results.items():
+        err = r.get("command_error_mps2", {}).get("max")
         lines.append(
             f"| {name} | {r['n_solves']} | {r['median_ms']} | {r['p99_ms']} | {r['max_ms']} "
-            f"| {r['mean_iterations']} | {r['failed']} |"
+            f"| {r['mean_iterations']} | {r['failed']} | {'' if err is None else f'{err:.2e}'} |"
         )
     lines += [
+        "",
+        "Error of a_1: the first-step acceleration (the command) against the same QP solved tightly "
+        "(OSQP from scratch, eps 1e-7, polished). Settings of each OSQP row are in the JSON; "
+        "`osqp_warm_previous_settings` is eps 1e-4 with OSQP's default termination checks "
+        "(every 25 iterations) and rho updates.",
         "",
         f"Warm-started OSQP is {out['warm_over_cold_median_speedup']}x faster than building anew (median).",
     ]

@@ -49,12 +49,24 @@ class MPCConfig:
     """Add the linear TTC row ``s + T* v ≤ ŝ_HDV − L + T* v̂_HDV`` (soft, with the same slack)."""
     ttc_time_s: float = 3.0
     """T* of the TTC row [s]."""
-    eps_abs: float = 1e-4
-    """OSQP absolute tolerance."""
-    eps_rel: float = 1e-4
+    eps_abs: float = 1e-3
+    """OSQP absolute tolerance (1e-3 against 1e-4: a third fewer iterations; the command changes by
+    far less than the actuator resolves, measured in ``benchmarks/bench_solver.py``)."""
+    eps_rel: float = 1e-3
     """OSQP relative tolerance."""
+    refine_eps: float = 1e-5
+    """When a solve at ``eps_abs``/``eps_rel`` does not pass the planner's own constraint check
+    (which happens on some cold starts), OSQP continues from it at this tolerance once, before the
+    fallback is used."""
     max_iter: int = 4000
     """OSQP iteration limit."""
+    check_termination: int = 5
+    """OSQP checks convergence every this many iterations (its default 25 makes every warm-started
+    solve run at least 25 iterations; from a warm start 5–15 usually suffice)."""
+    adaptive_rho_interval: int = 50
+    """Iterations between OSQP's step-size (rho) updates; each update refactorises. OSQP's default (0:
+    chosen from the setup time, a multiple of ``check_termination``) refactorised far more often
+    with ``check_termination = 5``."""
     warm_start: bool = True
     """Warm-start each solve from the previous solution."""
     backend: str = "osqp"
@@ -64,7 +76,11 @@ class MPCConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.horizon_steps, int) or self.horizon_steps < 2:
             raise ConfigError(f"MPCConfig.horizon_steps must be an integer >= 2, got {self.horizon_steps!r}")
-        for name in ("dt_s", "cruise_time_constant_s", "ttc_time_s", "eps_abs", "eps_rel"):
+        for name in ("max_iter", "check_termination", "adaptive_rho_interval"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < (1 if name == "max_iter" else 0):
+                raise ConfigError(f"MPCConfig.{name} must be a non-negative integer, got {value!r}")
+        for name in ("dt_s", "cruise_time_constant_s", "ttc_time_s", "eps_abs", "eps_rel", "refine_eps"):
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise ConfigError(f"MPCConfig.{name} must be a positive finite number, got {value!r}")
@@ -158,10 +174,16 @@ class MPCPlanner:
                 max_iter=cfg.max_iter,
                 warm_starting=cfg.warm_start,
                 polishing=False,
+                check_termination=cfg.check_termination,
+                adaptive_rho_interval=cfg.adaptive_rho_interval,
             )
         else:
             import qpsolvers
+            import scipy.sparse as sp
 
+            # qpsolvers takes the full symmetric P and inequality rows; both are fixed, so convert once
+            self._p_full = (self.P + self.P.T - sp.diags(self.P.diagonal())).tocsc()
+            self._a_csr = self.A.tocsr()
             if cfg.backend not in qpsolvers.available_solvers:
                 raise ConfigError(
                     f"MPCConfig.backend={cfg.backend!r} is not an installed qpsolvers solver; "
@@ -287,9 +309,8 @@ class MPCPlanner:
         import scipy.sparse as sp
 
         # qpsolvers: min ½ zᵀPz + qᵀz, G z ≤ h, A z = b; P must be the full symmetric matrix
-        p_full = (self.P + self.P.T - sp.diags(self.P.diagonal())).tocsc()
+        p_full, a_csr = self._p_full, self._a_csr
         eq = data.lower == data.upper
-        a_csr = self.A.tocsr()
         ineq = ~eq
 
         g_mat = sp.vstack([a_csr[ineq], -a_csr[ineq]]).tocsc()
@@ -309,6 +330,21 @@ class MPCPlanner:
         if z is None:
             return None, "failed", 0
         return np.asarray(z), "solved", 0
+
+    def _refine(self) -> tuple[np.ndarray | None, str, int]:
+        """Continue the last OSQP solve (warm) at ``refine_eps``, then restore the tolerances."""
+        cfg = self.config
+        assert self._solver is not None
+        self._solver.update_settings(eps_abs=cfg.refine_eps, eps_rel=cfg.refine_eps)
+        try:
+            res = self._solver.solve(raise_error=False)
+        finally:
+            self._solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel)
+        ok = self._osqp.SolverStatus
+        if res.info.status_val in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE):
+            status = "solved" if res.info.status_val == ok.OSQP_SOLVED else "inaccurate"
+            return np.asarray(res.x), status, int(res.info.iter)
+        return None, str(res.info.status), int(res.info.iter)
 
     def _feasible(self, z: np.ndarray, data: QPData) -> bool:
         """The planner's own check: finite, and the constraints hold to a loose tolerance."""
@@ -331,8 +367,16 @@ class MPCPlanner:
         t_solve = time.perf_counter()
         z, status, iters = self._solve(data)
         solve_s = time.perf_counter() - t_solve
+        feasible = z is not None and self._feasible(z, data)
+        if z is not None and not feasible and self._solver is not None:
+            t_refine = time.perf_counter()
+            z, status, more = self._refine()
+            solve_s += time.perf_counter() - t_refine
+            iters += more
+            feasible = z is not None and self._feasible(z, data)
         lay = self.layout
-        if z is not None and self._feasible(z, data):
+        if feasible:
+            assert z is not None
             a_cmd = float(z[lay.a(1)])
             lo = data.lower[lay.rows_state.start + 2]
             hi = data.upper[lay.rows_state.start + 2]

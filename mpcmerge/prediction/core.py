@@ -20,7 +20,14 @@ from mpcmerge.prediction.base import HISTORY_COLUMNS, Prediction
 from mpcmerge.prediction.margins import MarginTable
 from mpcmerge.prediction.windows import STATE_COLUMNS, resample_states
 
-__all__ = ["StyleMixturePredictor", "WindowPredictor", "check_p_aggressive", "history_states", "output_grid"]
+__all__ = [
+    "StyleMixturePredictor",
+    "WindowPredictor",
+    "check_p_aggressive",
+    "check_states",
+    "history_states",
+    "output_grid",
+]
 
 
 def history_states(history: pd.DataFrame, span_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -52,14 +59,35 @@ def history_states(history: pd.DataFrame, span_s: float | None = None) -> tuple[
     start = 0
     if span_s is not None and len(t_all) > 2:
         start = max(0, int(np.searchsorted(t_all, t_all[-1] - span_s - 1e-9)) - 1)
-    t = t_all[start:]
     # one column at a time: selecting a list of columns copies through pandas' indexers (slow)
     x = np.column_stack([history[c].to_numpy(dtype=float)[start:] for c in STATE_COLUMNS])
+    return check_states(t_all[start:], x, first_row=start)
+
+
+def check_states(t: np.ndarray, states: np.ndarray, *, first_row: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a history given as arrays: ``t`` ``(n,)`` strictly increasing, ``states`` ``(n, 4)``.
+
+    ``first_row`` is the row number of ``t[0]`` in the caller's table (for the error message).
+
+    Raises
+    ------
+    DataFormatError
+        If the shapes disagree, the history is empty, a value is not finite or time does not increase.
+    """
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(states, dtype=float)
+    if t.ndim != 1 or x.shape != (len(t), len(STATE_COLUMNS)):
+        raise DataFormatError(
+            f"history arrays must have shapes (n,) and (n, {len(STATE_COLUMNS)}) "
+            f"(channels {list(STATE_COLUMNS)}), got {t.shape} and {x.shape}"
+        )
+    if len(t) == 0:
+        raise DataFormatError("history is empty; pass at least the current state (one row)")
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(x))):
-        bad = start + int(np.flatnonzero(~(np.isfinite(t) & np.isfinite(x).all(axis=1)))[0])
+        bad = first_row + int(np.flatnonzero(~(np.isfinite(t) & np.isfinite(x).all(axis=1)))[0])
         raise DataFormatError(f"history row {bad} holds a non-finite value; drop or repair it")
     if len(t) > 1 and not np.all(np.diff(t) > 0):
-        bad = start + int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
+        bad = first_row + int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
         raise DataFormatError(f"history t_s must increase strictly; row {bad} does not")
     return t, x
 
@@ -197,22 +225,72 @@ class WindowPredictor(abc.ABC):
         p_aggressive
             One probability (or ``None``) per vehicle; ``None`` for all unknown.
         """
+        span = self.input_step_s * (self.window_steps - 1)
+        arrays = [history_states(h, span) for h in histories]
+        return self._predict_arrays(arrays, horizon_s, dt_s, p_aggressive)
+
+    def predict_arrays(
+        self,
+        t_s: np.ndarray,
+        states: np.ndarray,
+        horizon_s: float,
+        *,
+        dt_s: float = 0.1,
+        p_aggressive: float | None = None,
+        vehicle_id: int | None = None,
+    ) -> Prediction:
+        """:meth:`predict` from arrays instead of a table (the closed loop's fast path).
+
+        Parameters
+        ----------
+        t_s
+            Observation times ``(n,)``, strictly increasing; the last is now.
+        states
+            ``(n, 4)`` states, channels :data:`~mpcmerge.prediction.windows.STATE_COLUMNS`.
+        horizon_s, dt_s, p_aggressive
+            As :meth:`predict`.
+        vehicle_id
+            The vehicle (unused: a window predictor needs only its states).
+        """
+        return self.predict_arrays_batch([(t_s, states)], horizon_s, dt_s=dt_s, p_aggressive=[p_aggressive])[
+            0
+        ]
+
+    def predict_arrays_batch(
+        self,
+        histories: Sequence[tuple[np.ndarray, np.ndarray]],
+        horizon_s: float,
+        *,
+        dt_s: float = 0.1,
+        p_aggressive: Sequence[float | None] | None = None,
+    ) -> list[Prediction]:
+        """:meth:`predict_batch` from ``(t_s, states)`` arrays (see :meth:`predict_arrays`)."""
+        span = self.input_step_s * (self.window_steps - 1)
+        arrays = []
+        for t_s, states in histories:
+            t = np.asarray(t_s, dtype=float)
+            start = 0
+            if len(t) > 2:  # only the rows the window needs are read and checked
+                start = max(0, int(np.searchsorted(t, t[-1] - span - 1e-9)) - 1)
+            arrays.append(check_states(t[start:], np.asarray(states)[start:], first_row=start))
+        return self._predict_arrays(arrays, horizon_s, dt_s, p_aggressive)
+
+    def _predict_arrays(
+        self,
+        arrays: Sequence[tuple[np.ndarray, np.ndarray]],
+        horizon_s: float,
+        dt_s: float,
+        p_aggressive: Sequence[float | None] | None,
+    ) -> list[Prediction]:
         tau = output_grid(horizon_s, dt_s)
         self._check_horizon(float(tau[-1]))
-        ps = [check_p_aggressive(p) for p in (p_aggressive or [None] * len(histories))]
-        if len(ps) != len(histories):
-            raise ConfigError(
-                f"predict_batch: got {len(histories)} histories but {len(ps)} style probabilities"
-            )
+        ps = [check_p_aggressive(p) for p in (p_aggressive or [None] * len(arrays))]
+        if len(ps) != len(arrays):
+            raise ConfigError(f"predict_batch: got {len(arrays)} histories but {len(ps)} style probabilities")
         n_steps = int(np.ceil(tau[-1] / self.step_s - 1e-6))
         offsets = self.input_step_s * np.arange(-(self.window_steps - 1), 1)
-        windows, t_last = [], []
-        span = self.input_step_s * (self.window_steps - 1)
-        for h in histories:
-            t, x = history_states(h, span)
-            windows.append(resample_states(t, x, t[-1] + offsets))
-            t_last.append(t[-1])
-        states = np.stack(windows)  # (N, T, 4)
+        states = np.stack([resample_states(t, x, t[-1] + offsets) for t, x in arrays])  # (N, T, 4)
+        t_last = [float(t[-1]) for t, _ in arrays]
         p_used = [p if p is not None else self.default_p_aggressive for p in ps]
         p_arr = None
         if self.uses_style:
@@ -220,7 +298,7 @@ class WindowPredictor(abc.ABC):
         future = self.predict_states(states, p_arr, n_steps)  # (N, n_steps, 4)
         grid = self.step_s * np.arange(0, n_steps + 1)
         out = []
-        for i in range(len(histories)):
+        for i in range(len(arrays)):
             path = np.concatenate([states[i, -1:], future[i]], axis=0)  # (n_steps + 1, 4)
             s, d, vs = (np.interp(tau, grid, path[:, j]) for j in range(3))
             if self.margins is not None:

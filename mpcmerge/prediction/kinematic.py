@@ -13,7 +13,13 @@ import pandas as pd
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import Prediction
-from mpcmerge.prediction.core import WindowPredictor, check_p_aggressive, history_states, output_grid
+from mpcmerge.prediction.core import (
+    WindowPredictor,
+    check_p_aggressive,
+    check_states,
+    history_states,
+    output_grid,
+)
 from mpcmerge.prediction.margins import MarginTable
 from mpcmerge.prediction.windows import resample_states, vehicle_series
 
@@ -225,19 +231,41 @@ class OraclePredictor:
         ConfigError
             If the vehicle cannot be told or is not in the tracks, or on a bad horizon/step.
         """
-        tau = output_grid(horizon_s, dt_s)
-        check_p_aggressive(p_aggressive)
-        t_hist, _ = history_states(history)
+        t_hist, _ = history_states(history, 0.0)
+        vid = None
         if "vehicle_id" in history.columns:
             vid = int(history["vehicle_id"].iloc[-1])
-        elif self.vehicle_id is not None:
-            vid = int(self.vehicle_id)
-        else:
+        return self._future(vid, float(t_hist[-1]), horizon_s, dt_s, p_aggressive)
+
+    def predict_arrays(
+        self,
+        t_s: np.ndarray,
+        states: np.ndarray,
+        horizon_s: float,
+        *,
+        dt_s: float = 0.1,
+        p_aggressive: float | None = None,
+        vehicle_id: int | None = None,
+    ) -> Prediction:
+        """:meth:`predict` from arrays (``t_s`` ``(n,)``, ``states`` ``(n, 4)``) of ``vehicle_id``."""
+        t = np.asarray(t_s, dtype=float)
+        check_states(t[-1:], np.asarray(states)[-1:], first_row=len(t) - 1)
+        return self._future(vehicle_id, float(t[-1]), horizon_s, dt_s, p_aggressive)
+
+    def _future(
+        self, vid: int | None, t_now: float, horizon_s: float, dt_s: float, p_aggressive: float | None
+    ) -> Prediction:
+        tau = output_grid(horizon_s, dt_s)
+        check_p_aggressive(p_aggressive)
+        if vid is None:
+            vid = self.vehicle_id
+        if vid is None:
             raise ConfigError("OraclePredictor: the history has no vehicle_id column; pass vehicle_id=")
+        vid = int(vid)
         if vid not in self._tracks:
             raise ConfigError(f"OraclePredictor: vehicle {vid} is not in the tracks it was given")
         t, x = self._tracks[vid]
-        times = t_hist[-1] + tau
+        times = t_now + tau
         fut = resample_states(t, x, times)
         after = times > t[-1]
         if np.any(after):

@@ -349,7 +349,7 @@ class NeuralPredictor(WindowPredictor):
         x = self.normalizer.norm_inputs(input_features(win, self.normalizer.features, p_aggressive))
         xt = torch.as_tensor(x, dtype=torch.float32)
         outs = []
-        with torch.no_grad():
+        with torch.inference_mode():
             for lo in range(0, len(xt), _INFER_CHUNK):
                 outs.append(self.model.generate(xt[lo : lo + _INFER_CHUNK], n_steps).double().numpy())  # type: ignore[operator]
         return np.concatenate(outs) if outs else np.zeros((0, n_steps, 4))

@@ -14,7 +14,10 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import Observation, Planner, PlanStatus, SurroundingVehicle, VehicleState
 from mpcmerge.planning.model import actuator_lag_model
 from mpcmerge.prediction.base import HISTORY_COLUMNS, Predictor
+from mpcmerge.prediction.windows import STATE_COLUMNS
 from mpcmerge.sim.metrics import drac_mps2, overlapping, rms_jerk_mps3, tet_s, tit_s2, ttc_s
+from mpcmerge.style.classifier import StyleClassifier
+from mpcmerge.style.online import OnlineStyleEstimator
 
 __all__ = ["Episode", "Scenario", "ScenarioConfig", "episode_metrics", "make_scenario", "run_episode"]
 
@@ -69,6 +72,9 @@ class Scenario:
     """The ADS at t0."""
     config: ScenarioConfig
     """How it was made."""
+    t_a_s: float = float("nan")
+    """The HDV's recorded point A (start of its lateral manoeuvre), where online style estimation
+    starts [s] (NaN: unknown, no style estimate)."""
 
 
 def make_scenario(
@@ -105,6 +111,7 @@ def make_scenario(
         t_lcp_s=t_lcp,
         ego0=VehicleState(s_m=s0, v_mps=cfg.v0_mps, a_mps2=0.0),
         config=cfg,
+        t_a_s=float(f.get("t_A_s", float("nan"))),
     )
 
 
@@ -122,7 +129,7 @@ class Episode:
     """HDV ground-truth population."""
     series: pd.DataFrame = field(repr=False)
     """One row per control step: t_s, s/v/a of the ADS, a_cmd, s/v/d of the HDV, in_lane, gap_m,
-    ttc_s, state, status, solve_time_s, step_time_s."""
+    p_aggressive, ttc_s, state, status, solve_time_s, step_time_s."""
     metrics: dict[str, Any]
     """See :func:`episode_metrics`."""
 
@@ -173,13 +180,24 @@ def _prediction_horizon_s(planner: Planner, dt_s: float) -> float:
     return max(t_p, steps * dt_s)
 
 
-def run_episode(scenario: Scenario, planner: Planner, predictor: Predictor | None = None) -> Episode:
+def run_episode(
+    scenario: Scenario,
+    planner: Planner,
+    predictor: Predictor | None = None,
+    style: StyleClassifier | None = None,
+) -> Episode:
     """Run one closed loop and return its series and metrics.
 
     Every control step: the HDV's recorded state is interpolated at ``t``; its history up to ``t``
     goes to the predictor (if any) for a forecast over the planner's prediction horizon; the planner
     returns a command; the ADS moves by the longitudinal model (with the configured actuator lag)
     for one interval. The ADS's speed never goes below 0.
+
+    With a fitted ``style`` classifier (and a predictor), an :class:`OnlineStyleEstimator` receives
+    every recorded HDV sample after its point A up to ``t`` (what a sensor at the data rate sees)
+    and its ``p_aggressive`` goes to the predictor; before A, and without a classifier, the
+    predictor gets ``None`` (its own prior). Point A is the event's recorded one (detecting A
+    online is not modelled). The series records the probability used (NaN for none).
     """
     cfg = scenario.config
     dt = cfg.dt_s
@@ -192,7 +210,23 @@ def run_episode(scenario: Scenario, planner: Planner, predictor: Predictor | Non
     x = np.array([scenario.ego0.s_m, scenario.ego0.v_mps, scenario.ego0.a_mps2])
     planner.reset()
     pred_horizon = _prediction_horizon_s(planner, dt)
-    hist_cols = [c for c in ("vehicle_id", *HISTORY_COLUMNS) if c in hdv.columns]
+    estimator = None
+    if style is not None and predictor is not None and np.isfinite(scenario.t_a_s):
+        estimator = OnlineStyleEstimator(
+            style,
+            t_a_s=scenario.t_a_s,
+            d_a_m=float(np.interp(scenario.t_a_s, th, cols["d_m"])),
+            boundary_d_m=scenario.boundary_d_m,
+        )
+    next_sample = int(np.searchsorted(th, scenario.t_a_s, side="right")) if estimator else 0
+    p_aggr: float | None = None
+    # select the history columns once: slicing rows of this frame each step is cheap, selecting a
+    # list of columns each step is not (pandas copies through its indexers); predictors with an
+    # array path (``predict_arrays``) get views of the state arrays instead of a table
+    history_frame = hdv[[c for c in ("vehicle_id", *HISTORY_COLUMNS) if c in hdv.columns]]
+    fast = getattr(predictor, "predict_arrays", None)
+    states = np.column_stack([hdv[c].to_numpy(dtype=float) for c in STATE_COLUMNS])
+    vehicle_id = int(hdv["vehicle_id"].iloc[0])
     rows: list[dict[str, Any]] = []
     for t in times:
         s_h = float(np.interp(t, th, cols["s_m"]))
@@ -200,7 +234,7 @@ def run_episode(scenario: Scenario, planner: Planner, predictor: Predictor | Non
         d_h = float(np.interp(t, th, cols["d_m"]))
         in_lane = d_h >= scenario.boundary_d_m
         other = SurroundingVehicle(
-            vehicle_id=int(hdv["vehicle_id"].iloc[0]),
+            vehicle_id=vehicle_id,
             state=VehicleState(s_m=s_h, v_mps=v_h),
             d_m=d_h,
             length_m=scenario.hdv_length_m,
@@ -216,8 +250,24 @@ def run_episode(scenario: Scenario, planner: Planner, predictor: Predictor | Non
         prediction = None
         if predictor is not None:
             upto = int(np.searchsorted(th, t + 1e-9))
-            history = hdv.iloc[:upto][hist_cols]
-            prediction = predictor.predict(history, pred_horizon, dt_s=dt)
+            if estimator is not None and next_sample < upto:
+                for i in range(next_sample, upto):
+                    estimator.push(float(th[i]), float(cols["d_m"][i]))
+                next_sample = upto
+                p_aggr = estimator.estimate().p_aggressive
+            if fast is not None:
+                prediction = fast(
+                    th[:upto],
+                    states[:upto],
+                    pred_horizon,
+                    dt_s=dt,
+                    p_aggressive=p_aggr,
+                    vehicle_id=vehicle_id,
+                )
+            else:
+                prediction = predictor.predict(
+                    history_frame.iloc[:upto], pred_horizon, dt_s=dt, p_aggressive=p_aggr
+                )
         res = planner.plan(obs, prediction)
         gap = s_h - float(x[0]) - 0.5 * (scenario.hdv_length_m + cfg.ego_length_m)
         rows.append(
@@ -232,6 +282,7 @@ def run_episode(scenario: Scenario, planner: Planner, predictor: Predictor | Non
                 "d_hdv_m": d_h,
                 "in_lane": bool(in_lane),
                 "gap_m": gap,
+                "p_aggressive": float("nan") if p_aggr is None else p_aggr,
                 "state": res.state.value,
                 "status": res.status.value,
                 "solve_time_s": res.solve_time_s,

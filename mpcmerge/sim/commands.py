@@ -70,6 +70,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         n_events=args.events,
         model_path=args.model,
         keep_series=True,
+        style_model_path=args.style_model,
     )
     update, close = _progress(f"{args.planner}+{args.predictor}")
     try:
@@ -128,6 +129,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         args.horizons,
         n_events=args.events,
         model_path=args.model,
+        style_model_path=args.style_model,
     )
     update, close = _progress("closed loop")
     try:
@@ -200,7 +202,18 @@ def add_commands(groups: Any) -> None:
         p.add_argument(
             "--events", type=int, default=None, help="run N events, evenly spaced by id (default all)"
         )
-        p.add_argument("--model", default=None, help="transformer checkpoint (file, or folder with one *.pt)")
+        p.add_argument(
+            "--model",
+            default=None,
+            help="transformer model: a folder of `predict train` (index.json), a checkpoint, "
+            "or a folder with one *.pt",
+        )
+        p.add_argument(
+            "--style-model",
+            default=None,
+            help="style classifier (classifier_clusters.json of `style evaluate`): its online "
+            "P(aggressive) goes to the predictor",
+        )
         p.add_argument("--workers", type=int, default=2, help="processes (default 2; 1 = sequential)")
         p.add_argument("--n-boot", type=int, default=1000, help="bootstrap resamples (default 1000)")
         p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")

@@ -13,6 +13,7 @@ never an interpolation between ``inf`` and a number), and every ``inf`` becomes 
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from collections.abc import Callable, Iterable, Sequence
@@ -111,6 +112,9 @@ class EpisodeTask:
     """ADS placement (``None``: the defaults)."""
     keep_series: bool = False
     """Return the episode's series too."""
+    style_model_path: str | None = None
+    """Style classifier (``classifier_*.json`` of ``mpcmerge style evaluate``) whose online estimate
+    of P(aggressive) the predictor receives (``None``: no style estimate)."""
 
 
 def make_planner(name: str, horizon_s: float = DEFAULT_HORIZON_S, dt_s: float = 0.1) -> Any:
@@ -181,15 +185,30 @@ def make_predictor(
     raise ConfigError(f"unknown predictor {name!r}; expected one of {PREDICTORS}")
 
 
+@functools.lru_cache(maxsize=4)
+def _cached_model(kind: str, path: str) -> Any:
+    """A trained model loaded once per process (tasks of a grid share it; it is only read)."""
+    if kind == "style":
+        from mpcmerge.style.classifier import StyleClassifier
+        from mpcmerge.style.persistence import load_model
+
+        return load_model(path, StyleClassifier)
+    return make_predictor("transformer", pd.DataFrame(), path)
+
+
 def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     """Run one episode; return its tidy metrics row (and the episode if ``keep_series``)."""
     scenario = make_scenario(task.event, task.hdv_track, task.scenario_config)
     planner = make_planner(task.planner, task.horizon_s, scenario.config.dt_s)
-    predictor = make_predictor(task.predictor, task.hdv_track, task.model_path)
+    if task.predictor == "transformer" and task.model_path is not None:
+        predictor = _cached_model("transformer", str(task.model_path))
+    else:
+        predictor = make_predictor(task.predictor, task.hdv_track, task.model_path)
+    style = None if task.style_model_path is None else _cached_model("style", str(task.style_model_path))
     with warnings.catch_warnings():
         # a failed QP solve is counted in the metrics (fallbacks), not raised
         warnings.simplefilter("ignore", SolverFallbackWarning)
-        episode = run_episode(scenario, planner, predictor)
+        episode = run_episode(scenario, planner, predictor, style)
     row: dict[str, Any] = {
         "planner": task.planner,
         "predictor": task.predictor,
@@ -243,6 +262,7 @@ def build_tasks(
     model_path: str | Path | None = None,
     scenario_config: ScenarioConfig | None = None,
     keep_series: bool = False,
+    style_model_path: str | Path | None = None,
 ) -> list[EpisodeTask]:
     """The tasks of a grid (see :func:`run_grid`)."""
     events = dataset.merge_events()
@@ -268,6 +288,7 @@ def build_tasks(
             model_path=model,
             scenario_config=scenario_config,
             keep_series=keep_series,
+            style_model_path=None if style_model_path is None else str(style_model_path),
         )
         for (p, q, h) in settings
         for e in events
@@ -311,6 +332,7 @@ def run_grid(
     workers: int = 1,
     model_path: str | Path | None = None,
     scenario_config: ScenarioConfig | None = None,
+    style_model_path: str | Path | None = None,
 ) -> pd.DataFrame:
     """Run every planner × predictor × horizon on every selected event; one row per episode.
 
@@ -334,6 +356,9 @@ def run_grid(
         Checkpoint for ``"transformer"``.
     scenario_config
         ADS placement.
+    style_model_path
+        Style classifier for the online P(aggressive) given to the predictor (see
+        :class:`EpisodeTask`).
 
     Returns
     -------
@@ -351,6 +376,7 @@ def run_grid(
         n_events=n_events,
         model_path=model_path,
         scenario_config=scenario_config,
+        style_model_path=style_model_path,
     )
     rows, _ = run_tasks(tasks, workers=workers, progress=progress)
     return rows

@@ -113,6 +113,7 @@ class OnlineStyleEstimator:
         self._t: list[float] = [self.t_a_s]
         self._big_d: list[float] = [self.big_d_a_m]
         self._k: list[float] = []
+        self._cached: tuple[int, float] | None = None
 
     @property
     def k_sequence(self) -> np.ndarray:
@@ -139,6 +140,15 @@ class OnlineStyleEstimator:
         DataFormatError
             If ``t_s`` is not after the previous sample or a value is not finite.
         """
+        self.push(t_s, d_m)
+        return self.estimate()
+
+    def push(self, t_s: float, d_m: float) -> None:
+        """Add a sample without evaluating the classifier (see :meth:`update`; then :meth:`estimate`).
+
+        A sensor faster than the planner pushes every sample and asks for the estimate once per
+        control step.
+        """
         if not (math.isfinite(t_s) and math.isfinite(d_m)):
             raise DataFormatError(f"OnlineStyleEstimator.update: t_s={t_s!r} and d_m={d_m!r} must be finite")
         if t_s <= self._t[-1]:
@@ -152,13 +162,22 @@ class OnlineStyleEstimator:
         reached = min(n_max, math.floor((t_s - self.t_a_s) / self.dt_s + _ON_GRID))
         while len(self._k) < reached:
             self._k.append(self._k_at(len(self._k) + 1))
+
+    def estimate(self) -> StyleEstimate:
+        """The estimate from the samples pushed so far (the classifier runs once per new step)."""
         step = len(self._k)
         if step == 0:
             p = self._prior
+        elif self._cached is not None and self._cached[0] == step:
+            p = self._cached[1]
         else:
             p = float(self.classifier.p_aggressive(self.k_sequence[None, :], step=step)[0])
+            self._cached = (step, p)
         return StyleEstimate(
-            p_aggressive=p, time_since_a_s=float(t_s) - self.t_a_s, step=step, final=step == n_max
+            p_aggressive=p,
+            time_since_a_s=self._t[-1] - self.t_a_s,
+            step=step,
+            final=step == self.classifier.n_steps_,
         )
 
     def _k_at(self, j: int) -> float:

@@ -124,3 +124,33 @@ def test_bad_calls_are_clear_errors():
         cv.predict(h, -1.0)
     with pytest.raises(ConfigError, match="must not exceed horizon_s"):
         cv.predict(h, 0.05, dt_s=0.1)
+
+
+def test_array_path_equals_the_table_path():
+    full = history(t_end=20.0, v0=11.0, a=0.3, vd=0.05)
+    past = full[full["t_s"] <= 8.0]
+    t = past["t_s"].to_numpy()
+    x = past[["s_m", "d_m", "vs_mps", "v_mps"]].to_numpy()
+    err = np.abs(np.random.default_rng(0).normal(size=(6, 5))) * np.arange(1, 6)
+    tau = np.arange(1.0, 6.0)
+    margins = MarginTable.fit(err, err / 4, np.ones_like(err, bool), np.repeat([0, 1], 3), tau)
+    for pred in (ConstantVelocityPredictor(margins=margins), ConstantAccelerationPredictor()):
+        a = pred.predict(past, 5.0, dt_s=0.1)
+        b = pred.predict_arrays(t, x, 5.0, dt_s=0.1)
+        for name in ("t_s", "s_m", "d_m", "v_mps", "s_margin_m", "d_margin_m"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        (c,) = pred.predict_arrays_batch([(t, x)], 5.0, dt_s=0.1)
+        np.testing.assert_array_equal(a.s_m, c.s_m)
+    oracle = OraclePredictor(full)
+    a = oracle.predict(past, 5.0)
+    b = oracle.predict_arrays(t, x, 5.0, vehicle_id=7)
+    np.testing.assert_array_equal(a.s_m, b.s_m)
+    np.testing.assert_array_equal(a.extra["truth"], b.extra["truth"])
+    bad = x.copy()
+    bad[-1, 2] = np.nan
+    with pytest.raises(DataFormatError, match=f"history row {len(t) - 1} holds a non-finite value"):
+        ConstantVelocityPredictor().predict_arrays(t, bad, 1.0)
+    with pytest.raises(DataFormatError, match="shapes"):
+        ConstantVelocityPredictor().predict_arrays(t, x[:, :3], 1.0)
+    with pytest.raises(ConfigError, match="has no vehicle_id"):
+        oracle.predict_arrays(t, x, 1.0)

@@ -69,3 +69,39 @@ def test_series_and_metrics_are_consistent(slow_merge):
     moving = v[1:] > 0
     np.testing.assert_allclose(v[1:][moving], (v[:-1] + a[:-1] * dt)[moving], atol=1e-9)
     assert sum(ep.metrics["time_in_state_s"].values()) == pytest.approx(len(s) * dt)
+
+
+class StyleRecorder(RecordedFuture):
+    """An oracle that records the style probability it is given (the table path: no predict_arrays)."""
+
+    def __init__(self, tracks):
+        super().__init__(tracks)
+        self.calls = []
+
+    def predict(self, history, horizon_s, *, dt_s=0.1, p_aggressive=None):
+        self.calls.append((float(history["t_s"].iloc[-1]), p_aggressive))
+        return super().predict(history, horizon_s, dt_s=dt_s, p_aggressive=p_aggressive)
+
+
+def test_online_style_estimate_reaches_the_predictor(slow_merge):
+    from mpcmerge.style import StyleClassifier
+
+    scenario, tracks = slow_merge
+    y = np.repeat([0, 1], 10)
+    K = -np.outer(0.3 + y + np.linspace(0, 0.1, 20), np.ones(5))
+    clf = StyleClassifier(dt_s=0.1).fit(K, y)
+    rec = StyleRecorder(tracks)
+    ep = run_episode(scenario, RuleBasedPlanner(), rec, style=clf)
+    t_a = scenario.t_a_s
+    assert np.isfinite(t_a)
+    before = [p for t, p in rec.calls if t <= t_a + 1e-9]
+    after = [p for t, p in rec.calls if t > t_a + 0.1]
+    assert before and all(p is None for p in before)
+    assert after and all(p is not None and 0.0 <= p <= 1.0 for p in after)
+    p_series = ep.series["p_aggressive"].to_numpy()
+    assert np.isnan(p_series[ep.series["t_s"] <= t_a]).all()
+    assert p_series[-1] == pytest.approx(after[-1])
+    # without a classifier the predictor gets no probability
+    rec2 = StyleRecorder(tracks)
+    run_episode(scenario, RuleBasedPlanner(), rec2)
+    assert all(p is None for _, p in rec2.calls)

@@ -104,3 +104,17 @@ def test_bad_use_is_a_clear_error():
     no_dt = StyleClassifier().fit(*fitted()[1:2], truth_labels(["normal", "aggressive"] * 12))
     with pytest.raises(ConfigError, match="dt_s is None"):
         OnlineStyleEstimator(no_dt, t_a_s=0.0, d_a_m=0.0)
+
+
+def test_push_then_estimate_equals_update():
+    events, _, clf = fitted()
+    ev = events[3]
+    t_a, d_a, t, d = after_a(ev)
+    kw = {"t_a_s": t_a, "d_a_m": d_a, "boundary_d_m": float(ev.features["boundary_d_m"])}
+    one, two = OnlineStyleEstimator(clf, **kw), OnlineStyleEstimator(clf, **kw)
+    for j in range(0, N_STEPS + 3, 3):  # a planner at a third of the sensor rate
+        for i in range(j, j + 3):
+            last = one.update(t[i], d[i])
+            two.push(t[i], d[i])
+        assert two.estimate() == last
+    assert two.estimate() == two.estimate()  # asking twice changes nothing
