@@ -78,8 +78,10 @@ def main() -> None:
     from mpcmerge.prediction.core import history_states
     from mpcmerge.prediction.windows import resample_states
 
+    arrays = [history_states(h) for h in hist]  # what the closed loop holds: (t, states) arrays
     for name, pred in preds.items():
         batch = _time(lambda p=pred: p.predict_batch(hist, 10.0, dt_s=0.1, p_aggressive=ps), args.reps)
+        arr = _time(lambda p=pred: p.predict_arrays_batch(arrays, 10.0, dt_s=0.1, p_aggressive=ps), args.reps)
         seq_reps = max(10, args.reps // 4)
         seq = _time(lambda p=pred: [p.predict(h, 10.0, dt_s=0.1, p_aggressive=0.5) for h in hist], seq_reps)
         # the model alone: windows already resampled, no pandas, no Prediction objects
@@ -91,7 +93,7 @@ def main() -> None:
         states = np.stack(wins)
         p_arr = np.full(len(hist), 0.5) if pred.uses_style else None
         core = _time(lambda p=pred, s=states, q=p_arr: p.predict_states(s, q, 100), args.reps)
-        rows[name] = {"batch": batch, "sequential": seq, "model_only": core}
+        rows[name] = {"arrays_batch": arr, "batch": batch, "sequential": seq, "model_only": core}
     index = bundle.index
     result = {
         "benchmark": "prediction",
@@ -125,20 +127,23 @@ def main() -> None:
         f"Machine: {result['machine']['cpu']}, {result['machine']['cores']} cores; torch threads "
         f"{args.threads}; {len(hist)} vehicles, 10 s horizon at 0.1 s, 35 s histories.",
         "",
-        "| predictor | batch median [ms] | batch p99 [ms] | 8 × predict median [ms] | p99 [ms] "
-        "| model only median [ms] | p99 [ms] |",
-        "|---|---|---|---|---|---|---|",
+        "| predictor | arrays batch median [ms] | p99 [ms] | table batch median [ms] | p99 [ms] "
+        "| 8 × predict median [ms] | p99 [ms] | model only median [ms] | p99 [ms] |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
         lines.append(
-            f"| {name} | {r['batch']['median_ms']:.2f} | {r['batch']['p99_ms']:.2f} | "
+            f"| {name} | {r['arrays_batch']['median_ms']:.2f} | {r['arrays_batch']['p99_ms']:.2f} | "
+            f"{r['batch']['median_ms']:.2f} | {r['batch']['p99_ms']:.2f} | "
             f"{r['sequential']['median_ms']:.2f} | {r['sequential']['p99_ms']:.2f} | "
             f"{r['model_only']['median_ms']:.2f} | {r['model_only']['p99_ms']:.2f} |"
         )
     lines += [
         "",
-        "batch: one `predict_batch` of the 8 histories (resampling, model, `Prediction` objects); "
-        "8 × predict: sequential `predict` calls; model only: `predict_states` on the resampled windows.",
+        "arrays batch: one `predict_arrays_batch` of the 8 histories held as arrays (what the closed "
+        "loop calls: checks, resampling, model, `Prediction` objects); table batch: one `predict_batch` "
+        "of 8 pandas histories; 8 × predict: sequential `predict` calls; model only: `predict_states` "
+        "on the resampled windows.",
         f"Load average during the run: {os.getloadavg()[0]:.2f} (other jobs share the 2 cores).",
         "",
         "Training (`mpcmerge predict train`, wall s): ",

@@ -133,7 +133,7 @@ def train_models(
         If the data has too few events of a style to split, or no windows.
     """
     from mpcmerge.data.dataset import load_dataset
-    from mpcmerge.prediction.neural import LSTMPredictor, TransformerPredictor
+    from mpcmerge.prediction.neural import LSTMPredictor, NeuralPredictor, TransformerPredictor
 
     cfg = cfg or PipelineConfig()
     t_start = time.perf_counter()
@@ -167,41 +167,43 @@ def train_models(
             return None
         return lambda done, total, info: progress(name, done, total, info)
 
-    common = {
+    common: dict[str, Any] = {
         "train_config": cfg.train,
         "seed": cfg.seed,
         "margin_quantile": cfg.margin_quantile,
         "selection_horizons_s": cfg.selection_horizons_s,
     }
+
+    def fit_one(cls: type[NeuralPredictor], name: str, entry: dict[str, Any], **kw: Any) -> NeuralPredictor:
+        """Train one model, save ``<name>.pt`` and record it in ``models`` and ``wall``."""
+        t0 = time.perf_counter()
+        pred = cls.fit(train_w, val_w, name=name, progress=stage(name), **kw, **common)
+        pred.save(folder / f"{name}.pt")
+        wall[name] = round(time.perf_counter() - t0, 2)
+        summary = pred.train_summary
+        models[name] = {
+            "file": f"{name}.pt",
+            **entry,
+            "input_window_s": pred.input_window_s,
+            "val_score_m": summary["val_selection_score_m"],
+            "n_parameters": summary["n_parameters"],
+            "best_epoch": summary["best_epoch"],
+            "epochs_run": summary["epochs_run"],
+            "train_wall_s": wall[name],
+            "fit_cpu_s": summary["cpu_s"],
+        }
+        return pred
+
     conditioned = (*cfg.features, "p")
     for mode in cfg.decoding_modes:
         name = f"transformer_{mode}"
-        t0 = time.perf_counter()
-        pred = TransformerPredictor.fit(
-            train_w,
-            val_w,
+        trained[name] = fit_one(
+            TransformerPredictor,
+            name,
+            {"kind": "transformer", "decoding": mode, "conditioned": True},
             model_config=dataclasses.replace(cfg.transformer, decoding=mode),
             features=conditioned,
-            name=name,
-            progress=stage(name),
-            **common,  # type: ignore[arg-type]
         )
-        pred.save(folder / f"{name}.pt")
-        wall[name] = round(time.perf_counter() - t0, 2)
-        trained[name] = pred
-        models[name] = {
-            "file": f"{name}.pt",
-            "kind": "transformer",
-            "decoding": mode,
-            "conditioned": True,
-            "input_window_s": pred.input_window_s,
-            "val_score_m": pred.train_summary["val_selection_score_m"],
-            "n_parameters": pred.train_summary["n_parameters"],
-            "best_epoch": pred.train_summary["best_epoch"],
-            "epochs_run": pred.train_summary["epochs_run"],
-            "train_wall_s": wall[name],
-            "fit_cpu_s": pred.train_summary["cpu_s"],
-        }
     best_mode = min(cfg.decoding_modes, key=lambda m: float(models[f"transformer_{m}"]["val_score_m"]))
     default_name = f"transformer_{best_mode}"
     selection: dict[str, Any] = {
@@ -212,35 +214,14 @@ def train_models(
     if cfg.per_style:
         per: dict[str, Any] = {}
         for style in ("normal", "aggressive"):
-            name = f"transformer_{best_mode}_{style}"
-            t0 = time.perf_counter()
-            pred = TransformerPredictor.fit(
-                train_w,
-                val_w,
+            per[style] = fit_one(
+                TransformerPredictor,
+                f"transformer_{best_mode}_{style}",
+                {"kind": "transformer", "decoding": best_mode, "conditioned": False, "style": style},
                 model_config=dataclasses.replace(cfg.transformer, decoding=best_mode),
                 features=cfg.features,
                 style=style,
-                name=name,
-                progress=stage(name),
-                **common,  # type: ignore[arg-type]
             )
-            pred.save(folder / f"{name}.pt")
-            wall[name] = round(time.perf_counter() - t0, 2)
-            per[style] = pred
-            models[name] = {
-                "file": f"{name}.pt",
-                "kind": "transformer",
-                "decoding": best_mode,
-                "conditioned": False,
-                "style": style,
-                "input_window_s": pred.input_window_s,
-                "val_score_m": pred.train_summary["val_selection_score_m"],
-                "n_parameters": pred.train_summary["n_parameters"],
-                "best_epoch": pred.train_summary["best_epoch"],
-                "epochs_run": pred.train_summary["epochs_run"],
-                "train_wall_s": wall[name],
-                "fit_cpu_s": pred.train_summary["cpu_s"],
-            }
         share = float(np.mean(codes[np.isin(events["vehicle_id"].to_numpy(), split["train"])] == 1))
         mixture = StyleMixturePredictor(per["normal"], per["aggressive"], prior_p_aggressive=share)
         mix_score = round(_val_score(mixture, val_w, cfg), 6)
@@ -251,30 +232,13 @@ def train_models(
         selection["prior_p_aggressive"] = share
     selection["default"] = default_name
     if cfg.train_lstm:
-        t0 = time.perf_counter()
-        pred = LSTMPredictor.fit(
-            train_w,
-            val_w,
+        fit_one(
+            LSTMPredictor,
+            "lstm",
+            {"kind": "lstm", "conditioned": True},
             model_config=cfg.lstm,
             features=conditioned,
-            name="lstm",
-            progress=stage("lstm"),
-            **common,  # type: ignore[arg-type]
         )
-        pred.save(folder / "lstm.pt")
-        wall["lstm"] = round(time.perf_counter() - t0, 2)
-        models["lstm"] = {
-            "file": "lstm.pt",
-            "kind": "lstm",
-            "conditioned": True,
-            "input_window_s": pred.input_window_s,
-            "val_score_m": pred.train_summary["val_selection_score_m"],
-            "n_parameters": pred.train_summary["n_parameters"],
-            "best_epoch": pred.train_summary["best_epoch"],
-            "epochs_run": pred.train_summary["epochs_run"],
-            "train_wall_s": wall["lstm"],
-            "fit_cpu_s": pred.train_summary["cpu_s"],
-        }
     # kinematic baselines: margins on validation, up to 30 s where the tracks reach
     t0 = time.perf_counter()
     val_events = events[events["vehicle_id"].isin(split["val"])]

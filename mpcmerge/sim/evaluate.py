@@ -295,6 +295,18 @@ def build_tasks(
     ]
 
 
+def _init_worker(neural: bool) -> None:
+    """Give each worker process one torch thread.
+
+    The workers already share the cores, and one HDV per call gains nothing from intra-op threads
+    (2.8 ms against 8.1 ms with 2 threads when the other core was busy, default transformer).
+    """
+    if neural:
+        import torch
+
+        torch.set_num_threads(1)
+
+
 def run_tasks(
     tasks: Sequence[EpisodeTask],
     *,
@@ -310,7 +322,8 @@ def run_tasks(
             if progress is not None:
                 progress(i + 1, total)
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        neural = any(t.predictor == "transformer" for t in tasks)
+        with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=(neural,)) as pool:
             for i, res in enumerate(pool.map(run_task, tasks, chunksize=1)):
                 results.append(res)
                 if progress is not None:
