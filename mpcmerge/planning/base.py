@@ -122,6 +122,9 @@ class PlanResult:
     """Reference speed of the step (the rule planner's v_ADS(t) of eqs. 14, 17–19)."""
     iterations: int = 0
     """Solver iterations (0 for the rule planner)."""
+    braking_escalated: bool = False
+    """The MPC solved this step with the maximum-braking bounds although the state is not RTA
+    (comfort braking could not keep the headway; see ``MPCConfig.escalate_slack_m``)."""
 
 
 @runtime_checkable

@@ -45,6 +45,11 @@ class MPCConfig:
     headway_buffer_m: float = 0.5
     """Extra distance on the headway row [m], so that solver tolerance never puts the planned gap
     just inside D_S (which the state logic would read as RTA)."""
+    escalate_slack_m: float = 0.5
+    """When the plan at comfort braking (CRUISE, FOLLOW, AIA) violates the headway row by more than
+    this anywhere on the horizon (its slack), or that solve fails, the step is solved again with
+    the bounds of maximum braking: a conflict predicted in advance that comfort braking cannot
+    resolve gets hard braking now, not at the merge [m]. ``inf``: never."""
     ttc_row: bool = False
     """Add the linear TTC row ``s + T* v ≤ ŝ_HDV − L + T* v̂_HDV`` (soft, with the same slack)."""
     ttc_time_s: float = 3.0
@@ -198,8 +203,11 @@ class MPCPlanner:
         """Forget the driving state (start of a new episode); the factorisation is kept."""
         self._state = None
 
-    def qp_data(self, obs: Observation, prediction: Prediction | None) -> QPData:
+    def qp_data(self, obs: Observation, prediction: Prediction | None, *, emergency: bool = False) -> QPData:
         """The vectors ``q, l, u`` of the QP for this observation (pure: no solver involved).
+
+        ``emergency`` gives the acceleration and jerk lower bounds of maximum braking whatever the
+        state (RTA has them anyway); :meth:`plan` uses it to escalate a comfort-limited plan.
 
         Raises
         ------
@@ -245,7 +253,7 @@ class MPCPlanner:
         x0 = np.array([0.0, ego.v_mps, ego.a_mps2])
         lower[lay.rows_init] = upper[lay.rows_init] = x0
         lower[lay.rows_dyn] = upper[lay.rows_dyn] = 0.0
-        rta = sit.state is DrivingState.RTA
+        rta = sit.state is DrivingState.RTA or emergency
         a_lo = -(p.a_d_mps2 if rta else p.a_comfort_mps2)
         j_lo = -(p.jerk_emergency_mps3 if rta else p.jerk_max_mps3)
         j_hi = p.jerk_max_mps3
@@ -304,6 +312,7 @@ class MPCPlanner:
                 return np.asarray(res.x), "solved", int(res.info.iter)
             if status == ok.OSQP_SOLVED_INACCURATE:
                 return np.asarray(res.x), "inaccurate", int(res.info.iter)
+            self._forget_iterate()
             return None, str(res.info.status), int(res.info.iter)
         import qpsolvers
         import scipy.sparse as sp
@@ -331,6 +340,16 @@ class MPCPlanner:
             return None, "failed", 0
         return np.asarray(z), "solved", 0
 
+    def _solve_checked(self, data: QPData) -> tuple[np.ndarray | None, str, int, bool]:
+        """Solve, check the solution, refine once if OSQP's answer fails the check."""
+        z, status, iters = self._solve(data)
+        feasible = z is not None and self._feasible(z, data)
+        if z is not None and not feasible and self._solver is not None:
+            z, status, more = self._refine()
+            iters += more
+            feasible = z is not None and self._feasible(z, data)
+        return z, status, iters, feasible
+
     def _refine(self) -> tuple[np.ndarray | None, str, int]:
         """Continue the last OSQP solve (warm) at ``refine_eps``, then restore the tolerances."""
         cfg = self.config
@@ -344,7 +363,13 @@ class MPCPlanner:
         if res.info.status_val in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE):
             status = "solved" if res.info.status_val == ok.OSQP_SOLVED else "inaccurate"
             return np.asarray(res.x), status, int(res.info.iter)
+        self._forget_iterate()
         return None, str(res.info.status), int(res.info.iter)
+
+    def _forget_iterate(self) -> None:
+        """After a failed solve OSQP's iterate is garbage: start the next solve from zero, not from it."""
+        assert self._solver is not None
+        self._solver.warm_start(x=np.zeros(self.layout.n_var), y=np.zeros(self.layout.n_con))
 
     def _feasible(self, z: np.ndarray, data: QPData) -> bool:
         """The planner's own check: finite, and the constraints hold to a loose tolerance."""
@@ -363,18 +388,26 @@ class MPCPlanner:
         cfg = self.config
         p = cfg.strategy
         data = self.qp_data(observation, prediction)
-        self._state = data.situation.state
         t_solve = time.perf_counter()
-        z, status, iters = self._solve(data)
+        z, status, iters, feasible = self._solve_checked(data)
         solve_s = time.perf_counter() - t_solve
-        feasible = z is not None and self._feasible(z, data)
-        if z is not None and not feasible and self._solver is not None:
-            t_refine = time.perf_counter()
-            z, status, more = self._refine()
-            solve_s += time.perf_counter() - t_refine
-            iters += more
-            feasible = z is not None and self._feasible(z, data)
+        escalated = False
         lay = self.layout
+        needs_slack = (
+            not feasible
+            or z is None
+            or float(np.max(z[lay.eps(1) : lay.eps(lay.n_steps) + 1])) > cfg.escalate_slack_m
+        )
+        if needs_slack and data.situation.state is not DrivingState.RTA and np.isfinite(cfg.escalate_slack_m):
+            # the same decision (qp_data reads the previous state, not this step's), harder braking
+            hard = self.qp_data(observation, prediction, emergency=True)
+            t_hard = time.perf_counter()
+            z2, status2, more, feasible2 = self._solve_checked(hard)
+            solve_s += time.perf_counter() - t_hard
+            iters += more
+            if feasible2:
+                data, z, status, feasible, escalated = hard, z2, status2, True, True
+        self._state = data.situation.state
         if feasible:
             assert z is not None
             a_cmd = float(z[lay.a(1)])
@@ -410,4 +443,5 @@ class MPCPlanner:
             planned_s_m=planned_s,
             planned_v_mps=planned_v,
             iterations=iters,
+            braking_escalated=escalated,
         )

@@ -129,7 +129,8 @@ class Episode:
     """HDV ground-truth population."""
     series: pd.DataFrame = field(repr=False)
     """One row per control step: t_s, s/v/a of the ADS, a_cmd, s/v/d of the HDV, in_lane, gap_m,
-    p_aggressive, ttc_s, state, status, solve_time_s, step_time_s."""
+    p_aggressive, ttc_s, state, status, escalated (MPC: maximum-braking bounds outside RTA),
+    solve_time_s, step_time_s."""
     metrics: dict[str, Any]
     """See :func:`episode_metrics`."""
 
@@ -153,6 +154,7 @@ def episode_metrics(
     return {
         "collision": bool(np.any(overlapping(gap, lane, overlap_m))),
         "fallbacks": int(np.sum(series["status"].to_numpy() == PlanStatus.FALLBACK.value)),
+        "escalated_steps": int(series["escalated"].sum()) if "escalated" in series else 0,
         "min_ttc_s": float(ttc.min()) if len(ttc) else float("inf"),
         "mean_finite_ttc_s": float(finite.mean()) if len(finite) else float("inf"),
         "tet_s": tet_s(ttc, dt_s, ttc_star_s),
@@ -285,6 +287,7 @@ def run_episode(
                 "p_aggressive": float("nan") if p_aggr is None else p_aggr,
                 "state": res.state.value,
                 "status": res.status.value,
+                "escalated": bool(res.braking_escalated),
                 "solve_time_s": res.solve_time_s,
                 "step_time_s": res.step_time_s,
             }

@@ -77,6 +77,7 @@ PAPER_TABLE3: dict[str, dict[str, float]] = {
 METRIC_KEYS = (
     "collision",
     "fallbacks",
+    "escalated_steps",
     "min_ttc_s",
     "mean_finite_ttc_s",
     "tet_s",
@@ -463,6 +464,7 @@ def _run_entry(g: pd.DataFrame) -> dict[str, Any]:
         "n_episodes": len(g),
         "collisions": int(g["collision"].sum()),
         "fallbacks": int(g["fallbacks"].sum()),
+        "escalated_steps": int(g["escalated_steps"].sum()) if "escalated_steps" in g else 0,
         "min_ttc_s": {"p10": _finite_or_none(_quantile(ttc, 0.1)), "median": _finite_or_none(_median(ttc))},
         "tet_s": {"mean": round(float(g["tet_s"].mean()), 4)},
         "max_decel_mps2": {"p95": round(float(np.percentile(g["max_decel_mps2"], 95)), 4)},

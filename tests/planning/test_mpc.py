@@ -212,3 +212,23 @@ def test_every_command_is_finite_and_within_limits(gap, v_ego, a_ego, v_hdv, in_
         assert -p.a_d_mps2 - 1e-9 <= res.accel_mps2 <= p.a_max_mps2 + 1e-9
         if v_ego == 0.0:
             assert res.accel_mps2 >= 0.0
+
+
+def test_comfort_braking_escalates_when_it_cannot_keep_the_headway():
+    # an HDV nearly at rest merges 2 s ahead, 38 m in front of an ADS at 15 m/s: stopping at
+    # 3 m/s² needs 37.5 m, at 6 m/s² 18.75 m (plus the jerk-limited onset), so the comfort-limited
+    # plan violates the headway and the step is escalated to maximum braking
+    pred = straight_prediction(0.0, 38.0 + 4.6, 0.5, -1.0, 0.5)
+    obs = obs_with_hdv(gap=38.0, v_ego=15.0, v_hdv=0.5, in_lane=False)
+    planner = MPCPlanner()
+    res = planner.plan(obs, pred)
+    assert res.state is DrivingState.AIA and res.status is PlanStatus.OK
+    assert res.braking_escalated and res.accel_mps2 < -0.5
+    hard = planner.qp_data(obs, pred, emergency=True)
+    assert hard.lower[planner.layout.rows_state.start + 2] == pytest.approx(-6.0)
+    # far enough for comfort braking: no escalation
+    far = straight_prediction(0.0, 70.0 + 4.6, 10.0, -1.5, 0.5)
+    relaxed = MPCPlanner().plan(obs_with_hdv(gap=70.0, v_ego=15.0, v_hdv=10.0, in_lane=False), far)
+    assert not relaxed.braking_escalated
+    never = MPCPlanner(MPCConfig(escalate_slack_m=float("inf"))).plan(obs, pred)
+    assert not never.braking_escalated

@@ -19,6 +19,7 @@ RUN_KEYS = {
     "n_episodes",
     "collisions",
     "fallbacks",
+    "escalated_steps",
     "min_ttc_s",
     "tet_s",
     "max_decel_mps2",
