@@ -5,9 +5,19 @@ every control step are recorded first, then each solver strategy solves the same
 
 * ``osqp_warm``: the planner's way: one ``setup``, then per step ``update(q, l, u)`` + warm start + solve;
 * ``osqp_cold``: a new ``OSQP().setup(...)`` + solve every step (no factorisation reuse, no warm start);
-* ``qpsolvers:<name>``: every installed qpsolvers backend among clarabel, piqp, on the same data.
+* ``qpsolvers:<name>``: every installed qpsolvers backend among clarabel, piqp, on the same data;
+* ``ipopt_same_qp``: :class:`~mpcmerge.planning.nmpc.NMPCReference` without its TTC constraint (the
+  very QP, solved by CasADi/IPOPT to 1e-8, warm-started from the previous step);
+* ``nmpc_ipopt_ttc``: the reference itself, the same problem plus the exact TTC constraint
+  ``gap ≥ T*·max(0, v − v̂)`` (eq. 24), warm-started.
 
-    python -m benchmarks.bench_solver [--events 10] [--horizon-steps 100] [--data runs/demo/data]
+The two IPOPT rows replay the first ``--nmpc-events`` sequences only. Then the closed-loop cost gap
+to the reference: MPC + oracle and NMPC + oracle (and the MPC with its linear TTC row) run the first
+``--nmpc-events`` events; for each, :func:`closed_loop_cost` sums the QP's stage cost over the
+executed trajectory, next to min TTC and TET.
+
+    python -m benchmarks.bench_solver [--events 10] [--nmpc-events 10] [--horizon-steps 100] \\
+        [--data runs/demo/data]
 
 Writes ``bench_solver.json`` and ``bench_solver.md`` into ``--out`` (default benchmarks/results).
 """
@@ -25,9 +35,15 @@ import numpy as np
 from benchmarks._machine import machine_info
 from mpcmerge.data.dataset import load_dataset
 from mpcmerge.data.io import atomic_open, write_json
-from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, QPData
+from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, QPData, SolverFallbackWarning
+from mpcmerge.planning.nmpc import NMPCConfig, NMPCReference, NMPCSolution
+from mpcmerge.planning.params import StrategyParams
+from mpcmerge.planning.qp import QPWeights
 from mpcmerge.prediction.base import Prediction
 from mpcmerge.sim.closed_loop import make_scenario, run_episode
+
+FOLLOW_STATES = ("follow", "rta", "aia")
+"""Driving states whose references follow the HDV (the others cruise)."""
 
 
 class _Recorded:
@@ -43,28 +59,53 @@ class _Recorded:
         return Prediction(t_s=t, s_m=s, d_m=d, v_mps=v, s_margin_m=z, d_margin_m=z, predictor="oracle")
 
 
-def record_sequence(
-    data_dir: str, n_events: int, horizon_steps: int
-) -> tuple[MPCPlanner, list[list[QPData]]]:
-    ds = load_dataset(data_dir)
+def choose_events(ds, n_events: int) -> list:
+    """``n_events`` merge events evenly spaced over the data folder's events."""
     events = ds.merge_events()
     step = max(1, len(events) // n_events)
-    chosen = events[::step][:n_events]
+    return events[::step][:n_events]
+
+
+def hdv_track(ds, ev):
+    return ds.tracks[ds.tracks["vehicle_id"] == ev.features["vehicle_id"]].reset_index(drop=True)
+
+
+def record_sequence(
+    data_dir: str,
+    n_events: int,
+    horizon_steps: int,
+    *,
+    dataset=None,
+    inputs: list[list[tuple]] | None = None,
+) -> tuple[MPCPlanner, list[list[QPData]]]:
+    """The QP data of every solve of MPC + oracle episodes (the escalated re-solves included).
+
+    With ``inputs``, the ``(observation, prediction)`` of every recorded QP is appended to it (one
+    list per event), for the NMPC's TTC data.
+    """
+    ds = dataset if dataset is not None else load_dataset(data_dir)
+    chosen = choose_events(ds, n_events)
     planner = MPCPlanner(MPCConfig(horizon_steps=horizon_steps))
     sequences: list[list[QPData]] = []
     original = planner.qp_data
     for ev in chosen:
         seq: list[QPData] = []
+        seq_inputs: list[tuple] = []
 
-        def recording(obs, pred, seq=seq):
-            d = original(obs, pred)
+        def recording(obs, pred, seq=seq, seq_inputs=seq_inputs, **kw):
+            d = original(obs, pred, **kw)
             seq.append(d)
+            seq_inputs.append((obs, pred))
             return d
 
         planner.qp_data = recording  # type: ignore[method-assign]
-        track = ds.tracks[ds.tracks["vehicle_id"] == ev.features["vehicle_id"]].reset_index(drop=True)
-        run_episode(make_scenario(ev, track), planner, _Recorded(track))
+        track = hdv_track(ds, ev)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", SolverFallbackWarning)
+            run_episode(make_scenario(ev, track), planner, _Recorded(track))
         sequences.append(seq)
+        if inputs is not None:
+            inputs.append(seq_inputs)
     planner.qp_data = original  # type: ignore[method-assign]
     return planner, sequences
 
@@ -161,6 +202,163 @@ def time_qpsolvers(planner: MPCPlanner, sequences: list[list[QPData]], name: str
     return _stats(times, [0] * len(times), failed)
 
 
+def time_nmpc(
+    planner: MPCPlanner,
+    sequences: list[list[QPData]],
+    inputs: list[list[tuple]],
+    *,
+    ttc_constraint: bool,
+    reference: list[np.ndarray] | None = None,
+) -> dict:
+    """Replay the recorded QPs with the IPOPT reference (warm-started along each sequence)."""
+    nmpc = NMPCReference(NMPCConfig(mpc=planner.config, ttc_constraint=ttc_constraint))
+    lay = nmpc.layout
+    times, iters, failed, diffs, active, binding = [], [], 0, [], 0, 0
+    for i, (seq, seq_inputs) in enumerate(zip(sequences, inputs, strict=True)):
+        prev: NMPCSolution | None = None
+        for j, (d, (obs, pred)) in enumerate(zip(seq, seq_inputs, strict=True)):
+            t0 = time.perf_counter()
+            ttc = nmpc.ttc_data(obs, pred, d)
+            sol = nmpc.solve(d, ttc, warm=prev)
+            times.append(time.perf_counter() - t0)
+            iters.append(sol.iterations)
+            prev = sol if sol.z is not None else None
+            if sol.z is None:
+                failed += 1
+                continue
+            if ttc.active.any():
+                active += 1
+                binding += bool(np.min(nmpc.ttc_residual(sol.z, ttc)[ttc.active]) < 1e-3)
+            if reference is not None:
+                diffs.append(abs(sol.z[lay.a(1)] - reference[i][j]))
+    stats = _stats(times, iters, failed)
+    stats["settings"] = {
+        "tol": nmpc.config.tol,
+        "ttc_constraint": ttc_constraint,
+        "ttc_time_s": planner.config.ttc_time_s,
+        "warm_start": nmpc.config.warm_start,
+        "linear_solver": nmpc.config.linear_solver,
+    }
+    stats["sequences"] = len(sequences)
+    if ttc_constraint:
+        stats["qps_with_active_ttc_rows"] = active
+        stats["qps_with_binding_ttc"] = binding
+    if diffs:
+        err = np.asarray(diffs)
+        # without the TTC constraint this is an error (same QP); with it, the constraint's effect
+        key = "command_error_mps2" if not ttc_constraint else "command_difference_mps2"
+        stats[key] = {"median": float(np.median(err)), "max": float(err.max())}
+    return stats
+
+
+def closed_loop_cost(
+    series,
+    weights: QPWeights | None = None,
+    strategy: StrategyParams | None = None,
+    dt_s: float = 0.1,
+) -> dict[str, float]:
+    """The QP's stage cost summed over an executed trajectory (an :class:`Episode`'s ``series``).
+
+    Every control step ``t`` contributes, with the QP's weights (:class:`QPWeights`)::
+
+        w_v (v_t − v_ref,t)² + w_a a_t² + w_y e_t²        and, between steps,   w_j j_t²
+
+    where ``j_t = (a_{t+1} − a_t)/dt`` is the realised jerk. In the follow states (FOLLOW, RTA,
+    AIA: the driving state the planner chose at ``t``) ``v_ref = clip(v_HDV, 0, v_max)`` and
+    ``e = D_f0 + τ v − gap`` (the distance term ``s + τ v − (s_HDV − L − D_f0)`` of the QP, on the
+    recorded HDV, not its prediction); in CRUISE ``v_ref = v_C`` and no distance term (the QP's
+    cruise reference is a first-order approach to v_C, which at the current step is the current
+    speed itself). The slack terms are not included: the constraints are reported by min TTC, TET.
+
+    Returns
+    -------
+    dict
+        ``total`` and its parts ``speed``, ``accel``, ``jerk``, ``distance``.
+    """
+    w = weights or QPWeights()
+    p = strategy or StrategyParams()
+    v = series["v_ego_mps"].to_numpy(dtype=float)
+    a = series["a_ego_mps2"].to_numpy(dtype=float)
+    gap = series["gap_m"].to_numpy(dtype=float)
+    follow = series["state"].isin(FOLLOW_STATES).to_numpy()
+    v_ref = np.where(
+        follow, np.clip(series["v_hdv_mps"].to_numpy(dtype=float), 0.0, p.v_max_mps), p.v_cruise_mps
+    )
+    e = np.where(follow, p.d_f0_m + w.tau_s * v - gap, 0.0)
+    jerk = np.diff(a) / dt_s
+    parts = {
+        "speed": float(w.w_v * np.sum((v - v_ref) ** 2)),
+        "accel": float(w.w_a * np.sum(a**2)),
+        "jerk": float(w.w_j * np.sum(jerk**2)),
+        "distance": float(w.w_y * np.sum(e**2)),
+    }
+    return {"total": sum(parts.values()), **parts}
+
+
+def closed_loop_gap(ds, events: list, horizon_steps: int) -> dict:
+    """MPC, MPC with the linear TTC row, and the NMPC reference in closed loop with the oracle."""
+    mpc_cfg = MPCConfig(horizon_steps=horizon_steps)
+    planners = {
+        "mpc": lambda: MPCPlanner(mpc_cfg),
+        "mpc_ttc_row": lambda: MPCPlanner(MPCConfig(horizon_steps=horizon_steps, ttc_row=True)),
+        "nmpc": lambda: NMPCReference(NMPCConfig(mpc=mpc_cfg)),
+    }
+    episodes: dict[str, list[dict]] = {name: [] for name in planners}
+    for ev in events:
+        track = hdv_track(ds, ev)
+        scenario = make_scenario(ev, track)
+        for name, make in planners.items():
+            planner = make()
+            t0 = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", SolverFallbackWarning)  # counted in the metrics
+                ep = run_episode(scenario, planner, _Recorded(track))
+            wall = time.perf_counter() - t0
+            m = ep.metrics
+            episodes[name].append(
+                {
+                    "event_id": ep.event_id,
+                    "population": ep.population,
+                    "cost": closed_loop_cost(ep.series, mpc_cfg.weights, mpc_cfg.strategy, mpc_cfg.dt_s),
+                    "min_ttc_s": m["min_ttc_s"],
+                    "tet_s": m["tet_s"],
+                    "min_gap_in_lane_m": m["min_gap_in_lane_m"],
+                    "collision": m["collision"],
+                    "fallbacks": m["fallbacks"],
+                    "escalated_steps": m.get("escalated_steps", 0),
+                    "solve_ms_median": m["solve_ms_median"],
+                    "solve_ms_p99": m["solve_ms_p99"],
+                    "wall_s": wall,
+                }
+            )
+    ref = np.array([e["cost"]["total"] for e in episodes["nmpc"]])
+    summary = {}
+    for name, eps in episodes.items():
+        cost = np.array([e["cost"]["total"] for e in eps])
+        rel = (cost - ref) / ref
+        ttc = np.array([e["min_ttc_s"] for e in eps])
+        summary[name] = {
+            "episodes": len(eps),
+            "cost_total": float(cost.sum()),
+            "cost_parts": {
+                k: float(sum(e["cost"][k] for e in eps)) for k in ("speed", "accel", "jerk", "distance")
+            },
+            "gap_to_reference_total": float((cost.sum() - ref.sum()) / ref.sum()),
+            "gap_to_reference_median": float(np.median(rel)),
+            "gap_to_reference_max": float(np.max(rel)),
+            "min_ttc_s": float(ttc.min()),
+            "median_min_ttc_s": float(np.median(ttc)),
+            "tet_s_total": float(sum(e["tet_s"] for e in eps)),
+            "collisions": int(sum(e["collision"] for e in eps)),
+            "fallbacks": int(sum(e["fallbacks"] for e in eps)),
+            "escalated_steps": int(sum(e["escalated_steps"] for e in eps)),
+            "solve_ms_median": float(np.median([e["solve_ms_median"] for e in eps])),
+            "solve_ms_p99_max": float(np.max([e["solve_ms_p99"] for e in eps])),
+            "wall_s": float(sum(e["wall_s"] for e in eps)),
+        }
+    return {"summary": summary, "episodes": episodes}
+
+
 def _stats(times: list[float], iters: list[int], failed: int) -> dict:
     ms = np.asarray(times) * 1e3
     return {
@@ -173,14 +371,42 @@ def _stats(times: list[float], iters: list[int], failed: int) -> dict:
     }
 
 
+def _jsonable(obj):
+    """``inf``/``nan`` as ``None`` (strict JSON), recursively."""
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, float | np.floating) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, np.integer | np.floating | np.bool_):
+        return obj.item()
+    return obj
+
+
+def _fmt(x: float | None, nd: int = 2) -> str:
+    return "∞" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="runs/demo/data")
     parser.add_argument("--events", type=int, default=10)
+    parser.add_argument(
+        "--nmpc-events",
+        type=int,
+        default=10,
+        help="events (of --events) for the IPOPT replay and the closed-loop cost gap; 0: skip them",
+    )
     parser.add_argument("--horizon-steps", type=int, default=100)
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
-    planner, sequences = record_sequence(args.data, args.events, args.horizon_steps)
+    n_nmpc = max(0, min(args.nmpc_events, args.events))
+    ds = load_dataset(args.data)
+    inputs: list[list[tuple]] = []
+    planner, sequences = record_sequence(
+        args.data, args.events, args.horizon_steps, dataset=ds, inputs=inputs
+    )
     reference = reference_commands(planner, sequences)
     results = {
         "osqp_warm": time_osqp(planner, sequences, warm=True, reference=reference),
@@ -196,22 +422,38 @@ def main() -> None:
         for name in ("clarabel", "piqp", "daqp", "proxqp"):
             if name in qpsolvers.available_solvers:
                 results[f"qpsolvers:{name}"] = time_qpsolvers(planner, sequences, name)
+    closed_loop = None
+    if n_nmpc:
+        sub, sub_inputs, sub_ref = sequences[:n_nmpc], inputs[:n_nmpc], reference[:n_nmpc]
+        results["ipopt_same_qp"] = time_nmpc(
+            planner, sub, sub_inputs, ttc_constraint=False, reference=sub_ref
+        )
+        results["nmpc_ipopt_ttc"] = time_nmpc(
+            planner, sub, sub_inputs, ttc_constraint=True, reference=sub_ref
+        )
+        closed_loop = closed_loop_gap(ds, choose_events(ds, args.events)[:n_nmpc], args.horizon_steps)
+    from importlib.metadata import version
+
     out = {
         "benchmark": "solver",
         "machine": machine_info(),
         "config": {
             "events": args.events,
+            "nmpc_events": n_nmpc,
             "horizon_steps": args.horizon_steps,
             "dt_s": planner.config.dt_s,
             "n_var": planner.layout.n_var,
             "n_con": planner.layout.n_con,
+            "casadi": version("casadi"),
         },
         "results": results,
         "warm_over_cold_median_speedup": round(
             results["osqp_cold"]["median_ms"] / results["osqp_warm"]["median_ms"], 2
         ),
     }
-    write_json(out, Path(args.out) / "bench_solver.json")
+    if closed_loop is not None:
+        out["closed_loop_vs_nmpc"] = closed_loop
+    write_json(_jsonable(out), Path(args.out) / "bench_solver.json")
     lines = [
         "# QP solve time on the closed-loop sequence",
         "",
@@ -240,9 +482,55 @@ def main() -> None:
         "",
         f"Warm-started OSQP is {out['warm_over_cold_median_speedup']}x faster than building anew (median).",
     ]
+    if n_nmpc:
+        ttc_row = results["nmpc_ipopt_ttc"]
+        diff = ttc_row.get("command_difference_mps2", {})
+        lines += [
+            "",
+            f"IPOPT rows (CasADi {out['config']['casadi']}, tol 1e-8, MUMPS, warm-started along each "
+            f"sequence; time = TTC data + bounds + IPOPT) replay the first {n_nmpc} sequences. "
+            "`ipopt_same_qp` is the QP itself "
+            "(`NMPCReference` without the TTC constraint); `nmpc_ipopt_ttc` the reference problem: the "
+            "QP plus the exact TTC constraint gap ≥ T*·max(0, v − v̂) (T* = "
+            f"{planner.config.ttc_time_s:g} s, soft with the QP's slack). Its TTC rows are active in "
+            f"{ttc_row.get('qps_with_active_ttc_rows', 0)} QPs and binding in "
+            f"{ttc_row.get('qps_with_binding_ttc', 0)}; its a_1 differs from the tight QP's by "
+            f"{diff.get('median', float('nan')):.2e} (median), "
+            f"{diff.get('max', float('nan')):.2e} (max) m/s².",
+        ]
+    if closed_loop is not None:
+        summ = closed_loop["summary"]
+        lines += [
+            "",
+            f"## Closed-loop cost against the NMPC reference ({n_nmpc} events, oracle prediction)",
+            "",
+            "| planner | episodes | cost | gap to reference (total) | median gap | max gap | min TTC [s] "
+            "| median min TTC [s] | TET [s] | collisions | fallbacks | escalated steps | solve median [ms] "
+            "| solve p99 (worst episode) [ms] |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for name, r in summ.items():
+            lines.append(
+                f"| {name} | {r['episodes']} | {r['cost_total']:.1f} "
+                f"| {100 * r['gap_to_reference_total']:+.3f} % "
+                f"| {100 * r['gap_to_reference_median']:+.3f} % | {100 * r['gap_to_reference_max']:+.3f} % "
+                f"| {_fmt(r['min_ttc_s'])} | {_fmt(r['median_min_ttc_s'])} | {r['tet_s_total']:.2f} "
+                f"| {r['collisions']} | {r['fallbacks']} | {r['escalated_steps']} "
+                f"| {r['solve_ms_median']:.2f} | {r['solve_ms_p99_max']:.2f} |"
+            )
+        lines += [
+            "",
+            "Cost: the QP's stage cost summed over the executed trajectory (`closed_loop_cost`: "
+            "w_v (v − v_ref)² + w_a a² + w_j j² + w_y e², v_ref the recorded HDV's speed in the follow "
+            "states and v_C in CRUISE, e = D_f0 + τ v − gap in the follow states; no slack terms). Gap: "
+            "(J − J_nmpc) / J_nmpc, per episode (median, max) and of the sums (total). `mpc` is the "
+            "default QP (no TTC constraint), `mpc_ttc_row` the QP with its linear TTC row (the same "
+            "feasible set as the reference while the D_S row holds), `nmpc` the CasADi/IPOPT reference. "
+            "min TTC and TET (time with TTC < 3 s) from the executed trajectories (∞: never closing in).",
+        ]
     with atomic_open(Path(args.out) / "bench_solver.md", "w") as fh:
         fh.write("\n".join(lines) + "\n")
-    print(json.dumps(results, indent=2))
+    print(json.dumps(_jsonable(results), indent=2))
     print("\n".join(lines))
 
 

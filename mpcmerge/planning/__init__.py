@@ -10,6 +10,7 @@ from mpcmerge.planning.base import (
     VehicleState,
 )
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
+from mpcmerge.planning.nmpc import NMPCReference
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.qp import QPWeights
 from mpcmerge.planning.rule import RuleBasedPlanner
@@ -18,6 +19,7 @@ __all__ = [
     "DrivingState",
     "MPCConfig",
     "MPCPlanner",
+    "NMPCReference",
     "Observation",
     "PlanResult",
     "PlanStatus",

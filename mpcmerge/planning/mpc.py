@@ -110,24 +110,26 @@ class QPData:
     """The decision the data encode."""
     origin_s_m: float = 0.0
     """Station the QP's positions are measured from (the ADS's at the step) [m]."""
+    emergency_braking: bool = False
+    """The bounds are those of maximum braking although the state is not RTA (escalated)."""
 
 
 class MPCPlanner:
-    """Prediction-aware MPC for the ADS following a merging HDV (DESIGN.md "Planning").
+    """Prediction-aware MPC for the ADS following a merging HDV (docs/planning.md, "The MPC").
 
     The QP is built once in ``__init__``; every :meth:`plan` only updates ``q``, ``l``, ``u``,
     warm-starts and solves. The driving state (the same decision logic as the rule planner)
     changes only these vectors:
 
-    =========  ==========================================  ==========================  ==============
-    state      headway-row upper bound                     references                  a / jerk lower
-    =========  ==========================================  ==========================  ==============
-    CRUISE     BIG                                         speed → v_C (first order)   comfort
-    AIA        BIG before the predicted merge, then         follow the predicted HDV   comfort
-               ŝ_HDV − L − D_s0 − margin
-    FOLLOW     ŝ_HDV − L − D_s0 − margin                   follow the predicted HDV    comfort
-    RTA        as FOLLOW                                   as FOLLOW                   maximum braking
-    =========  ==========================================  ==========================  ==============
+    | state | headway-row upper bound | references | a / jerk lower |
+    |---|---|---|---|
+    | CRUISE | BIG | speed → v_C (first order) | comfort |
+    | AIA | BIG before the predicted merge, then ŝ_HDV − L − D_s0 − margin | follow the HDV | comfort |
+    | FOLLOW | ŝ_HDV − L − D_s0 − margin | follow the predicted HDV | comfort |
+    | RTA | as FOLLOW | as FOLLOW | maximum braking |
+
+    Outside RTA a plan that needs more than ``escalate_slack_m`` of headway slack at comfort braking
+    (or whose solve fails) is solved again with the maximum-braking bounds.
 
     "Follow" references: ``v_ref = v̂_HDV`` and ``s + τ v = ŝ_HDV − L − D_f0`` (with τ = γ this is
     the gap D_f of eq. 16). The headway row ``s + ∂ v − ε ≤ ŝ_HDV − L − D_s0`` is the gap D_S of
@@ -253,23 +255,13 @@ class MPCPlanner:
         x0 = np.array([0.0, ego.v_mps, ego.a_mps2])
         lower[lay.rows_init] = upper[lay.rows_init] = x0
         lower[lay.rows_dyn] = upper[lay.rows_dyn] = 0.0
-        rta = sit.state is DrivingState.RTA or emergency
-        a_lo = -(p.a_d_mps2 if rta else p.a_comfort_mps2)
-        j_lo = -(p.jerk_emergency_mps3 if rta else p.jerk_max_mps3)
-        j_hi = p.jerk_max_mps3
-        # reachability guard: bounds the jerk limits cannot reach from a_0 in k steps are relaxed
-        a_lo_k = np.minimum(a_lo, ego.a_mps2 + j_hi * self._t_rel - 1e-3)
-        a_hi_k = np.maximum(p.a_max_mps2, ego.a_mps2 + j_lo * self._t_rel + 1e-3)
-        # the same guard for v >= 0: braking hard at low speed cannot stop within the jerk limit
-        # exactly at v = 0, so the speeds the jerk limit cannot avoid are allowed
-        v_floor = self._min_speed_path(ego.v_mps, ego.a_mps2, j_hi)
         st = lay.rows_state.start
+        j_hi = p.jerk_max_mps3
+        # the same guard as for a below, for v >= 0: braking hard at low speed cannot stop within
+        # the jerk limit exactly at v = 0, so the speeds the jerk limit cannot avoid are allowed
+        v_floor = self._min_speed_path(ego.v_mps, ego.a_mps2, j_hi)
         lower[st + 1 : st + 3 * lay.n_steps : 3] = np.minimum(0.0, v_floor - 1e-3)
         upper[st + 1 : st + 3 * lay.n_steps : 3] = p.v_max_mps
-        lower[st + 2 : st + 3 * lay.n_steps : 3] = a_lo_k
-        upper[st + 2 : st + 3 * lay.n_steps : 3] = a_hi_k
-        lower[lay.rows_jerk] = j_lo
-        upper[lay.rows_jerk] = j_hi
         lower[lay.rows_eps] = 0.0
         if hdv is not None and sit.state is not DrivingState.CRUISE:
             active = t_k >= sit.t_merge_s - 1e-9 if sit.state is DrivingState.AIA else np.ones_like(t_k, bool)
@@ -278,11 +270,53 @@ class MPCPlanner:
             if lay.with_ttc_row:
                 ub_ttc = lead_rear + cfg.ttc_time_s * v_hat - margin
                 upper[lay.rows_ttc] = np.where(active, ub_ttc, BIG)
+            # escalation before the solve: if even braking at the comfort limits from now on
+            # cannot keep the headway rows, plan with the maximum-braking bounds at once
+            if not emergency and sit.state is not DrivingState.RTA and np.isfinite(cfg.escalate_slack_m):
+                s_c, v_c = self._braking_path(
+                    ego.v_mps, ego.a_mps2, -p.a_comfort_mps2, -p.jerk_max_mps3, j_hi
+                )
+                excess = s_c + p.ds_coef_s * v_c - upper[lay.rows_headway]
+                emergency = bool(np.any(active & (excess > cfg.escalate_slack_m)))
+        rta = sit.state is DrivingState.RTA or emergency
+        a_lo = -(p.a_d_mps2 if rta else p.a_comfort_mps2)
+        j_lo = -(p.jerk_emergency_mps3 if rta else p.jerk_max_mps3)
+        # reachability guard: bounds the jerk limits cannot reach from a_0 in k steps are relaxed
+        lower[st + 2 : st + 3 * lay.n_steps : 3] = np.minimum(a_lo, ego.a_mps2 + j_hi * self._t_rel - 1e-3)
+        upper[st + 2 : st + 3 * lay.n_steps : 3] = np.maximum(
+            p.a_max_mps2, ego.a_mps2 + j_lo * self._t_rel + 1e-3
+        )
+        lower[lay.rows_jerk] = j_lo
+        upper[lay.rows_jerk] = j_hi
         bad = lower > upper
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise ConfigError(f"QP data: row {i} has lower bound {lower[i]} > upper bound {upper[i]}")
-        return QPData(q=q, lower=lower, upper=upper, situation=sit, origin_s_m=origin)
+        return QPData(
+            q=q,
+            lower=lower,
+            upper=upper,
+            situation=sit,
+            origin_s_m=origin,
+            emergency_braking=rta and sit.state is not DrivingState.RTA,
+        )
+
+    def _braking_path(
+        self, v0: float, a0: float, a_lo: float, j_lo: float, j_hi: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Stations and speeds on steps 1..N when braking as hard as ``a_lo``, ``j_lo`` allow.
+
+        The acceleration falls from ``a0`` at ``j_lo`` to ``a_lo`` (or, from below ``a_lo``, rises at
+        ``j_hi`` to it: the reachability guard), the speed stops at 0; positions by the trapezoid
+        rule on the horizon's steps (relative to now).
+        """
+        t = np.concatenate([[0.0], self._t_rel])
+        a = np.maximum(np.minimum(a_lo, a0 + j_hi * t), a0 + j_lo * t)
+        dt = np.diff(t)
+        v = np.maximum(v0 + np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * dt)]), 0.0)
+        v = np.minimum.accumulate(v) if a0 <= 0.0 else v  # once stopped, it stays
+        s = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
+        return s[1:], v[1:]
 
     def _min_speed_path(self, v0: float, a0: float, j_hi: float) -> np.ndarray:
         """Lowest speeds reachable on steps 1..N when the acceleration rises at ``j_hi`` until 0."""
@@ -391,14 +425,19 @@ class MPCPlanner:
         t_solve = time.perf_counter()
         z, status, iters, feasible = self._solve_checked(data)
         solve_s = time.perf_counter() - t_solve
-        escalated = False
+        escalated = data.emergency_braking
         lay = self.layout
         needs_slack = (
             not feasible
             or z is None
             or float(np.max(z[lay.eps(1) : lay.eps(lay.n_steps) + 1])) > cfg.escalate_slack_m
         )
-        if needs_slack and data.situation.state is not DrivingState.RTA and np.isfinite(cfg.escalate_slack_m):
+        if (
+            needs_slack
+            and not data.emergency_braking
+            and data.situation.state is not DrivingState.RTA
+            and np.isfinite(cfg.escalate_slack_m)
+        ):
             # the same decision (qp_data reads the previous state, not this step's), harder braking
             hard = self.qp_data(observation, prediction, emergency=True)
             t_hard = time.perf_counter()

@@ -230,5 +230,9 @@ def test_comfort_braking_escalates_when_it_cannot_keep_the_headway():
     far = straight_prediction(0.0, 70.0 + 4.6, 10.0, -1.5, 0.5)
     relaxed = MPCPlanner().plan(obs_with_hdv(gap=70.0, v_ego=15.0, v_hdv=10.0, in_lane=False), far)
     assert not relaxed.braking_escalated
-    never = MPCPlanner(MPCConfig(escalate_slack_m=float("inf"))).plan(obs, pred)
-    assert not never.braking_escalated
+    # the decision is made before the solve: one solve, at the maximum-braking bounds
+    assert planner.qp_data(obs, pred).emergency_braking
+    # never escalating leaves the comfort problem, which OSQP does not solve here: the fallback
+    with pytest.warns(SolverFallbackWarning):
+        never = MPCPlanner(MPCConfig(escalate_slack_m=float("inf"))).plan(obs, pred)
+    assert not never.braking_escalated and never.status is PlanStatus.FALLBACK
