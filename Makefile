@@ -3,9 +3,9 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
-EXTRAS ?= dev,commonroad,solvers
+EXTRAS ?= dev,commonroad,solvers,distributed
 
-.PHONY: env demo test test-all lint format clean
+.PHONY: env demo test test-all lint format clean docs
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -21,17 +21,29 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest
 
+# the documentation site (mkdocs-material, API pages from the docstrings) into runs/site; --strict:
+# any warning (broken link or anchor, missing page or snippet) fails. The docs extra is installed
+# on first use, so `make test`'s environment stays as it is.
+DOCS_STAMP := $(VENV)/.docs-stamp
+
+$(DOCS_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet -c constraints.txt -e ".[docs]"
+	@touch $(DOCS_STAMP)
+
+docs: $(DOCS_STAMP)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --site-dir runs/site
+
 test-all: $(STAMP)
 	$(PY) -m pytest -m ""
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check mpcmerge tests benchmarks
-	$(VENV)/bin/ruff format --check mpcmerge tests benchmarks
+	$(VENV)/bin/ruff check mpcmerge tests benchmarks examples
+	$(VENV)/bin/ruff format --check mpcmerge tests benchmarks examples
 	$(VENV)/bin/mypy
 
 format: $(STAMP)
-	$(VENV)/bin/ruff format mpcmerge tests benchmarks
-	$(VENV)/bin/ruff check --fix mpcmerge tests benchmarks
+	$(VENV)/bin/ruff format mpcmerge tests benchmarks examples
+	$(VENV)/bin/ruff check --fix mpcmerge tests benchmarks examples
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .mypy_cache .ruff_cache

@@ -130,21 +130,16 @@ def _cmd_data_figure(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from mpcmerge.data.dataset import simulate_dataset
+    from mpcmerge.demo import DemoConfig, run_demo
 
-    out = Path(args.out)
-    print(f"mpcmerge demo: simulating the embedded SUMO on-ramp scenario into {out / 'data'}")
-    update, close = _progress_bar("SUMO")
-    try:
-        summary = simulate_dataset(out / "data", progress=update)
-    finally:
-        close()
-    _print_summary(summary)
-    print(f"\nmpcmerge demo: driving style (clusters, early prediction) into {out / 'style'}")
-    style_args = argparse.Namespace(
-        data=str(out / "data"), out=str(out / "style"), repeats=30, max_time_s=2.0, seed=0, C=1.0
+    cfg = DemoConfig(
+        out=args.out,
+        plan_events=None if args.events == 0 else args.events,
+        workers=args.workers,
+        force=args.force,
     )
-    return _cmd_style_evaluate(style_args)
+    run_demo(cfg)
+    return 0
 
 
 def _cmd_style_evaluate(args: argparse.Namespace) -> int:
@@ -260,12 +255,19 @@ def build_parser() -> argparse.ArgumentParser:
     _add_style_commands(groups)
     from mpcmerge.prediction.commands import add_commands as add_predict_commands
     from mpcmerge.sim.commands import add_commands as add_plan_commands
+    from mpcmerge.sweep import add_commands as add_sweep_commands
 
     add_predict_commands(groups)
     add_plan_commands(groups)
+    add_sweep_commands(groups)
 
     demo = groups.add_parser("demo", help="the main job on the embedded SUMO default")
     demo.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    demo.add_argument(
+        "--events", type=int, default=60, help="closed-loop events, evenly spaced by id (default 60; 0: all)"
+    )
+    demo.add_argument("--workers", type=int, default=2, help="closed-loop processes (default 2)")
+    demo.add_argument("--force", action="store_true", help="redo every stage, ignoring the cache")
     demo.set_defaults(func=_cmd_demo)
     return parser
 

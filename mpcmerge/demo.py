@@ -1,0 +1,419 @@
+"""The main job (``mpcmerge demo`` / ``make demo``): every stage on the embedded SUMO default, one report.
+
+Stages, each into its own folder under ``--out`` (default ``runs/demo``):
+
+1. ``data``: simulate the SUMO on-ramp scenario, extract the merge events (cached by the data
+   stage itself);
+2. ``style``: K-means clusters and the early style classifier (``mpcmerge style evaluate``);
+3. ``models``: a small transformer (direct decoding, style-conditioned, at most
+   :attr:`DemoConfig.max_epochs` epochs on at most :attr:`DemoConfig.max_train_windows` windows
+   per epoch) with its margins and the kinematic baselines (``mpcmerge predict train``);
+4. ``prediction``: the predictors on held-out vehicles (``mpcmerge predict evaluate``);
+5. ``planning``: the closed loop, rule and MPC planners × no prediction, the oracle and the
+   transformer (fed the online style estimate), on :attr:`DemoConfig.plan_events` events evenly
+   spaced by id, with the Scenario figures (``mpcmerge plan evaluate``);
+6. ``report.md`` and ``report.html``: the tables and figures of all stages.
+
+A stage is skipped when its folder holds a ``demo_stage.json`` for the same key: the hash of its
+configuration and of the keys of the stages it reads. The file is written last, after every output
+of the stage, and removed before a stage runs again, so an interrupted stage is redone, never
+taken for complete. The full grids (all events, every horizon of Table 3, the LSTM baseline) are
+the stage commands themselves; see ``docs/planning.md`` and ``docs/prediction.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mpcmerge import __version__
+from mpcmerge.data.io import atomic_open, cache_key, file_sha256, write_json
+
+__all__ = ["STAGES", "DemoConfig", "run_demo"]
+
+STAGES = ("data", "style", "models", "prediction", "planning")
+"""The demo's stages, in order (the report is always rebuilt)."""
+STAGE_FILE = "demo_stage.json"
+
+
+@dataclass(frozen=True, kw_only=True)
+class DemoConfig:
+    """What the demo runs (the defaults fit in about ten minutes on two cores)."""
+
+    out: str = "runs/demo"
+    """Output folder."""
+    style_repeats: int = 30
+    """Grouped train/test splits of the style classifier's evaluation."""
+    max_epochs: int = 10
+    """Epochs of the demo transformer (the full default trains up to 24)."""
+    max_train_windows: int | None = 6000
+    """Training windows per epoch of the demo transformer (a fresh seeded sample each epoch)."""
+    plan_events: int | None = 60
+    """Events of the closed loop (evenly spaced by id; ``None``: all)."""
+    plan_horizon_s: float = 10.0
+    """t_p of the closed loop [s]."""
+    workers: int = 2
+    """Processes of the closed loop."""
+    seed: int = 0
+    """Seed of the split, the training and the bootstraps."""
+    force: bool = False
+    """Redo every stage."""
+    sim_minutes: float | None = None
+    """Simulated minutes of the SUMO scenario (``None``: the embedded default's 22)."""
+
+
+def _stage_key(folder: Path) -> str | None:
+    """The key a completed stage recorded (``None``: not complete, or its files changed)."""
+    path = folder / STAGE_FILE
+    if not path.exists():
+        return None
+    try:
+        info = json.loads(path.read_text())
+        files = info["files"]
+        key = str(info["key"])
+    except (json.JSONDecodeError, KeyError, TypeError):
+        return None  # a damaged record: redo the stage
+    for name, digest in files.items():
+        p = folder / name
+        if not p.is_file() or file_sha256(p) != digest:
+            return None
+    return key
+
+
+def _mark_done(folder: Path, key: str, wall_s: float) -> None:
+    outputs = sorted(
+        p for p in folder.rglob("*") if p.is_file() and p.name != STAGE_FILE and not p.name.startswith(".")
+    )
+    record = {
+        "key": key,
+        "mpcmerge_version": __version__,
+        "wall_s": round(wall_s, 1),
+        "files": {str(p.relative_to(folder)): file_sha256(p) for p in outputs},
+    }
+    write_json(record, folder / STAGE_FILE)
+
+
+def _run_stage(
+    name: str, folder: Path, key: str, force: bool, work: Callable[[], None], walls: dict[str, Any]
+) -> None:
+    if not force and _stage_key(folder) == key:
+        print(f"[{name}] reused from {folder} (inputs unchanged)", flush=True)
+        walls[name] = "cached"
+        return
+    (folder / STAGE_FILE).unlink(missing_ok=True)
+    print(f"[{name}] running into {folder}", flush=True)
+    t0 = time.perf_counter()
+    work()
+    wall = time.perf_counter() - t0
+    _mark_done(folder, key, wall)
+    walls[name] = round(wall, 1)
+    print(f"[{name}] done in {wall:.1f} s", flush=True)
+
+
+def _progress(desc: str, unit: str) -> tuple[Callable[..., None], Callable[[], None]]:
+    from tqdm import tqdm
+
+    bar: list[Any] = []
+
+    def update(done: float, total: float, *_: Any) -> None:
+        if not bar:
+            bar.append(tqdm(total=round(total), desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True))
+        bar[0].update(round(done) - bar[0].n)
+
+    def close() -> None:
+        if bar:
+            bar[0].close()
+
+    return update, close
+
+
+def run_demo(cfg: DemoConfig) -> dict[str, Any]:
+    """Run (or reuse) every stage and write ``report.md`` and ``report.html``; return the summary."""
+    from mpcmerge.data.dataset import simulate_dataset
+    from mpcmerge.data.io import read_manifest
+    from mpcmerge.prediction.config import PipelineConfig
+
+    t_start = time.perf_counter()
+    out = Path(cfg.out)
+    folders = {name: out / name for name in STAGES}
+    walls: dict[str, Any] = {}
+
+    # 1. data (its own cache: the same scenario and thresholds reuse the folder)
+    print(f"[data] the embedded SUMO on-ramp scenario into {folders['data']}", flush=True)
+    t0 = time.perf_counter()
+    from mpcmerge.data.sumo.scenario import ScenarioConfig
+
+    scenario = ScenarioConfig() if cfg.sim_minutes is None else ScenarioConfig(minutes=cfg.sim_minutes)
+    update, close = _progress("SUMO", "sim-s")
+    try:
+        data_summary = simulate_dataset(folders["data"], scenario, force=cfg.force, progress=update)
+    finally:
+        close()
+    walls["data"] = "cached" if data_summary.get("cached") else round(time.perf_counter() - t0, 1)
+    manifest = read_manifest(folders["data"], verify=False)
+    data_key = str(manifest["key"]) if manifest else cache_key(data_summary)
+
+    # 2. style
+    style_key = cache_key("style", data_key, {"repeats": cfg.style_repeats, "seed": cfg.seed})
+
+    def style() -> None:
+        from mpcmerge.cli import _cmd_style_evaluate
+
+        args = argparse.Namespace(
+            data=str(folders["data"]),
+            out=str(folders["style"]),
+            repeats=cfg.style_repeats,
+            max_time_s=2.0,
+            seed=cfg.seed,
+            C=1.0,
+        )
+        _cmd_style_evaluate(args)
+
+    _run_stage("style", folders["style"], style_key, cfg.force, style, walls)
+
+    # 3. a small transformer
+    base = PipelineConfig()
+    pipeline = dataclasses.replace(
+        base,
+        seed=cfg.seed,
+        decoding_modes=("direct",),
+        per_style=False,
+        train_lstm=False,
+        train=dataclasses.replace(
+            base.train, max_epochs=cfg.max_epochs, max_train_windows=cfg.max_train_windows
+        ),
+    )
+    models_key = cache_key("models", data_key, pipeline.to_dict())
+
+    def models() -> None:
+        from mpcmerge.prediction.pipeline import train_models
+
+        update, close = _progress("transformer", "epoch")
+        try:
+            train_models(
+                folders["data"], folders["models"], pipeline, progress=lambda s, d, t, i: update(d, t)
+            )
+        finally:
+            close()
+
+    _run_stage("models", folders["models"], models_key, cfg.force, models, walls)
+
+    # 4. prediction evaluation
+    pred_key = cache_key("prediction", models_key, {"seed": cfg.seed})
+
+    def prediction() -> None:
+        from mpcmerge.prediction.evaluate import evaluate_models
+
+        evaluate_models(folders["data"], folders["models"], folders["prediction"], seed=cfg.seed)
+
+    _run_stage("prediction", folders["prediction"], pred_key, cfg.force, prediction, walls)
+
+    # 5. closed loop
+    plan_args = argparse.Namespace(
+        data=str(folders["data"]),
+        out=str(folders["planning"]),
+        events=cfg.plan_events,
+        model=str(folders["models"]),
+        style_model=str(folders["style"] / "classifier_clusters.json"),
+        workers=cfg.workers,
+        n_boot=1000,
+        seed=cfg.seed,
+        planners=["rule", "mpc"],
+        predictors=["none", "oracle", "transformer"],
+        horizons=[cfg.plan_horizon_s],
+        no_figures=False,
+    )
+    plan_key = cache_key(
+        "planning",
+        data_key,
+        models_key,
+        style_key,
+        {k: v for k, v in vars(plan_args).items() if k not in ("data", "out", "model", "style_model")},
+    )
+
+    def planning() -> None:
+        from mpcmerge.sim.commands import cmd_evaluate
+
+        cmd_evaluate(plan_args)
+
+    _run_stage("planning", folders["planning"], plan_key, cfg.force, planning, walls)
+
+    # 6. the report
+    walls["total"] = round(time.perf_counter() - t_start, 1)
+    text = report_markdown(out, data_summary, walls)
+    with atomic_open(out / "report.md", "w") as fh:
+        fh.write(text)
+    write_html(text, out / "report.html", title="mpcmerge demo report")
+    summary = _summary_lines(out, data_summary)
+    print(
+        "\n".join(["", "mpcmerge demo summary:", *summary, f"report: {out / 'report.md'} (and report.html)"])
+    )
+    print(f"stage wall times [s]: {walls}")
+    return {"walls": walls, "summary": summary}
+
+
+# ------------------------------------------------------------------------------------------- report
+
+
+def _load(path: Path) -> dict[str, Any]:
+    result: dict[str, Any] = json.loads(path.read_text())
+    return result
+
+
+def _f(x: Any, digits: int = 2) -> str:
+    if x is None:
+        return "∞"
+    if isinstance(x, float) and not math.isfinite(x):
+        return "∞" if x > 0 else "–"
+    return f"{x:.{digits}f}" if isinstance(x, int | float) else str(x)
+
+
+def _summary_lines(out: Path, data_summary: dict[str, Any]) -> list[str]:
+    lines = []
+    pops = data_summary.get("events_by_population", {})
+    lines.append(
+        f"  data: {data_summary['n_events']} merge events ("
+        + ", ".join(f"{k} {v}" for k, v in sorted(pops.items()))
+        + f") from {data_summary['n_vehicles']} vehicles"
+    )
+    style = _load(out / "style" / "metrics.json")
+    better = style.get("clustering", {}).get("better", {})
+    if "ari_vs_truth" in better:
+        lines.append(f"  style: K-means ARI vs the driver populations {better['ari_vs_truth']:.3f}")
+    at1 = style.get("at_times", {}).get("1.00", {}).get("truth", {})
+    if "balanced_accuracy" in at1:
+        lines.append(
+            f"  style: early prediction balanced accuracy 1 s after A {at1['balanced_accuracy']:.3f}"
+        )
+    pred = _load(out / "prediction" / "metrics.json")
+    rmse = pred["rmse_m"]
+    if "5.0" in rmse.get("transformer", {}):
+        lines.append(
+            f"  prediction: position RMSE at 5 s transformer {rmse['transformer']['5.0']:.2f} m, "
+            f"constant velocity {rmse['cv']['5.0']:.2f} m ({pred['n_test_vehicles']} held-out vehicles)"
+        )
+    plan = _load(out / "planning" / "metrics.json")
+    for run in plan["runs"]:
+        lines.append(
+            f"  planning {run['planner']}+{run['predictor']}: {run['n_episodes']} episodes, "
+            f"{run['collisions']} collisions, {run['fallbacks']} fallbacks, "
+            f"TET {run['tet_s']['mean']:.2f} s, max decel p95 {run['max_decel_mps2']['p95']:.2f} m/s²"
+        )
+    return lines
+
+
+def report_markdown(out: Path, data_summary: dict[str, Any], walls: dict[str, Any]) -> str:
+    """The demo report (Markdown; figures linked relative to ``out``)."""
+    style = _load(out / "style" / "metrics.json")
+    pred = _load(out / "prediction" / "metrics.json")
+    plan = _load(out / "planning" / "metrics.json")
+    lines = [
+        "# mpcmerge demo report",
+        "",
+        f"mpcmerge {__version__}; stage wall times [s]: "
+        + ", ".join(f"{k} {v}" for k, v in walls.items())
+        + ". Everything below was computed by this run.",
+        "",
+        "## Data: the embedded SUMO on-ramp scenario",
+        "",
+        "| vehicles | merge events | by population | sampling interval [s] |",
+        "|---|---|---|---|",
+        f"| {data_summary['n_vehicles']} | {data_summary['n_events']} | "
+        + ", ".join(f"{k} {v}" for k, v in sorted(data_summary.get("events_by_population", {}).items()))
+        + f" | {data_summary['dt_s']} |",
+        "",
+        "## Driving style",
+        "",
+    ]
+    clustering = style.get("clustering", {})
+    lines += ["| K-means features | ARI vs populations | purity | cluster sizes |", "|---|---|---|---|"]
+    for name in ("paper", "better"):
+        block = clustering.get(name)
+        if isinstance(block, dict):
+            sizes = ", ".join(f"{k} {v}" for k, v in sorted(block.get("cluster_sizes", {}).items()))
+            lines.append(
+                f"| {name}: {', '.join(block.get('features', []))} | {_f(block.get('ari_vs_truth'), 3)} "
+                f"| {_f(block.get('purity_vs_truth'), 3)} | {sizes} |"
+            )
+    lines += [
+        "",
+        "Early style prediction (logistic regression on the change rate of lateral deviation), "
+        "balanced accuracy against the populations (95 % interval over splits):",
+        "",
+        "| time after A [s] | balanced accuracy |",
+        "|---|---|",
+    ]
+    for t, block in sorted(style.get("at_times", {}).items(), key=lambda kv: float(kv[0])):
+        truth = block.get("truth")
+        if isinstance(truth, dict):
+            ci = truth.get("balanced_accuracy_ci95", [None, None])
+            lines.append(f"| {t} | {_f(truth['balanced_accuracy'], 3)} [{_f(ci[0], 3)}, {_f(ci[1], 3)}] |")
+    lines += ["", "![clusters](style/clusters.png)", "", "![accuracy](style/accuracy_vs_time.png)", ""]
+    lines += [
+        "## Trajectory prediction (held-out vehicles)",
+        "",
+        f"{pred['n_test_vehicles']} test vehicles; position RMSE [m] by horizon (95 % CI).",
+        "",
+    ]
+    hs = [h for h in ("1.0", "3.0", "5.0", "10.0") if h in pred["rmse_m"].get("cv", {})]
+    lines += ["| predictor | " + " | ".join(f"{h} s" for h in hs) + " |", "|---" * (len(hs) + 1) + "|"]
+    for name in ("transformer", "cv", "ca", "no_motion"):
+        if name not in pred["rmse_m"]:
+            continue
+        row, ci = pred["rmse_m"][name], pred["ci95_m"][name]
+        cells = [f"{_f(row.get(h))} [{_f(ci[h][0])}, {_f(ci[h][1])}]" if h in row else "–" for h in hs]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += [""]
+    for fig in pred.get("figures", []):
+        lines += [f"![{Path(fig).stem}](prediction/{Path(fig).name})", ""]
+    lines += [
+        "## Closed loop (rule and MPC planners)",
+        "",
+        f"{plan['config']['n_events_run']} events, t_p = {plan['config']['horizons_s']} s. "
+        "min TTC: `∞` means the ADS never closed on the HDV in its lane.",
+        "",
+        "| planner + predictor | episodes | collisions | fallbacks | min TTC p10 / median [s] | TET mean [s] "
+        "| max decel p95 [m/s²] | RMS jerk mean [m/s³] | solve median / p99 [ms] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in plan["runs"]:
+        lines.append(
+            f"| {r['planner']} + {r['predictor']} | {r['n_episodes']} | {r['collisions']} | {r['fallbacks']} "
+            f"| {_f(r['min_ttc_s']['p10'])} / {_f(r['min_ttc_s']['median'])} | {_f(r['tet_s']['mean'], 3)} "
+            f"| {_f(r['max_decel_mps2']['p95'])} | {_f(r['rms_jerk_mps3']['mean'])} "
+            f"| {_f(r['solve_ms']['median'], 3)} / {_f(r['solve_ms']['p99'], 1)} |"
+        )
+    table3 = out / "planning" / "table3.md"
+    if table3.exists():
+        lines += ["", "### Table 3 cells of this run", "", table3.read_text().strip()]
+    for pop in ("aggressive", "normal"):
+        fig = out / "planning" / f"planning_scenario_{pop}.png"
+        if fig.exists():
+            lines += ["", f"![{pop} HDV: RTA vs AIA](planning/{fig.name})"]
+    lines += ["", "Full grids and the paper's tables beside ours: docs/planning.md, docs/prediction.md.", ""]
+    return "\n".join(lines)
+
+
+def write_html(markdown_text: str, path: Path, *, title: str) -> None:
+    """Render Markdown (with tables) to a standalone HTML file, atomically."""
+    import markdown  # type: ignore[import-untyped]  # Python-Markdown ships no type information
+
+    body = markdown.markdown(markdown_text, extensions=["tables"])
+    html = (
+        "<!DOCTYPE html>\n<html><head><meta charset='utf-8'>"
+        f"<title>{title}</title>"
+        "<style>body{font-family:sans-serif;max-width:70em;margin:2em auto;padding:0 1em}"
+        "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:.2em .5em}"
+        "img{max-width:100%}</style></head><body>\n"
+        f"{body}\n</body></html>\n"
+    )
+    with atomic_open(path, "w") as fh:
+        fh.write(html)

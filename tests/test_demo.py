@@ -1,0 +1,54 @@
+import json
+
+import pytest
+
+from mpcmerge.demo import STAGE_FILE, DemoConfig, _run_stage, _stage_key, run_demo
+
+
+def test_a_stage_runs_once_per_key_and_again_when_its_outputs_change(tmp_path):
+    calls = []
+
+    def work():
+        calls.append(1)
+        (tmp_path / "out.txt").write_text(f"run {len(calls)}")
+
+    walls = {}
+    _run_stage("s", tmp_path, "k1", False, work, walls)
+    assert calls == [1] and _stage_key(tmp_path) == "k1"
+    _run_stage("s", tmp_path, "k1", False, work, walls)
+    assert calls == [1] and walls["s"] == "cached"
+    _run_stage("s", tmp_path, "k2", False, work, walls)  # a changed input
+    assert len(calls) == 2
+    (tmp_path / "out.txt").write_text("edited")  # a changed output: the record no longer holds
+    assert _stage_key(tmp_path) is None
+    _run_stage("s", tmp_path, "k2", False, work, walls)
+    assert len(calls) == 3
+    _run_stage("s", tmp_path, "k2", True, work, walls)  # --force
+    assert len(calls) == 4
+
+
+def test_an_interrupted_stage_is_not_taken_for_complete(tmp_path):
+    def fails():
+        (tmp_path / "partial.txt").write_text("half")
+        raise RuntimeError("interrupted")
+
+    (tmp_path / STAGE_FILE).write_text(json.dumps({"key": "k", "files": {}}))
+    with pytest.raises(RuntimeError):
+        _run_stage("s", tmp_path, "k2", False, fails, {})
+    assert _stage_key(tmp_path) is None
+    (tmp_path / STAGE_FILE).write_text("{not json")
+    assert _stage_key(tmp_path) is None  # a damaged record means: redo
+
+
+@pytest.mark.slow
+def test_the_demo_end_to_end_on_a_short_simulation(tmp_path):
+    cfg = DemoConfig(
+        out=str(tmp_path / "demo"), sim_minutes=6.0, style_repeats=3, max_epochs=1, plan_events=4, workers=1
+    )
+    first = run_demo(cfg)
+    report = (tmp_path / "demo" / "report.md").read_text()
+    assert "## Closed loop" in report and "transformer" in report
+    assert (tmp_path / "demo" / "report.html").read_text().startswith("<!DOCTYPE html>")
+    again = run_demo(cfg)
+    assert all(v == "cached" for k, v in again["walls"].items() if k != "total")
+    assert first["summary"] == again["summary"]
