@@ -10,13 +10,51 @@ from mpcmerge.types import LaneRole, Population
 
 __version__ = "0.1.0"
 
+# the planner API, imported on first use (``from mpcmerge import MPCPlanner`` loads OSQP then)
+_LAZY = {
+    "MPCConfig": "mpcmerge.planning.mpc",
+    "MPCPlanner": "mpcmerge.planning.mpc",
+    "RuleBasedPlanner": "mpcmerge.planning.rule",
+    "StrategyParams": "mpcmerge.planning.params",
+    "Observation": "mpcmerge.planning.base",
+    "VehicleState": "mpcmerge.planning.base",
+    "SurroundingVehicle": "mpcmerge.planning.base",
+    "PlanResult": "mpcmerge.planning.base",
+    "DrivingState": "mpcmerge.planning.base",
+    "PlanStatus": "mpcmerge.planning.base",
+    "Prediction": "mpcmerge.prediction.base",
+    "Predictor": "mpcmerge.prediction.base",
+}
+
 __all__ = [
     "CacheError",
     "ConfigError",
     "DataFormatError",
+    "DrivingState",
     "LaneRole",
+    "MPCConfig",
+    "MPCPlanner",
     "MpcMergeError",
+    "Observation",
+    "PlanResult",
+    "PlanStatus",
     "Population",
+    "Prediction",
+    "Predictor",
+    "RuleBasedPlanner",
     "SimulationError",
+    "StrategyParams",
+    "SurroundingVehicle",
+    "VehicleState",
     "__version__",
 ]
+
+
+def __getattr__(name: str) -> object:
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'mpcmerge' has no attribute {name!r}")

@@ -2,26 +2,23 @@
 
 One row per (vehicle, time), SI units:
 
-=============  =========  ==========================================================================
-column         dtype      meaning
-=============  =========  ==========================================================================
-vehicle_id     int64      vehicle identifier, unique within one data set
-t_s            float64    time [s] (the data set's own clock; sampling rate is read from the data)
-s_m            float64    longitudinal station of the vehicle's centre along the mainline [m],
-                          increasing downstream
-d_m            float64    lateral offset of the vehicle's centre [m], positive to the left, from a
-                          per-site reference line
-                          (documented by each reader; for SUMO the boundary between the
-                          acceleration lane and the rightmost mainline lane)
-v_mps          float64    speed [m/s] (magnitude of the velocity)
-vs_mps         float64    longitudinal velocity [m/s] (along s)
-vd_mps         float64    lateral velocity [m/s] (along d, positive to the left)
-a_mps2         float64    longitudinal acceleration [m/s^2]
-lane           int64      lane number; its meaning is documented per site (see the readers)
-lane_role      str        one of :class:`mpcmerge.types.LaneRole` values
-length_m       float64    vehicle length [m]
-width_m        float64    vehicle width [m]
-=============  =========  ==========================================================================
+| column | dtype | meaning |
+|---|---|---|
+| vehicle_id | int64 | vehicle identifier, unique within one data set |
+| t_s | float64 | time [s] (the data set's own clock; sampling rate is read from the data) |
+| s_m | float64 | longitudinal station of the vehicle's centre along the mainline [m], increasing downstream |
+| d_m | float64 | lateral offset of the centre [m], positive to the left, from a per-site line (1) |
+| v_mps | float64 | speed [m/s] (magnitude of the velocity) |
+| vs_mps | float64 | longitudinal velocity [m/s] (along s) |
+| vd_mps | float64 | lateral velocity [m/s] (along d, positive to the left) |
+| a_mps2 | float64 | longitudinal acceleration [m/s^2] |
+| lane | int64 | lane number; its meaning is documented per site (see the readers) |
+| lane_role | str | one of :class:`mpcmerge.types.LaneRole` values |
+| length_m | float64 | vehicle length [m] |
+| width_m | float64 | vehicle width [m] |
+
+(1) documented by each reader; for SUMO the boundary between the acceleration lane and the rightmost
+mainline lane.
 
 Optional columns: ``leader_id`` and ``follower_id`` (int64, ``-1`` where there is none) and
 ``population`` (str, ground-truth driver population where a simulator knows it, else ``""``).

@@ -220,7 +220,9 @@ class WindowPredictor(abc.ABC):
         ----------
         histories
             One history per vehicle.
-        horizon_s, dt_s
+        horizon_s
+            As :meth:`predict`.
+        dt_s
             As :meth:`predict`.
         p_aggressive
             One probability (or ``None``) per vehicle; ``None`` for all unknown.

@@ -59,8 +59,10 @@ class NoMotionPredictor(WindowPredictor):
     ----------
     margins
         Validation-error quantiles (``None``: zero margins).
-    step_s, input_step_s
-        Output and input steps [s].
+    step_s
+        Output step [s].
+    input_step_s
+        Input (window) step [s].
     """
 
     def __init__(
@@ -89,8 +91,10 @@ class ConstantVelocityPredictor(WindowPredictor):
         History used for ``vd_0`` [s].
     margins
         Validation-error quantiles (``None``: zero margins).
-    step_s, input_step_s
-        Output and input steps [s].
+    step_s
+        Output step [s].
+    input_step_s
+        Input (window) step [s].
     name
         Report name (default ``"cv"``, or ``"cv_hold_d"`` with ``lateral="hold"``).
     """
@@ -147,8 +151,10 @@ class ConstantAccelerationPredictor(WindowPredictor):
         Bound on ``|a_0|`` [m/s²].
     margins
         Validation-error quantiles (``None``: zero margins).
-    step_s, input_step_s
-        Output and input steps [s].
+    step_s
+        Output step [s].
+    input_step_s
+        Input (window) step [s].
     """
 
     def __init__(

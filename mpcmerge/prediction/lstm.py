@@ -29,8 +29,10 @@ class LSTMEncoderDecoder(nn.Module):
         Input features per sample ``F``.
     horizon_steps
         Output steps ``H``.
-    max_input_steps, input_ratio
+    max_input_steps
         Unused (kept so that every model is built from the same dimensions).
+    input_ratio
+        Unused, as ``max_input_steps``.
     n_outputs
         Target channels per step.
     """

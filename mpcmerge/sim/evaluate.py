@@ -354,8 +354,10 @@ def run_grid(
     ----------
     dataset
         A loaded data folder.
-    planners, predictors
-        Names (:data:`PLANNERS`, :data:`PREDICTORS`).
+    planners
+        Planner names (:data:`PLANNERS`).
+    predictors
+        Predictor names (:data:`PREDICTORS`).
     horizons_s
         Prediction horizons t_p [s]; the predictor ``"none"`` runs once, at :data:`DEFAULT_HORIZON_S`.
     event_ids

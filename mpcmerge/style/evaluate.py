@@ -175,8 +175,10 @@ def cluster_report(
         Feature names (see :func:`mpcmerge.style.features.feature_table`).
     truth
         True style labels (1 aggressive, 0 normal) or ``None``.
-    n_init, random_state
-        K-means settings.
+    n_init
+        K-means restarts.
+    random_state
+        K-means seed.
 
     Returns
     -------

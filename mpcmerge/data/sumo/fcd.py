@@ -83,8 +83,10 @@ def read_sumo_fcd(
         SUMO lane id -> (lane number, lane role), for FCD files of other networks.
     populations
         SUMO vehicle id -> ground-truth population, if known.
-    default_length_m, default_width_m
-        Vehicle dimensions when the file does not record them [m].
+    default_length_m
+        Vehicle length when the file does not record it [m].
+    default_width_m
+        Vehicle width when the file does not record it [m].
 
     Returns
     -------
