@@ -963,17 +963,9 @@ def add_commands(groups: Any) -> None:
         "--address", default=None, help="Ray: an existing cluster ('auto' or HOST:PORT of its head)"
     )
     p.add_argument("--batch-size", type=int, default=1, help="cells of one event per task (default 1)")
-    p.add_argument(
-        "--model",
-        default=None,
-        help="transformer model: a folder of `predict train` (index.json), a checkpoint, "
-        "or a folder with one *.pt",
-    )
-    p.add_argument(
-        "--style-model",
-        default=None,
-        help="style classifier (classifier_clusters.json of `style evaluate`) for the online P(aggressive)",
-    )
+    from mpcmerge.sim.commands import add_model_arguments
+
+    add_model_arguments(p)
     p.add_argument(
         "--n-boot", type=int, default=1000, help="bootstrap resamples of the summary (default 1000)"
     )

@@ -46,3 +46,14 @@ def test_planner_api_page_runs(tmp_path):
     proc = _run([str(script)], tmp_path)
     assert proc.returncode == 0, f"docs/api.md blocks exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}"
     assert "aia" in proc.stdout
+
+
+def test_readme_planner_example_runs(tmp_path):
+    """The planner API example of README.md runs and shows avoidance in advance."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    (block,) = [b for b in re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M) if "MPCPlanner" in b]
+    script = tmp_path / "readme_example.py"
+    script.write_text(block, encoding="utf-8")
+    proc = _run([str(script)], tmp_path)
+    assert proc.returncode == 0, f"README example exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}"
+    assert proc.stdout.startswith("aia")

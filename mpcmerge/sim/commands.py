@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["add_commands", "cmd_evaluate", "cmd_simulate"]
+__all__ = ["add_commands", "add_model_arguments", "cmd_evaluate", "cmd_simulate"]
 
 
 def _progress(desc: str) -> tuple[Callable[[int, int], None], Callable[[], None]]:
@@ -149,7 +149,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     }
     write_json(summary, out / "metrics.json")
     write_json(summary["table3"], out / "table3.json")
-    markdown = table3_markdown(summary)
+    with_prediction = [q for q in args.predictors if q != "none"] or ["oracle"]
+    markdown = "\n".join(table3_markdown(summary, predictor=q) for q in with_prediction)
     with atomic_open(out / "table3.md", "w") as fh:
         fh.write(markdown)
     figures = []
@@ -189,6 +190,22 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_model_arguments(p: argparse.ArgumentParser) -> None:
+    """``--model`` and ``--style-model``: the trained models a closed loop may use."""
+    p.add_argument(
+        "--model",
+        default=None,
+        help="transformer model: a folder of `predict train` (index.json), a checkpoint, "
+        "or a folder with one *.pt",
+    )
+    p.add_argument(
+        "--style-model",
+        default=None,
+        help="style classifier (classifier_clusters.json of `style evaluate`): its online "
+        "P(aggressive) goes to the predictor",
+    )
+
+
 def add_commands(groups: Any) -> None:
     """Add the ``plan`` group to the CLI's sub-parsers ``groups``."""
     from mpcmerge.sim.evaluate import PLANNERS, PREDICTORS, TABLE3_HORIZONS_S
@@ -202,18 +219,7 @@ def add_commands(groups: Any) -> None:
         p.add_argument(
             "--events", type=int, default=None, help="run N events, evenly spaced by id (default all)"
         )
-        p.add_argument(
-            "--model",
-            default=None,
-            help="transformer model: a folder of `predict train` (index.json), a checkpoint, "
-            "or a folder with one *.pt",
-        )
-        p.add_argument(
-            "--style-model",
-            default=None,
-            help="style classifier (classifier_clusters.json of `style evaluate`): its online "
-            "P(aggressive) goes to the predictor",
-        )
+        add_model_arguments(p)
         p.add_argument("--workers", type=int, default=2, help="processes (default 2; 1 = sequential)")
         p.add_argument("--n-boot", type=int, default=1000, help="bootstrap resamples (default 1000)")
         p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
