@@ -105,8 +105,9 @@ def _run_stage(
     name: str, folder: Path, key: str, force: bool, work: Callable[[], None], walls: dict[str, Any]
 ) -> None:
     if not force and _stage_key(folder) == key:
-        print(f"[{name}] reused from {folder} (inputs unchanged)", flush=True)
-        walls[name] = "cached"
+        built = json.loads((folder / STAGE_FILE).read_text()).get("wall_s")
+        print(f"[{name}] reused from {folder} (inputs unchanged; built in {built} s)", flush=True)
+        walls[name] = f"cached (built in {built} s)"
         return
     (folder / STAGE_FILE).unlink(missing_ok=True)
     print(f"[{name}] running into {folder}", flush=True)
@@ -157,7 +158,11 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         data_summary = simulate_dataset(folders["data"], scenario, force=cfg.force, progress=update)
     finally:
         close()
-    walls["data"] = "cached" if data_summary.get("cached") else round(time.perf_counter() - t0, 1)
+    walls["data"] = (
+        f"cached (built in {data_summary.get('wall_s')} s)"
+        if data_summary.get("cached")
+        else round(time.perf_counter() - t0, 1)
+    )
     manifest = read_manifest(folders["data"], verify=False)
     data_key = str(manifest["key"]) if manifest else cache_key(data_summary)
 

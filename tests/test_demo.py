@@ -16,7 +16,7 @@ def test_a_stage_runs_once_per_key_and_again_when_its_outputs_change(tmp_path):
     _run_stage("s", tmp_path, "k1", False, work, walls)
     assert calls == [1] and _stage_key(tmp_path) == "k1"
     _run_stage("s", tmp_path, "k1", False, work, walls)
-    assert calls == [1] and walls["s"] == "cached"
+    assert calls == [1] and walls["s"].startswith("cached")
     _run_stage("s", tmp_path, "k2", False, work, walls)  # a changed input
     assert len(calls) == 2
     (tmp_path / "out.txt").write_text("edited")  # a changed output: the record no longer holds
@@ -50,5 +50,5 @@ def test_the_demo_end_to_end_on_a_short_simulation(tmp_path):
     assert "## Closed loop" in report and "transformer" in report
     assert (tmp_path / "demo" / "report.html").read_text().startswith("<!DOCTYPE html>")
     again = run_demo(cfg)
-    assert all(v == "cached" for k, v in again["walls"].items() if k != "total")
+    assert all(str(v).startswith("cached") for k, v in again["walls"].items() if k != "total")
     assert first["summary"] == again["summary"]
