@@ -83,7 +83,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     """Handler of ``mpcmerge predict evaluate``."""
     from tqdm import tqdm
 
-    from mpcmerge.prediction.evaluate import evaluate_models
+    from mpcmerge.prediction.evaluate import REPORT_ORDER, evaluate_models
 
     bar: list[Any] = []
 
@@ -114,18 +114,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         f"{metrics['n_test_vehicles']} test vehicles; position RMSE [m] (95 % CI) at "
         + ", ".join(f"{k} s" for k in keys)
     ]
-    for name in (
-        "transformer",
-        "transformer_direct",
-        "transformer_rollout",
-        "transformer_per_style",
-        "lstm",
-        "cv",
-        "cv_hold_d",
-        "ca",
-        "no_motion",
-    ):
-        if name not in metrics["rmse_m"]:
+    for name in REPORT_ORDER:
+        if name in ("transformer_p_unknown", "oracle") or name not in metrics["rmse_m"]:
             continue
         row, ci = metrics["rmse_m"][name], metrics["ci95_m"][name]
         cells = [

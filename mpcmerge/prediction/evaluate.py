@@ -555,7 +555,7 @@ def _horizon_claim(errs: dict[str, np.ndarray], windows: WindowSet, step: float)
     return out
 
 
-_ORDER = (
+REPORT_ORDER = (
     "transformer",
     "transformer_direct",
     "transformer_rollout",
@@ -568,10 +568,11 @@ _ORDER = (
     "no_motion",
     "oracle",
 )
+"""The order in which reports list the predictors (others follow, sorted)."""
 
 
 def _report_order(rows: dict[str, Any]) -> list[str]:
-    return [n for n in _ORDER if n in rows] + sorted(n for n in rows if n not in _ORDER)
+    return [n for n in REPORT_ORDER if n in rows] + sorted(n for n in rows if n not in REPORT_ORDER)
 
 
 def _fmt(x: Any, digits: int = 2) -> str:

@@ -139,18 +139,9 @@ def plot_rmse_by_horizon(metrics: dict[str, Any], path: str | Path) -> Path:
             panels.append((f"{style} ({block['n_vehicles']} vehicles)", block["rmse_m"], block["ci95_m"]))
     default = str(metrics.get("default_transformer", ""))
     skip = {"oracle", "transformer_p_unknown", default}
-    order = [
-        "transformer",
-        "transformer_direct",
-        "transformer_rollout",
-        "transformer_per_style",
-        "lstm",
-        "cv",
-        "cv_hold_d",
-        "ca",
-        "no_motion",
-    ]
-    names = [n for n in order if n in metrics["rmse_m"] and n not in skip]
+    from mpcmerge.prediction.evaluate import REPORT_ORDER
+
+    names = [n for n in REPORT_ORDER if n in metrics["rmse_m"] and n not in skip]
     colors = {n: f"C{i % 10}" for i, n in enumerate(names)}
     h_model = max(float(h) for h in metrics["rmse_m"]["transformer"])
     fig, axes = plt.subplots(
