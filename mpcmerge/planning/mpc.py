@@ -59,12 +59,19 @@ class MPCConfig:
     far less than the actuator resolves, measured in ``benchmarks/bench_solver.py``)."""
     eps_rel: float = 1e-3
     """OSQP relative tolerance."""
-    refine_eps: float = 1e-5
+    refine_eps: float = 1e-4
     """When a solve at ``eps_abs``/``eps_rel`` does not pass the planner's own constraint check
     (which happens on some cold starts), OSQP continues from it at this tolerance once, before the
-    fallback is used."""
+    fallback is used (1e-4 against 1e-5: a third of the iterations, and every refined solve of
+    the closed-loop sequences still passed the check; ``benchmarks/bench_solver.py``)."""
     max_iter: int = 4000
-    """OSQP iteration limit."""
+    """OSQP iteration budget of one solve. An iterate that reaches it is used if it passes the
+    planner's own constraint check (status INACCURATE); otherwise it is refined. The few QPs that
+    need thousands of iterations (headway slack active while braking at its limits) take 50–110 ms
+    at 4000; a real-time budget (e.g. ``max_iter=400, refine_max_iter=1600``) caps them at the
+    price of more fallbacks (measured in ``benchmarks/bench_cycle.py``)."""
+    refine_max_iter: int = 4000
+    """Iteration budget of the refinement (:attr:`refine_eps`)."""
     check_termination: int = 5
     """OSQP checks convergence every this many iterations (its default 25 makes every warm-started
     solve run at least 25 iterations; from a warm start 5–15 usually suffice)."""
@@ -81,9 +88,9 @@ class MPCConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.horizon_steps, int) or self.horizon_steps < 2:
             raise ConfigError(f"MPCConfig.horizon_steps must be an integer >= 2, got {self.horizon_steps!r}")
-        for name in ("max_iter", "check_termination", "adaptive_rho_interval"):
+        for name in ("max_iter", "refine_max_iter", "check_termination", "adaptive_rho_interval"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < (1 if name == "max_iter" else 0):
+            if not isinstance(value, int) or value < (1 if name.endswith("max_iter") else 0):
                 raise ConfigError(f"MPCConfig.{name} must be a non-negative integer, got {value!r}")
         for name in ("dt_s", "cruise_time_constant_s", "ttc_time_s", "eps_abs", "eps_rel", "refine_eps"):
             value = getattr(self, name)
@@ -135,8 +142,9 @@ class MPCPlanner:
     the gap D_f of eq. 16). The headway row ``s + ∂ v − ε ≤ ŝ_HDV − L − D_s0`` is the gap D_S of
     eq. 15, soft through ε ≥ 0. Without a prediction the HDV is extrapolated at constant speed.
 
-    Every step returns a finite command within the actuator limits: if the solve fails (status
-    other than solved / solved-inaccurate with a feasible solution), the command is the
+    Every step returns a finite command within the actuator limits: if the solve fails (no
+    solution — solved, solved-inaccurate, or an iterate at the iteration budget — passes the
+    planner's own constraint check, even after one refinement), the command is the
     maximum-braking fallback, ``a = max(−a_d, a_0 − j_emergency·dt)`` (0 at standstill), with
     ``status = FALLBACK``; one :class:`SolverFallbackWarning` is issued per planner.
     """
@@ -346,6 +354,8 @@ class MPCPlanner:
                 return np.asarray(res.x), "solved", int(res.info.iter)
             if status == ok.OSQP_SOLVED_INACCURATE:
                 return np.asarray(res.x), "inaccurate", int(res.info.iter)
+            if status == ok.OSQP_MAX_ITER_REACHED and res.x is not None:
+                return np.asarray(res.x), "budget", int(res.info.iter)  # checked by the caller
             self._forget_iterate()
             return None, str(res.info.status), int(res.info.iter)
         import qpsolvers
@@ -382,21 +392,27 @@ class MPCPlanner:
             z, status, more = self._refine()
             iters += more
             feasible = z is not None and self._feasible(z, data)
+            if not feasible and z is not None:
+                self._forget_iterate()  # a budget iterate that failed twice is no warm start
+        if status == "budget":  # an iterate at the iteration budget
+            status = "inaccurate" if feasible else "maximum iterations reached"
         return z, status, iters, feasible
 
     def _refine(self) -> tuple[np.ndarray | None, str, int]:
         """Continue the last OSQP solve (warm) at ``refine_eps``, then restore the tolerances."""
         cfg = self.config
         assert self._solver is not None
-        self._solver.update_settings(eps_abs=cfg.refine_eps, eps_rel=cfg.refine_eps)
+        self._solver.update_settings(
+            eps_abs=cfg.refine_eps, eps_rel=cfg.refine_eps, max_iter=cfg.refine_max_iter
+        )
         try:
             res = self._solver.solve(raise_error=False)
         finally:
-            self._solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel)
+            self._solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter)
         ok = self._osqp.SolverStatus
-        if res.info.status_val in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE):
-            status = "solved" if res.info.status_val == ok.OSQP_SOLVED else "inaccurate"
-            return np.asarray(res.x), status, int(res.info.iter)
+        if res.info.status_val in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE, ok.OSQP_MAX_ITER_REACHED):
+            names = {ok.OSQP_SOLVED: "solved", ok.OSQP_SOLVED_INACCURATE: "inaccurate"}
+            return np.asarray(res.x), names.get(res.info.status_val, "budget"), int(res.info.iter)
         self._forget_iterate()
         return None, str(res.info.status), int(res.info.iter)
 

@@ -46,22 +46,26 @@ class Prediction:
     """Anything else a predictor wants to expose (e.g. samples); not used by the planner."""
 
     def __post_init__(self) -> None:
-        arrays = {
-            n: np.asarray(getattr(self, n), dtype=float)
-            for n in ("t_s", "s_m", "d_m", "v_mps", "s_margin_m", "d_margin_m")
-        }
-        h = arrays["t_s"].shape
-        for name, arr in arrays.items():
-            if arr.ndim != 1 or arr.shape != h:
-                raise ConfigError(f"Prediction.{name} must have shape {h} like t_s, got {arr.shape}")
-            if not np.all(np.isfinite(arr)):
-                raise ConfigError(
-                    f"Prediction.{name} holds non-finite values; a predictor must return finite numbers"
-                )
+        names = ("t_s", "s_m", "d_m", "v_mps", "s_margin_m", "d_margin_m")
+        arrays = [np.asarray(getattr(self, n), dtype=float) for n in names]
+        h = arrays[0].shape
+        if any(arr.ndim != 1 or arr.shape != h for arr in arrays):
+            name, arr = next(
+                (n, a) for n, a in zip(names, arrays, strict=True) if a.ndim != 1 or a.shape != h
+            )
+            raise ConfigError(f"Prediction.{name} must have shape {h} like t_s, got {arr.shape}")
+        # one check over all six arrays (this runs every control step); the message names the first bad one
+        stacked = np.stack(arrays)
+        if not np.isfinite(stacked).all():
+            name = names[int(np.flatnonzero(~np.isfinite(stacked).all(axis=1))[0])]
+            raise ConfigError(
+                f"Prediction.{name} holds non-finite values; a predictor must return finite numbers"
+            )
+        for name, arr in zip(names, arrays, strict=True):
             object.__setattr__(self, name, arr)
-        if h[0] > 1 and not np.all(np.diff(arrays["t_s"]) > 0):
+        if h[0] > 1 and not (arrays[0][1:] > arrays[0][:-1]).all():
             raise ConfigError("Prediction.t_s must be strictly increasing")
-        if np.any(arrays["s_margin_m"] < 0) or np.any(arrays["d_margin_m"] < 0):
+        if (stacked[4:] < 0).any():
             raise ConfigError("Prediction margins must be >= 0")
 
     @property

@@ -272,7 +272,10 @@ class OraclePredictor:
             raise ConfigError(f"OraclePredictor: vehicle {vid} is not in the tracks it was given")
         t, x = self._tracks[vid]
         times = t_now + tau
-        fut = resample_states(t, x, times)
+        # only the samples around the forecast are read (the whole track each step is O(track))
+        lo = max(0, int(np.searchsorted(t, times[0])) - 1)
+        hi = int(np.searchsorted(t, times[-1])) + 1
+        fut = resample_states(t[lo:hi], x[lo:hi], times)  # lo <= len - 1 < hi: never empty
         after = times > t[-1]
         if np.any(after):
             fut[after, 0] = x[-1, 0] + x[-1, 2] * (times[after] - t[-1])
