@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from scipy.special import expit
 from sklearn.base import BaseEstimator, ClassifierMixin
 from sklearn.linear_model import LogisticRegression
 from sklearn.pipeline import Pipeline
@@ -249,6 +250,46 @@ class StyleClassifier(ClassifierMixin, BaseEstimator):
                 f"training labels {self.classes_.tolist()!r}; set it to the label meaning aggressive"
             )
         return self.predict_proba_at(K, step)[:, int(hits[0])]
+
+    def p_aggressive_online(self, k_sequence: np.ndarray, step: int) -> float:
+        """P(aggressive) of one K-sequence at ``step`` without sklearn's per-call overhead.
+
+        The same number as :meth:`p_aggressive` (to rounding): each step's StandardScaler and
+        logistic regression are folded, once, into the log-odds ``b_i + w_i · K_1…i``, so that an
+        online estimator asking every control step for several vehicles pays microseconds, not
+        the ~0.5 ms of a pipeline call. Inputs are not validated (the estimator forms them).
+        """
+        table = self._folded()
+        w, b = table[0][step - 1, :step], table[1][step - 1]
+        z = float(np.dot(w, k_sequence[:step])) + b
+        return float(expit(z))
+
+    def _folded(self) -> tuple[np.ndarray, np.ndarray]:
+        """Step ``i``'s log-odds of the aggressive label as ``W[i - 1, :i] · K + b[i - 1]``.
+
+        ``(W, b)`` is computed once per fit (the scaler folded into the coefficients).
+        """
+        check_is_fitted(self)
+        cached = getattr(self, "_folded_cache", None)
+        if cached is not None and cached[0] is self.pipelines_:
+            return cached[1]
+        hits = np.flatnonzero(self.classes_ == self.aggressive_label)
+        if len(hits) != 1:
+            raise ConfigError(
+                f"StyleClassifier: aggressive_label={self.aggressive_label!r} is not one of the "
+                f"training labels {self.classes_.tolist()!r}; set it to the label meaning aggressive"
+            )
+        n = len(self.pipelines_)
+        w_all, b_all = np.zeros((n, n)), np.zeros(n)
+        for i, pipe in enumerate(self.pipelines_):
+            scaler, logreg = pipe[0], pipe[-1]
+            sign = 1.0 if logreg.classes_[1] == self.aggressive_label else -1.0
+            coef = sign * logreg.coef_[0] / scaler.scale_
+            w_all[i, : i + 1] = coef
+            b_all[i] = sign * float(logreg.intercept_[0]) - float(coef @ scaler.mean_)
+        table = (w_all, b_all)
+        self._folded_cache = (self.pipelines_, table)
+        return table
 
     def predict_at(self, K: Any, step: int | None = None) -> np.ndarray:
         """Predicted label from the model of one step (probability 0.5 threshold)."""

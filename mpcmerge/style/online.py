@@ -171,7 +171,7 @@ class OnlineStyleEstimator:
         elif self._cached is not None and self._cached[0] == step:
             p = self._cached[1]
         else:
-            p = float(self.classifier.p_aggressive(self.k_sequence[None, :], step=step)[0])
+            p = self.classifier.p_aggressive_online(self.k_sequence, step)
             self._cached = (step, p)
         return StyleEstimate(
             p_aggressive=p,

@@ -38,6 +38,27 @@ def test_each_step_is_scaler_plus_logistic_regression_on_the_first_i_ks():
     np.testing.assert_array_equal(clf.predict(K), clf.predict_at(K, 20))
 
 
+def test_online_path_is_the_pipelines_folded():
+    _, K, y = data()
+    clf = StyleClassifier(C=0.5).fit(K, y)
+    rng = np.random.default_rng(1)
+    for k in (*K[:5], *(K[0] + rng.normal(0, 0.05, K.shape[1]) for _ in range(3))):
+        for step in (1, 2, 9, 20):
+            assert clf.p_aggressive_online(k, step) == pytest.approx(
+                clf.p_aggressive(k, step=step)[0], abs=1e-12
+            )
+    # with the aggressive label first among the classes the log-odds flip sign
+    names = np.where(y == y[0], "a", "b")
+    flipped = StyleClassifier(aggressive_label="a").fit(K, names)
+    assert flipped.p_aggressive_online(K[3], 5) == pytest.approx(
+        flipped.p_aggressive(K[3], step=5)[0], abs=1e-12
+    )
+    refit = clf.fit(K[:, :10], y)  # a refit replaces the folded table
+    assert refit.p_aggressive_online(K[2], 10) == pytest.approx(
+        refit.p_aggressive(K[2], step=10)[0], abs=1e-12
+    )
+
+
 def test_separable_styles_are_classified_perfectly_once_k_separates_them():
     _, K, y = data()
     # by construction (lane changes of 3-4.5 s vs 5-7.5 s) K at 2 s after A separates the styles

@@ -39,7 +39,10 @@ def test_streaming_equals_batch_on_the_same_samples(index):
         assert out.step == step
         assert out.time_since_a_s == pytest.approx(t[j] - t_a, abs=1e-12)
         np.testing.assert_array_equal(est.k_sequence, K[index, :step])
-        assert out.p_aggressive == clf.p_aggressive(K[index : index + 1], step=step)[0]
+        # the online path folds the pipelines into one linear map: equal to rounding
+        assert out.p_aggressive == pytest.approx(
+            clf.p_aggressive(K[index : index + 1], step=step)[0], abs=1e-12
+        )
         assert out.final == (step == N_STEPS)
     assert out.style == ("aggressive" if out.p_aggressive >= 0.5 else "normal")
 
