@@ -189,6 +189,8 @@ class Sweep:
     """Transformer model (see :func:`~mpcmerge.sim.evaluate.make_predictor`)."""
     style_model_path: str | None = None
     """Style classifier whose online P(aggressive) goes to the predictor."""
+    prediction_interval_s: float | None = None
+    """Forecast refresh period (see :class:`~mpcmerge.sim.evaluate.EpisodeTask`; ``None``: every step)."""
     n_boot: int = 1000
     """Bootstrap resamples of the summary."""
     seed: int = 0
@@ -266,6 +268,7 @@ class Sweep:
             n_events=self.n_events,
             model_path=self.model_path,
             style_model_path=self.style_model_path,
+            prediction_interval_s=self.prediction_interval_s,
         )
         out = []
         for combo in self.param_grid():
@@ -287,6 +290,7 @@ class Sweep:
             "params": {n: list(v) for n, v in self.params.items()},
             "model_path": self.model_path,
             "style_model_path": self.style_model_path,
+            "prediction_interval_s": self.prediction_interval_s,
             "n_boot": self.n_boot,
             "seed": self.seed,
         }
@@ -489,7 +493,15 @@ def _check_context(out: Path, spec: Sweep, context: dict[str, Any]) -> None:
 # ---------------------------------------------------------------------------------------- the workers
 
 _LightCell = tuple[
-    str, str, str, float, "ScenarioConfig | None", str | None, str | None, tuple[tuple[str, float], ...]
+    str,
+    str,
+    str,
+    float,
+    "ScenarioConfig | None",
+    str | None,
+    str | None,
+    float | None,
+    tuple[tuple[str, float], ...],
 ]
 """What a worker needs of a cell besides its event: key, planner, predictor, t_p, placement,
 model, style model, parameter values."""
@@ -517,7 +529,7 @@ def _run_chunk(
     if worker:
         _prepare_worker(any(c[2] == "transformer" for c in cells))
     out = []
-    for key, planner, predictor, horizon, cfg, model, style, params in cells:
+    for key, planner, predictor, horizon, cfg, model, style, interval, params in cells:
         task = EpisodeTask(
             event=event,
             hdv_track=track,
@@ -527,6 +539,7 @@ def _run_chunk(
             model_path=model,
             scenario_config=cfg,
             style_model_path=style,
+            prediction_interval_s=interval,
         )
         row, _ = run_task(task)
         rec: dict[str, Any] = {"cell": key}
@@ -561,6 +574,7 @@ def _chunks(cells: Sequence[Cell], batch_size: int) -> list[_Chunk]:
                     c.task.scenario_config,
                     c.task.model_path,
                     c.task.style_model_path,
+                    c.task.prediction_interval_s,
                     c.params,
                 )
                 for c in group[i : i + batch_size]
@@ -824,6 +838,7 @@ def run_sweep(
             "data_key": manifest.get("key"),
             "model_path": spec.model_path,
             "style_model_path": spec.style_model_path,
+            "prediction_interval_s": spec.prediction_interval_s,
         }
         _check_context(out, spec, context)
         cells = spec.cells(ds)
@@ -880,6 +895,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         params=params,
         model_path=args.model,
         style_model_path=args.style_model,
+        prediction_interval_s=args.prediction_interval,
         n_boot=args.n_boot,
         seed=args.seed,
     )

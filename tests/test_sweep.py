@@ -310,3 +310,13 @@ def test_cli_bad_input_exits_2(data_dir, tmp_path, capsys, extra, message):
 def test_cli_missing_data_folder(tmp_path, capsys):
     assert main(["sweep", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 2
     assert "data folder does not exist" in capsys.readouterr().err
+
+
+def test_prediction_interval_reaches_the_workers_and_guards_the_folder(data_dir, reference, tmp_path):
+    spec = _spec(data_dir, planners=("mpc",), params={}, prediction_interval_s=0.5)
+    assert spec.to_json()["prediction_interval_s"] == 0.5
+    res = run_sweep(spec, tmp_path / "slow", workers=1)
+    assert (res.rows["prediction_interval_s"] == 0.5).all()
+    assert (res.rows["prediction_model_share"] < 0.6).all()
+    with pytest.raises(ConfigError, match="prediction_interval_s"):  # the folder holds the 0.5 s rows
+        run_sweep(_spec(data_dir, planners=("mpc",), params={}), tmp_path / "slow")

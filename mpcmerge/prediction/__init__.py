@@ -7,6 +7,7 @@ Importing this package does not import torch: the learned predictors (:class:`Tr
 * windows (:func:`build_windows`, :func:`split_vehicles`) and features;
 * baselines: :class:`ConstantVelocityPredictor`, :class:`ConstantAccelerationPredictor`,
   :class:`NoMotionPredictor`, :class:`OraclePredictor`;
+* :class:`RefreshingPredictor`: any of them at a lower rate than the planner;
 * learned: :class:`TransformerPredictor`, :class:`LSTMPredictor`, per-style
   :class:`StyleMixturePredictor`;
 * :func:`train_models` / :func:`load_models` / :func:`load_default_predictor` (model folders) and
@@ -28,6 +29,7 @@ from mpcmerge.prediction.kinematic import (
     OraclePredictor,
 )
 from mpcmerge.prediction.margins import MarginTable
+from mpcmerge.prediction.refresh import RefreshingPredictor
 from mpcmerge.prediction.windows import (
     PAPER_WINDOWS_S,
     STATE_COLUMNS,
@@ -75,6 +77,7 @@ __all__ = [
     "PipelineConfig",
     "Prediction",
     "Predictor",
+    "RefreshingPredictor",
     "StyleMixturePredictor",
     "TrainConfig",
     "TransformerConfig",

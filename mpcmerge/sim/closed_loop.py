@@ -211,6 +211,9 @@ def run_episode(
     times = scenario.t0_s + dt * np.arange(n)
     x = np.array([scenario.ego0.s_m, scenario.ego0.v_mps, scenario.ego0.a_mps2])
     planner.reset()
+    reset = getattr(predictor, "reset", None)
+    if callable(reset):
+        reset()  # e.g. a RefreshingPredictor's kept forecasts belong to the last episode
     pred_horizon = _prediction_horizon_s(planner, dt)
     estimator = None
     if style is not None and predictor is not None and np.isfinite(scenario.t_a_s):

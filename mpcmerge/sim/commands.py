@@ -71,6 +71,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         model_path=args.model,
         keep_series=True,
         style_model_path=args.style_model,
+        prediction_interval_s=args.prediction_interval,
     )
     update, close = _progress(f"{args.planner}+{args.predictor}")
     try:
@@ -130,6 +131,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         n_events=args.events,
         model_path=args.model,
         style_model_path=args.style_model,
+        prediction_interval_s=args.prediction_interval,
     )
     update, close = _progress("closed loop")
     try:
@@ -203,6 +205,14 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="style classifier (classifier_clusters.json of `style evaluate`): its online "
         "P(aggressive) goes to the predictor",
+    )
+    p.add_argument(
+        "--prediction-interval",
+        type=float,
+        default=None,
+        metavar="S",
+        help="run the predictor again for the HDV only every S seconds, or at once when it leaves "
+        "its forecast or its style estimate moves (default: every control step)",
     )
 
 

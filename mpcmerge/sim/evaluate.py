@@ -116,6 +116,15 @@ class EpisodeTask:
     style_model_path: str | None = None
     """Style classifier (``classifier_*.json`` of ``mpcmerge style evaluate``) whose online estimate
     of P(aggressive) the predictor receives (``None``: no style estimate)."""
+    prediction_interval_s: float | None = None
+    """Refresh period of the forecast (:class:`~mpcmerge.prediction.refresh.RefreshingPredictor`:
+    the model runs again for the HDV after this long, or at once when it leaves its forecast or
+    its style estimate moves); ``None``: a new forecast every control step."""
+
+    def __post_init__(self) -> None:
+        dt = self.prediction_interval_s
+        if dt is not None and not (math.isfinite(dt) and dt >= 0):
+            raise ConfigError(f"prediction_interval_s must be a finite number >= 0 or None, got {dt!r}")
 
 
 def make_planner(name: str, horizon_s: float = DEFAULT_HORIZON_S, dt_s: float = 0.1) -> Any:
@@ -206,6 +215,10 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     else:
         predictor = make_predictor(task.predictor, task.hdv_track, task.model_path)
     style = None if task.style_model_path is None else _cached_model("style", str(task.style_model_path))
+    if predictor is not None and task.prediction_interval_s is not None:
+        from mpcmerge.prediction.refresh import RefreshingPredictor
+
+        predictor = RefreshingPredictor(predictor, interval_s=task.prediction_interval_s)
     with warnings.catch_warnings():
         # a failed QP solve is counted in the metrics (fallbacks), not raised
         warnings.simplefilter("ignore", SolverFallbackWarning)
@@ -218,6 +231,10 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
         "population": episode.population,
     }
     row.update({k: episode.metrics[k] for k in METRIC_KEYS})
+    stats = getattr(predictor, "stats", None)
+    if stats is not None:  # a RefreshingPredictor: how often the model ran
+        row["prediction_interval_s"] = task.prediction_interval_s
+        row["prediction_model_share"] = round(stats.model_share, 4)
     times = episode.metrics["time_in_state_s"]
     for state in DrivingState:
         row[f"time_{state.value}_s"] = float(times.get(state.value, 0.0))
@@ -264,6 +281,7 @@ def build_tasks(
     scenario_config: ScenarioConfig | None = None,
     keep_series: bool = False,
     style_model_path: str | Path | None = None,
+    prediction_interval_s: float | None = None,
 ) -> list[EpisodeTask]:
     """The tasks of a grid (see :func:`run_grid`)."""
     events = dataset.merge_events()
@@ -290,6 +308,7 @@ def build_tasks(
             scenario_config=scenario_config,
             keep_series=keep_series,
             style_model_path=None if style_model_path is None else str(style_model_path),
+            prediction_interval_s=prediction_interval_s,
         )
         for (p, q, h) in settings
         for e in events
@@ -347,6 +366,7 @@ def run_grid(
     model_path: str | Path | None = None,
     scenario_config: ScenarioConfig | None = None,
     style_model_path: str | Path | None = None,
+    prediction_interval_s: float | None = None,
 ) -> pd.DataFrame:
     """Run every planner × predictor × horizon on every selected event; one row per episode.
 
@@ -375,6 +395,8 @@ def run_grid(
     style_model_path
         Style classifier for the online P(aggressive) given to the predictor (see
         :class:`EpisodeTask`).
+    prediction_interval_s
+        Forecast refresh period (see :class:`EpisodeTask`; ``None``: every step).
 
     Returns
     -------
@@ -393,6 +415,7 @@ def run_grid(
         model_path=model_path,
         scenario_config=scenario_config,
         style_model_path=style_model_path,
+        prediction_interval_s=prediction_interval_s,
     )
     rows, _ = run_tasks(tasks, workers=workers, progress=progress)
     return rows

@@ -165,3 +165,27 @@ def test_transformer_needs_a_model(data_dir, tmp_path):
     )
     with pytest.raises(ConfigError, match="--model"):
         args.func(args)
+
+
+def test_prediction_interval_runs_the_predictor_less_often(data_dir, rows):
+    ds = load_dataset(data_dir)
+    slow = run_grid(
+        ds, planners=("mpc",), predictors=("cv", "oracle"), horizons_s=(10.0,), prediction_interval_s=0.5
+    )
+    assert (slow["prediction_interval_s"] == 0.5).all()
+    # the forecast is made every 0.5 s (and again when the HDV leaves it): well under every step
+    assert ((slow["prediction_model_share"] > 0.15) & (slow["prediction_model_share"] < 0.6)).all()
+    oracle = slow[slow["predictor"] == "oracle"].set_index("event_id")
+    every = rows[(rows["planner"] == "mpc") & (rows["predictor"] == "oracle")].set_index("event_id")
+    assert not oracle["collision"].any()
+    # the recorded future re-based is the recorded future: the same episodes
+    assert oracle["min_gap_in_lane_m"].to_numpy() == pytest.approx(
+        every["min_gap_in_lane_m"].to_numpy(), abs=0.05
+    )
+    assert "prediction_model_share" not in rows
+    with pytest.raises(ConfigError, match="prediction_interval_s"):
+        run_grid(ds, planners=("mpc",), predictors=("cv",), prediction_interval_s=-1.0)
+    args = _parser().parse_args(
+        ["plan", "simulate", "--data", "d", "--planner", "mpc", "--prediction-interval", "0.5", "--out", "x"]
+    )
+    assert args.prediction_interval == 0.5
