@@ -159,6 +159,7 @@ def time_osqp(
         "polishing": False,
         "check_termination": cfg.check_termination,
         "adaptive_rho_interval": cfg.adaptive_rho_interval,
+        "check_dualgap": cfg.check_dualgap,
     }
     settings.update(override)
     times, iters, failed, errors = [], [], 0, []
@@ -182,7 +183,8 @@ def time_osqp(
                 errors.append(abs(res.x[planner.layout.a(1)] - reference[i][j]))
     stats = _stats(times, iters, failed)
     stats["settings"] = {
-        k: settings[k] for k in ("eps_abs", "eps_rel", "check_termination", "adaptive_rho_interval")
+        k: settings[k]
+        for k in ("eps_abs", "eps_rel", "check_termination", "adaptive_rho_interval", "check_dualgap")
     }
     if errors:
         err = np.asarray(errors)
@@ -413,6 +415,9 @@ def main() -> None:
         "osqp_warm_previous_settings": time_osqp(
             planner, sequences, warm=True, reference=reference, **OSQP_PREVIOUS
         ),
+        "osqp_warm_dualgap_flipped": time_osqp(
+            planner, sequences, warm=True, reference=reference, check_dualgap=not planner.config.check_dualgap
+        ),
         "osqp_cold": time_osqp(planner, sequences, warm=False, reference=reference),
     }
     import qpsolvers
@@ -478,7 +483,9 @@ def main() -> None:
         "Error of a_1: the first-step acceleration (the command) against the same QP solved tightly "
         "(OSQP from scratch, eps 1e-7, polished). Settings of each OSQP row are in the JSON; "
         "`osqp_warm_previous_settings` is eps 1e-4 with OSQP's default termination checks "
-        "(every 25 iterations) and rho updates.",
+        "(every 25 iterations) and rho updates; `osqp_warm_dualgap_flipped` the planner's settings with "
+        f"OSQP's duality-gap stopping test {'off' if planner.config.check_dualgap else 'on'} (the planner: "
+        f"{'on' if planner.config.check_dualgap else 'off'}).",
         "",
         f"Warm-started OSQP is {out['warm_over_cold_median_speedup']}x faster than building anew (median).",
     ]

@@ -79,6 +79,9 @@ class MPCConfig:
     """Iterations between OSQP's step-size (rho) updates; each update refactorises. OSQP's default (0:
     chosen from the setup time, a multiple of ``check_termination``) refactorised far more often
     with ``check_termination = 5``."""
+    check_dualgap: bool = True
+    """OSQP 1.x also requires a small duality gap to stop (OSQP 0.6 stopped on the primal and dual
+    residuals alone); computing it is part of every termination check."""
     warm_start: bool = True
     """Warm-start each solve from the previous solution."""
     backend: str = "osqp"
@@ -191,6 +194,7 @@ class MPCPlanner:
                 polishing=False,
                 check_termination=cfg.check_termination,
                 adaptive_rho_interval=cfg.adaptive_rho_interval,
+                check_dualgap=cfg.check_dualgap,
             )
         else:
             import qpsolvers
