@@ -68,7 +68,7 @@ class MPCConfig:
     """OSQP iteration budget of one solve. An iterate that reaches it is used if it passes the
     planner's own constraint check (status INACCURATE); otherwise it is refined. The few QPs that
     need thousands of iterations (headway slack active while braking at its limits) take 50–110 ms
-    at 4000; a real-time budget (e.g. ``max_iter=400, refine_max_iter=1600``) caps them at the
+    at 4000; a real-time budget (e.g. ``max_iter=300, refine_max_iter=1200``) caps them at the
     price of more fallbacks (measured in ``benchmarks/bench_cycle.py``)."""
     refine_max_iter: int = 4000
     """Iteration budget of the refinement (:attr:`refine_eps`)."""
