@@ -14,8 +14,17 @@ its own commands). Every step, for each of the first ``n`` HDVs (``n`` in ``--hd
 Each part is timed, and the whole step; median and p99 over all steps of ``--primaries`` passes
 (pass ``r`` puts event ``r`` in front of the ADS and the next ``n − 1`` events beside it).
 
-Closed-loop throughput: simulated seconds per wall second of ``mpcmerge.sim.evaluate.run_task``
-episodes, single process, for MPC + transformer (with the online style estimate) and MPC + oracle.
+Two settings (:data:`SETTINGS`):
+
+* ``every-step``: a new forecast of every HDV every step; ``MPCConfig()`` (OSQP budget 4000
+  iterations, refinement 4000);
+* ``real-time``: :class:`~mpcmerge.prediction.refresh.RefreshingPredictor` (a vehicle's forecast
+  is made again after 0.5 s, at once when it leaves its forecast; at most 2 period or style
+  refreshes per step) and an OSQP budget of 300 iterations (refinement 1200).
+
+Closed-loop throughput: simulated seconds per wall second of ``run_episode`` over the first
+``--throughput-events`` events, single process, for MPC + transformer (with the online style
+estimate) in both settings and MPC + oracle, with the episodes' collision and fallback counts.
 torch uses ``--threads`` threads (default 1). Models are loaded before timing.
 
     python -m benchmarks.bench_cycle --data /tmp/dfinal --models /tmp/pred_models \\
@@ -40,9 +49,10 @@ from mpcmerge.data.io import atomic_open, write_json
 from mpcmerge.planning.base import Observation, SurroundingVehicle, VehicleState
 from mpcmerge.planning.model import actuator_lag_model
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
+from mpcmerge.prediction.refresh import RefreshingPredictor
 from mpcmerge.prediction.windows import STATE_COLUMNS
-from mpcmerge.sim.closed_loop import make_scenario
-from mpcmerge.sim.evaluate import EpisodeTask, run_task, select_events
+from mpcmerge.sim.closed_loop import make_scenario, run_episode
+from mpcmerge.sim.evaluate import select_events
 from mpcmerge.style.online import OnlineStyleEstimator
 
 TARGET_CYCLE_P99_MS = 10.0
@@ -51,6 +61,24 @@ TARGET_REALTIME_FACTOR = 200.0
 """The issue's target: closed loop with MPC and transformer at least 200× real time on one core."""
 HORIZON_S = 10.0
 DT_S = 0.1
+SETTINGS: dict[str, dict] = {
+    "every-step": {"refresh": None, "mpc": {}},
+    "real-time": {
+        "refresh": {"interval_s": 0.5, "max_refresh": 2},
+        "mpc": {"max_iter": 300, "refine_max_iter": 1200},
+    },
+}
+"""The two settings compared: forecast refresh (``RefreshingPredictor`` arguments, ``None``: every
+step) and ``MPCConfig`` overrides."""
+
+
+def _predictor(base, setting: str):
+    refresh = SETTINGS[setting]["refresh"]
+    return base if refresh is None else RefreshingPredictor(base, **refresh)
+
+
+def _planner(setting: str) -> MPCPlanner:
+    return MPCPlanner(MPCConfig(**SETTINGS[setting]["mpc"]))
 
 
 class _Hdv:
@@ -91,6 +119,7 @@ def run_pass(
     predictor,
     style,
     max_steps: int | None,
+    setting: str = "every-step",
 ) -> dict[str, list[float]]:
     """One pass of the cycle: HDV ``primary`` in front of the ADS, the next ``n_hdv − 1`` beside it."""
     group = [hdvs[(primary + j) % len(hdvs)] for j in range(n_hdv)]
@@ -99,8 +128,9 @@ def run_pass(
     n = int(np.floor((sc.t1_s - sc.t0_s) / DT_S + 1e-9)) + 1
     if max_steps is not None:
         n = min(n, max_steps)
-    planner = MPCPlanner(MPCConfig())
-    planner.reset()
+    planner = _planner(setting)
+    if hasattr(predictor, "reset"):
+        predictor.reset()
     ad, bd = actuator_lag_model(DT_S, sc.config.actuator_lag_s)
     x = np.array([sc.ego0.s_m, sc.ego0.v_mps, sc.ego0.a_mps2])
     estimators: list[OnlineStyleEstimator | None] = [None] * n_hdv
@@ -148,7 +178,13 @@ def run_pass(
                 p_aggr[j] = est.estimate().p_aggressive
                 active += 1
         t_style = time.perf_counter()
-        preds = predictor.predict_arrays_batch(histories, HORIZON_S, dt_s=DT_S, p_aggressive=p_aggr)
+        if isinstance(predictor, RefreshingPredictor):
+            ids = [h.vehicle_id for h in group]
+            preds = predictor.predict_arrays_batch(
+                histories, HORIZON_S, dt_s=DT_S, p_aggressive=p_aggr, vehicle_ids=ids
+            )
+        else:
+            preds = predictor.predict_arrays_batch(histories, HORIZON_S, dt_s=DT_S, p_aggressive=p_aggr)
         t_pred = time.perf_counter()
         res = planner.plan(obs, preds[0])
         end = time.perf_counter()
@@ -190,10 +226,10 @@ def bench_cycle(args, events, tracks) -> dict:
     if max(sizes) > len(hdvs):
         raise SystemExit(f"--hdvs asks for {max(sizes)} HDVs but --events gives {len(hdvs)}")
     results: dict[str, dict] = {}
-    for name in args.predictors.split(","):
-        predictor = predictors[name]
+    for setting, name in ((s, n) for s in args.settings.split(",") for n in args.predictors.split(",")):
+        predictor = _predictor(predictors[name], setting)
         # warm-up: the first calls of a torch model allocate
-        run_pass(0, max(sizes), hdvs, scenarios, predictor, style, max_steps=5)
+        run_pass(0, max(sizes), hdvs, scenarios, predictor, style, max_steps=5, setting=setting)
         for n_hdv in sizes:
             acc: dict[str, list[float]] = {
                 "style": [],
@@ -205,56 +241,60 @@ def bench_cycle(args, events, tracks) -> dict:
             for r in range(min(args.primaries, len(hdvs))):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", SolverFallbackWarning)
-                    part = run_pass(r, n_hdv, hdvs, scenarios, predictor, style, args.max_steps)
+                    part = run_pass(r, n_hdv, hdvs, scenarios, predictor, style, args.max_steps, setting)
                 for k, v in part.items():
                     acc[k].extend(v)
             entry = {k: _stats_ms(acc[k]) for k in ("style", "prediction", "plan", "cycle")}
             entry["steps_with_style_updates"] = int(np.sum(np.asarray(acc["style_active"]) > 0))
             entry["mean_estimators_per_step"] = round(float(np.mean(acc["style_active"])), 2)
-            results[f"{name}:{n_hdv}"] = entry
+            if isinstance(predictor, RefreshingPredictor):
+                entry["model_share"] = round(predictor.stats.model_share, 4)
+            results[f"{setting}/{name}:{n_hdv}"] = entry
     return results
 
 
 def bench_throughput(args, events, tracks) -> dict:
+    from mpcmerge.prediction.kinematic import OraclePredictor
     from mpcmerge.sim.evaluate import _cached_model
 
-    _cached_model("transformer", str(args.models))  # load before timing (cached per process)
-    if args.style:
-        _cached_model("style", str(args.style))
+    transformer = _cached_model("transformer", str(args.models))  # loaded before timing
+    style = _cached_model("style", str(args.style)) if args.style else None
     out = {}
     n = min(args.throughput_events, len(events))
     settings = {
-        "mpc+transformer": ("transformer", args.style),
-        "mpc+oracle": ("oracle", None),
+        "mpc+transformer every-step": ("transformer", "every-step"),
+        "mpc+transformer real-time": ("transformer", "real-time"),
+        "mpc+oracle every-step": ("oracle", "every-step"),
     }
-    for label, (predictor, style) in settings.items():
+    for label, (kind, setting) in settings.items():
         sim_s = wall_s = 0.0
         per_episode = []
+        collisions = fallbacks = 0
         for ev, tr in zip(events[:n], tracks[:n], strict=True):
             sc = make_scenario(ev, tr)
-            task = EpisodeTask(
-                event=ev,
-                hdv_track=tr,
-                planner="mpc",
-                predictor=predictor,
-                horizon_s=HORIZON_S,
-                model_path=str(args.models) if predictor == "transformer" else None,
-                style_model_path=style,
-            )
+            base = transformer if kind == "transformer" else OraclePredictor(tr)
+            predictor = _predictor(base, setting)
+            planner = _planner(setting)
             t0 = time.perf_counter()
-            run_task(task)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", SolverFallbackWarning)
+                ep = run_episode(sc, planner, predictor, style if kind == "transformer" else None)
             wall = time.perf_counter() - t0
-            sim = (int(np.floor((sc.t1_s - sc.t0_s) / DT_S + 1e-9)) + 1) * DT_S
+            sim = len(ep.series) * DT_S
             sim_s += sim
             wall_s += wall
             per_episode.append(round(sim / wall, 1))
+            collisions += int(ep.metrics["collision"])
+            fallbacks += int(ep.metrics["fallbacks"])
         out[label] = {
             "episodes": n,
             "simulated_s": round(sim_s, 1),
             "wall_s": round(wall_s, 3),
             "realtime_factor": round(sim_s / wall_s, 1),
             "realtime_factor_per_episode": per_episode,
-            "style_estimate": style is not None,
+            "style_estimate": kind == "transformer" and style is not None,
+            "collisions": collisions,
+            "fallback_steps": fallbacks,
         }
     return out
 
@@ -272,9 +312,10 @@ def main() -> None:
     parser.add_argument("--events", type=int, default=8, help="HDVs (events) of the cycle")
     parser.add_argument("--hdvs", default="1,4,8", help="numbers of HDVs per cycle")
     parser.add_argument("--predictors", default="transformer,cv")
+    parser.add_argument("--settings", default=",".join(SETTINGS), help=f"of {list(SETTINGS)}")
     parser.add_argument("--primaries", type=int, default=8, help="passes (each event in front once)")
     parser.add_argument("--max-steps", type=int, default=None, help="steps per pass (default: whole merge)")
-    parser.add_argument("--throughput-events", type=int, default=4)
+    parser.add_argument("--throughput-events", type=int, default=8, help="episodes (of --events)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     import torch
@@ -283,7 +324,10 @@ def main() -> None:
     events, tracks = _load(args.data, args.events)
     cycle = bench_cycle(args, events, tracks)
     throughput = bench_throughput(args, events, tracks) if args.throughput_events > 0 else {}
-    key8 = f"transformer:{max(int(n) for n in args.hdvs.split(','))}"
+    n_max = max(int(n) for n in args.hdvs.split(","))
+    keys8 = [f"{setting}/transformer:{n_max}" for setting in args.settings.split(",")]
+    best8 = min((k for k in keys8 if k in cycle), key=lambda k: cycle[k]["cycle"]["p99_ms"], default=None)
+    tput = [v["realtime_factor"] for k, v in throughput.items() if k.startswith("mpc+transformer")]
     out = {
         "benchmark": "cycle",
         "machine": machine_info(),
@@ -291,6 +335,7 @@ def main() -> None:
             "events": [int(ev.features["event_id"]) for ev in events],
             "hdvs": args.hdvs,
             "predictors": args.predictors,
+            "settings": {k: SETTINGS[k] for k in args.settings.split(",")},
             "primaries": args.primaries,
             "max_steps": args.max_steps,
             "throughput_events": args.throughput_events,
@@ -304,15 +349,12 @@ def main() -> None:
         "throughput": throughput,
         "targets": {
             "cycle_p99_ms": TARGET_CYCLE_P99_MS,
-            "cycle_p99_met": bool(cycle[key8]["cycle"]["p99_ms"] <= TARGET_CYCLE_P99_MS)
-            if key8 in cycle
+            "cycle_p99_best": best8,
+            "cycle_p99_met": bool(cycle[best8]["cycle"]["p99_ms"] <= TARGET_CYCLE_P99_MS)
+            if best8 is not None
             else None,
             "realtime_factor": TARGET_REALTIME_FACTOR,
-            "realtime_factor_met": (
-                bool(throughput["mpc+transformer"]["realtime_factor"] >= TARGET_REALTIME_FACTOR)
-                if throughput
-                else None
-            ),
+            "realtime_factor_met": bool(max(tput) >= TARGET_REALTIME_FACTOR) if tput else None,
         },
     }
     write_json(out, Path(args.out) / "bench_cycle.json")
@@ -340,23 +382,29 @@ def main() -> None:
     lines += [
         "",
         "Cycle: style push + estimate for every HDV past its point A, one `predict_arrays_batch` for all "
-        "HDVs (10 s at 0.1 s), `MPCPlanner.plan` (qp_data + warm OSQP) on HDV 0. "
-        f"Target p99 ≤ {TARGET_CYCLE_P99_MS:g} ms ({key8}): {_verdict(t['cycle_p99_met'])}.",
+        "HDVs (10 s at 0.1 s), `MPCPlanner.plan` (qp_data + warm OSQP) on HDV 0. Settings: "
+        "`every-step` (a forecast of every HDV every step, `MPCConfig()`), `real-time` "
+        "(`RefreshingPredictor(interval_s=0.5, max_refresh=2)`, OSQP budget 300 / refinement 1200 "
+        "iterations). "
+        f"Target p99 ≤ {TARGET_CYCLE_P99_MS:g} ms ({n_max} HDVs, best setting {best8}): "
+        f"{_verdict(t['cycle_p99_met'])}.",
     ]
     if throughput:
         lines += [
             "",
-            "| closed loop | episodes | simulated [s] | wall [s] | × real time |",
-            "|---|---|---|---|---|",
+            "| closed loop | episodes | simulated [s] | wall [s] | × real time | collisions "
+            "| fallback steps |",
+            "|---|---|---|---|---|---|---|",
         ]
         for name, r in throughput.items():
             label = f"{name} (+style)" if r["style_estimate"] else name
             lines.append(
-                f"| {label} | {r['episodes']} | {r['simulated_s']} | {r['wall_s']} | {r['realtime_factor']} |"
+                f"| {label} | {r['episodes']} | {r['simulated_s']} | {r['wall_s']} | {r['realtime_factor']} "
+                f"| {r['collisions']} | {r['fallback_steps']} |"
             )
         lines += [
             "",
-            f"`run_task` episodes, one process, torch threads = {args.threads}. Target ≥ "
+            f"`run_episode` episodes, one process, torch threads = {args.threads}. Target ≥ "
             f"{TARGET_REALTIME_FACTOR:g}× real time (MPC + transformer): "
             f"{_verdict(t['realtime_factor_met'])}.",
         ]
