@@ -242,6 +242,10 @@ class StyleClassifier(ClassifierMixin, BaseEstimator):
         ConfigError
             If ``aggressive_label`` is not one of ``classes_``.
         """
+        return self.predict_proba_at(K, step)[:, self._aggressive_column()]
+
+    def _aggressive_column(self) -> int:
+        """Index of ``aggressive_label`` in ``classes_``."""
         check_is_fitted(self)
         hits = np.flatnonzero(self.classes_ == self.aggressive_label)
         if len(hits) != 1:
@@ -249,7 +253,7 @@ class StyleClassifier(ClassifierMixin, BaseEstimator):
                 f"StyleClassifier: aggressive_label={self.aggressive_label!r} is not one of the "
                 f"training labels {self.classes_.tolist()!r}; set it to the label meaning aggressive"
             )
-        return self.predict_proba_at(K, step)[:, int(hits[0])]
+        return int(hits[0])
 
     def p_aggressive_online(self, k_sequence: np.ndarray, step: int) -> float:
         """P(aggressive) of one K-sequence at ``step`` without sklearn's per-call overhead.
@@ -267,18 +271,13 @@ class StyleClassifier(ClassifierMixin, BaseEstimator):
     def _folded(self) -> tuple[np.ndarray, np.ndarray]:
         """Step ``i``'s log-odds of the aggressive label as ``W[i - 1, :i] · K + b[i - 1]``.
 
-        ``(W, b)`` is computed once per fit (the scaler folded into the coefficients).
+        ``(W, b)`` is computed once per fit and label (the scaler folded into the coefficients).
         """
         check_is_fitted(self)
         cached = getattr(self, "_folded_cache", None)
-        if cached is not None and cached[0] is self.pipelines_:
-            return cached[1]
-        hits = np.flatnonzero(self.classes_ == self.aggressive_label)
-        if len(hits) != 1:
-            raise ConfigError(
-                f"StyleClassifier: aggressive_label={self.aggressive_label!r} is not one of the "
-                f"training labels {self.classes_.tolist()!r}; set it to the label meaning aggressive"
-            )
+        if cached is not None and cached[0] is self.pipelines_ and cached[1] == self.aggressive_label:
+            return cached[2]
+        self._aggressive_column()  # the label must be one of the classes
         n = len(self.pipelines_)
         w_all, b_all = np.zeros((n, n)), np.zeros(n)
         for i, pipe in enumerate(self.pipelines_):
@@ -288,7 +287,7 @@ class StyleClassifier(ClassifierMixin, BaseEstimator):
             w_all[i, : i + 1] = coef
             b_all[i] = sign * float(logreg.intercept_[0]) - float(coef @ scaler.mean_)
         table = (w_all, b_all)
-        self._folded_cache = (self.pipelines_, table)
+        self._folded_cache = (self.pipelines_, self.aggressive_label, table)
         return table
 
     def predict_at(self, K: Any, step: int | None = None) -> np.ndarray:
