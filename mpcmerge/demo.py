@@ -136,6 +136,13 @@ def _progress(desc: str, unit: str) -> tuple[Callable[..., None], Callable[[], N
     return update, close
 
 
+def cli_args(*argv: str) -> argparse.Namespace:
+    """The arguments of a ``mpcmerge`` command as its parser makes them (every option, its default)."""
+    from mpcmerge.cli import build_parser
+
+    return build_parser().parse_args(list(argv))
+
+
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run (or reuse) every stage and write ``report.md`` and ``report.html``; return the summary."""
     from mpcmerge.data.dataset import simulate_dataset
@@ -172,13 +179,9 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     def style() -> None:
         from mpcmerge.cli import _cmd_style_evaluate
 
-        args = argparse.Namespace(
-            data=str(folders["data"]),
-            out=str(folders["style"]),
-            repeats=cfg.style_repeats,
-            max_time_s=2.0,
-            seed=cfg.seed,
-            C=1.0,
+        args = cli_args(
+            *("style", "evaluate", "--data", str(folders["data"]), "--out", str(folders["style"])),
+            *("--repeats", str(cfg.style_repeats), "--max-time-s", "2.0", "--seed", str(cfg.seed)),
         )
         _cmd_style_evaluate(args)
 
@@ -222,27 +225,17 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     _run_stage("prediction", folders["prediction"], pred_key, cfg.force, prediction, walls)
 
     # 5. closed loop
-    plan_args = argparse.Namespace(
-        data=str(folders["data"]),
-        out=str(folders["planning"]),
-        events=cfg.plan_events,
-        model=str(folders["models"]),
-        style_model=str(folders["style"] / "classifier_clusters.json"),
-        workers=cfg.workers,
-        n_boot=1000,
-        seed=cfg.seed,
-        planners=["rule", "mpc"],
-        predictors=["none", "oracle", "transformer"],
-        horizons=[cfg.plan_horizon_s],
-        no_figures=False,
+    plan_args = cli_args(
+        *("plan", "evaluate", "--data", str(folders["data"]), "--out", str(folders["planning"])),
+        *("--events", str(cfg.plan_events), "--model", str(folders["models"])),
+        *("--style-model", str(folders["style"] / "classifier_clusters.json")),
+        *("--workers", str(cfg.workers), "--n-boot", "1000", "--seed", str(cfg.seed)),
+        *("--planners", "rule", "mpc", "--predictors", "none", "oracle", "transformer"),
+        *("--horizons", repr(float(cfg.plan_horizon_s))),
     )
-    plan_key = cache_key(
-        "planning",
-        data_key,
-        models_key,
-        style_key,
-        {k: v for k, v in vars(plan_args).items() if k not in ("data", "out", "model", "style_model")},
-    )
+    skip = ("data", "out", "model", "style_model", "func", "group", "command")
+    plan_settings = {k: v for k, v in vars(plan_args).items() if k not in skip}
+    plan_key = cache_key("planning", data_key, models_key, style_key, plan_settings)
 
     def planning() -> None:
         from mpcmerge.sim.commands import cmd_evaluate

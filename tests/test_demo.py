@@ -52,3 +52,14 @@ def test_the_demo_end_to_end_on_a_short_simulation(tmp_path):
     again = run_demo(cfg)
     assert all(str(v).startswith("cached") for k, v in again["walls"].items() if k != "total")
     assert first["summary"] == again["summary"]
+
+
+def test_the_demo_calls_the_stages_with_every_argument_of_their_commands():
+    # the planning and style stages get their arguments from the CLI parser itself, so an option
+    # added to a command reaches the demo with its default
+    from mpcmerge.demo import cli_args
+
+    args = cli_args("plan", "evaluate", "--data", "d", "--out", "o", "--horizons", "10.0")
+    assert args.prediction_interval is None and args.horizons == [10.0] and callable(args.func)
+    style = cli_args("style", "evaluate", "--data", "d", "--out", "o", "--repeats", "3")
+    assert style.repeats == 3 and style.C == 1.0
