@@ -36,27 +36,21 @@ from benchmarks._machine import machine_info
 from mpcmerge.data.io import atomic_open, write_json
 from mpcmerge.sim.evaluate import bootstrap_ci
 
+
+def _quantile(q: float) -> Any:
+    """The statistic "quantile ``q``" (an observed value: inverted CDF, so ``inf`` stays ``inf``)."""
+    return lambda x: float(np.quantile(x, q, method="inverted_cdf"))
+
+
 METRICS: dict[str, tuple[str, str, Any]] = {
     # key: (column, label, statistic)
     "collision_rate": ("collision", "collision rate", np.mean),
-    "min_ttc_median_s": (
-        "min_ttc_s",
-        "min TTC median [s]",
-        lambda x: float(np.quantile(x, 0.5, method="inverted_cdf")),
-    ),
+    "min_ttc_median_s": ("min_ttc_s", "min TTC median [s]", _quantile(0.5)),
     "tet_mean_s": ("tet_s", "TET mean [s]", np.mean),
     "tit_mean_s2": ("tit_s2", "TIT mean [s²]", np.mean),
-    "max_drac_median_mps2": (
-        "max_drac_mps2",
-        "max DRAC median [m/s²]",
-        lambda x: float(np.quantile(x, 0.5, method="inverted_cdf")),
-    ),
+    "max_drac_median_mps2": ("max_drac_mps2", "max DRAC median [m/s²]", _quantile(0.5)),
     "max_decel_mean_mps2": ("max_decel_mps2", "max decel mean [m/s²]", np.mean),
-    "max_decel_p95_mps2": (
-        "max_decel_mps2",
-        "max decel p95 [m/s²]",
-        lambda x: float(np.quantile(x, 0.95, method="inverted_cdf")),
-    ),
+    "max_decel_p95_mps2": ("max_decel_mps2", "max decel p95 [m/s²]", _quantile(0.95)),
     "rms_jerk_mean_mps3": ("rms_jerk_mps3", "RMS jerk mean [m/s³]", np.mean),
     "mean_speed_mps": ("mean_speed_mps", "mean speed [m/s]", np.mean),
     "distance_mean_m": ("distance_m", "distance [m]", np.mean),
