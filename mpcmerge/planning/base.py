@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Protocol, runtime_checkable
+from typing import Protocol, TypeAlias, runtime_checkable
 
 import numpy as np
 
@@ -17,6 +19,7 @@ __all__ = [
     "PlanResult",
     "PlanStatus",
     "Planner",
+    "Predictions",
     "SurroundingVehicle",
     "VehicleState",
 ]
@@ -64,7 +67,7 @@ class VehicleState:
 
 @dataclass(frozen=True)
 class SurroundingVehicle:
-    """A vehicle the ADS perceives (here: the merging HDV)."""
+    """A vehicle the ADS perceives: a merging HDV, a leader, a follower or any other vehicle."""
 
     vehicle_id: int
     """Identifier."""
@@ -75,28 +78,71 @@ class SurroundingVehicle:
     length_m: float
     """Its length [m]."""
     in_ego_lane: bool
-    """Whether its centre has crossed into the ADS's lane (the merge happened)."""
+    """Whether its centre is in the ADS's lane (for a merging vehicle: the merge happened)."""
 
 
 @dataclass(frozen=True)
 class Observation:
-    """Everything a planner receives at one control step."""
+    """Everything a planner receives at one control step: the ADS and the scene around it.
+
+    Which perceived vehicles count (docs/planning.md, "Scenes"): those ahead in the ADS's lane
+    (leaders), those predicted to enter it within t_p not wholly behind the ADS (mergers), the
+    nearest one behind in the lane (the follower); the rest are kept for the metrics only.
+
+    Raises
+    ------
+    ConfigError
+        If two perceived vehicles have the same id (the message names it).
+    """
 
     t_s: float
     """Current time [s]."""
     ego: VehicleState
     """The ADS's own state."""
     others: tuple[SurroundingVehicle, ...] = ()
-    """Perceived vehicles; the first one is the merging HDV the planner reacts to."""
+    """Every perceived vehicle (none, one or many), ids unique. A single :class:`Prediction` given
+    to ``plan`` is the forecast of the first one."""
     ego_length_m: float = 4.6
     """The ADS's length [m]."""
     lane_boundary_d_m: float = 0.0
     """Lateral position of the right boundary of the ADS's lane [m] (the merge boundary)."""
+    lane_left_boundary_d_m: float = float("inf")
+    """Lateral position of the left boundary of the ADS's lane [m]: a forecast entering the band
+    ``[lane_boundary_d_m, lane_left_boundary_d_m)`` enters the lane. ``inf`` (the default, the
+    two-body replay): everything left of the right boundary is the ADS's lane."""
+
+    def __post_init__(self) -> None:
+        if len(self.others) > 1:
+            ids = [o.vehicle_id for o in self.others]
+            if len(set(ids)) != len(ids):
+                dup = next(i for i, n in Counter(ids).items() if n > 1)
+                raise ConfigError(
+                    f"Observation.others: vehicle id {dup} appears {ids.count(dup)} times; "
+                    "every perceived vehicle needs its own id"
+                )
+        if not self.lane_left_boundary_d_m > self.lane_boundary_d_m:
+            raise ConfigError(
+                f"Observation.lane_left_boundary_d_m={self.lane_left_boundary_d_m!r} must lie left of "
+                f"(be greater than) lane_boundary_d_m={self.lane_boundary_d_m!r}"
+            )
 
     @property
     def hdv(self) -> SurroundingVehicle | None:
-        """The merging HDV (``None`` when there is none)."""
+        """The first perceived vehicle (``None`` when there is none).
+
+        A single ``Prediction`` given to ``plan`` is for it (in the two-body replay, the HDV).
+        """
         return self.others[0] if self.others else None
+
+    def in_lane_band(self, d_m: np.ndarray | float) -> np.ndarray:
+        """Whether lateral positions ``d_m`` lie in the ADS's lane (``[right, left)``)."""
+        d = np.asarray(d_m, dtype=float)
+        return (d >= self.lane_boundary_d_m) & (d < self.lane_left_boundary_d_m)
+
+
+Predictions: TypeAlias = Prediction | Mapping[int, Prediction] | None
+"""What ``plan`` takes: one forecast per vehicle id, a single forecast (for ``others[0]``), or
+``None`` (no predictor: every vehicle at constant speed)."""
 
 
 @dataclass(frozen=True)
@@ -125,6 +171,16 @@ class PlanResult:
     braking_escalated: bool = False
     """The MPC solved this step with the maximum-braking bounds although the state is not RTA
     (comfort braking could not keep the headway; see ``MPCConfig.escalate_slack_m``)."""
+    critical_vehicle_id: int | None = None
+    """The vehicle whose own state is the scene's (the most severe); ``None`` when the scene
+    cruises."""
+    vehicle_states: Mapping[int, DrivingState] = field(default_factory=dict)
+    """The driving state of each leader and merger, by vehicle id (the scene's state is the most
+    severe: RTA > AIA > FOLLOW > CRUISE)."""
+    rear_limited: bool = False
+    """Maximum braking was not used although the state (RTA) or an escalation called for it: a
+    follower is close behind and braking at comfort limits still avoids the vehicle ahead
+    (``MPCConfig.rear_guard``)."""
 
 
 @runtime_checkable
@@ -138,6 +194,10 @@ class Planner(Protocol):
         """Forget the state carried between steps (start of a new episode)."""
         ...
 
-    def plan(self, observation: Observation, prediction: Prediction | None) -> PlanResult:
-        """Plan one step. ``prediction`` is the HDV's forecast, or ``None`` without a predictor."""
+    def plan(self, observation: Observation, prediction: Predictions) -> PlanResult:
+        """Plan one step.
+
+        ``prediction`` is a mapping vehicle id → forecast, a single forecast (for
+        ``observation.others[0]``), or ``None`` without a predictor.
+        """
         ...

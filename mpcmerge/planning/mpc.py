@@ -10,12 +10,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mpcmerge.exceptions import ConfigError
-from mpcmerge.planning.base import DrivingState, Observation, PlanResult, PlanStatus
+from mpcmerge.planning.base import DrivingState, Observation, PlanResult, PlanStatus, Predictions
 from mpcmerge.planning.model import jerk_integrator
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.qp import BIG, QPLayout, QPWeights, build_matrices, cost_vector
-from mpcmerge.planning.situation import Situation, assess
-from mpcmerge.prediction.base import Prediction
+from mpcmerge.planning.scene import Scene, SceneVehicle, assess_scene, future_on, predictions_by_id
+from mpcmerge.planning.situation import Situation
 
 __all__ = ["MPCConfig", "MPCPlanner", "QPData", "SolverFallbackWarning"]
 
@@ -50,6 +50,13 @@ class MPCConfig:
     this anywhere on the horizon (its slack), or that solve fails, the step is solved again with
     the bounds of maximum braking: a conflict predicted in advance that comfort braking cannot
     resolve gets hard braking now, not at the merge [m]. ``inf``: never."""
+    rear_guard: bool = True
+    """With a follower close behind (:attr:`rear_ttc_s`, or inside its own D_S), maximum braking
+    (RTA, or an escalation) is used only if braking at the comfort limits would run into a vehicle
+    ahead; otherwise the step keeps the comfort bounds and the soft headway row lets the plan
+    enter D_S (``PlanResult.rear_limited``). ``False``: the follower is ignored."""
+    rear_ttc_s: float = 3.0
+    """The follower is close when its time to collision with the ADS is below this [s]."""
     ttc_row: bool = False
     """Add the linear TTC row ``s + T* v ≤ ŝ_HDV − L + T* v̂_HDV`` (soft, with the same slack)."""
     ttc_time_s: float = 3.0
@@ -95,7 +102,15 @@ class MPCConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < (1 if name.endswith("max_iter") else 0):
                 raise ConfigError(f"MPCConfig.{name} must be a non-negative integer, got {value!r}")
-        for name in ("dt_s", "cruise_time_constant_s", "ttc_time_s", "eps_abs", "eps_rel", "refine_eps"):
+        for name in (
+            "dt_s",
+            "cruise_time_constant_s",
+            "ttc_time_s",
+            "eps_abs",
+            "eps_rel",
+            "refine_eps",
+            "rear_ttc_s",
+        ):
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise ConfigError(f"MPCConfig.{name} must be a positive finite number, got {value!r}")
@@ -122,6 +137,13 @@ class QPData:
     """Station the QP's positions are measured from (the ADS's at the step) [m]."""
     emergency_braking: bool = False
     """The bounds are those of maximum braking although the state is not RTA (escalated)."""
+    max_braking: bool = False
+    """The bounds are those of maximum braking (RTA, or escalated)."""
+    rear_limited: bool = False
+    """Maximum braking was called for but a close follower kept the comfort bounds
+    (:attr:`MPCConfig.rear_guard`)."""
+    scene: Scene | None = None
+    """The scene's decision (roles, each vehicle's state, the follower)."""
 
 
 class MPCPlanner:
@@ -144,6 +166,15 @@ class MPCPlanner:
     "Follow" references: ``v_ref = v̂_HDV`` and ``s + τ v = ŝ_HDV − L − D_f0`` (with τ = γ this is
     the gap D_f of eq. 16). The headway row ``s + ∂ v − ε ≤ ŝ_HDV − L − D_s0`` is the gap D_S of
     eq. 15, soft through ε ≥ 0. Without a prediction the HDV is extrapolated at constant speed.
+
+    **Scenes** (:mod:`mpcmerge.planning.scene`). The state is the scene's (the most severe over
+    leaders and mergers); every leader or merger whose own state is not CRUISE bounds the headway
+    row, each from its own entry step (all steps for a leader, from the predicted merge for a
+    merger in AIA) with its own length and margin, and the row's bound at step k is the lowest
+    of theirs. The references follow, at each step, the vehicle with the lowest target position.
+    Only ``q, l, u`` change: the QP and its factorisation are the same for any number of
+    vehicles. With a follower close behind (:attr:`MPCConfig.rear_guard`), maximum braking is
+    used only when braking at the comfort limits would run into a vehicle ahead.
 
     Every step returns a finite command within the actuator limits: if the solve fails (no
     solution — solved, solved-inaccurate, or an iterate at the iteration budget — passes the
@@ -209,16 +240,22 @@ class MPCPlanner:
                     f"available: {sorted(qpsolvers.available_solvers)} or 'osqp'"
                 )
         self._state: DrivingState | None = None
+        self._vehicle_states: dict[int, DrivingState] = {}
         self._warned = False
         self.n_fallbacks = 0
 
     # -- data of one step ------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget the driving state (start of a new episode); the factorisation is kept."""
+        """Forget the driving states (start of a new episode); the factorisation is kept."""
         self._state = None
+        self._vehicle_states = {}
 
-    def qp_data(self, obs: Observation, prediction: Prediction | None, *, emergency: bool = False) -> QPData:
+    def qp_data(self, obs: Observation, prediction: Predictions, *, emergency: bool = False) -> QPData:
         """The vectors ``q, l, u`` of the QP for this observation (pure: no solver involved).
+
+        ``prediction`` is a mapping vehicle id → forecast, one forecast (for ``obs.others[0]``) or
+        ``None`` (:func:`~mpcmerge.planning.scene.predictions_by_id`). The scene's decision
+        (:func:`~mpcmerge.planning.scene.assess_scene`) sets the data; see the class notes.
 
         ``emergency`` gives the acceleration and jerk lower bounds of maximum braking whatever the
         state (RTA has them anyway); :meth:`plan` uses it to escalate a comfort-limited plan.
@@ -226,35 +263,44 @@ class MPCPlanner:
         Raises
         ------
         ConfigError
-            If the data would have a lower bound above an upper bound (a bug guard: OSQP would
-            silently keep its old bounds).
+            On a bad forecast (an unknown vehicle id, a stale or empty forecast), or if the data
+            would have a lower bound above an upper bound (a bug guard: OSQP would silently keep
+            its old bounds).
         """
         cfg = self.config
         p = cfg.strategy
         lay = self.layout
-        sit = assess(obs, prediction, p, self._state)
+        scene = assess_scene(obs, predictions_by_id(obs, prediction), p, self._vehicle_states)
+        sit = scene.situation
         t_k = obs.t_s + self._t_rel
         ego = obs.ego
-        hdv = obs.hdv
-        # the HDV's future: the prediction, or constant speed from its current state
-        if hdv is not None and prediction is not None:
-            s_hat, _, v_hat = prediction.at(t_k)
-            margin = np.interp(t_k, prediction.t_s, prediction.s_margin_m) if cfg.use_margins else 0.0 * t_k
-        elif hdv is not None:
-            s_hat = hdv.state.s_m + hdv.state.v_mps * self._t_rel
-            v_hat = np.full_like(t_k, hdv.state.v_mps)
-            margin = np.zeros_like(t_k)
-        else:
-            s_hat = v_hat = margin = np.zeros_like(t_k)
-        half = 0.5 * ((hdv.length_m if hdv is not None else 0.0) + obs.ego_length_m)
         # positions are relative to the ADS's current station: the QP's numbers stay small
         origin = ego.s_m
-        lead_rear = s_hat - half - origin
-        # references
-        follow = sit.state in (DrivingState.FOLLOW, DrivingState.RTA, DrivingState.AIA)
-        if follow and hdv is not None:
-            v_ref = np.clip(v_hat, 0.0, p.v_max_mps)
-            y_ref = lead_rear - p.d_f0_m
+        active_vehicles = scene.active  # leaders and mergers whose own state is not CRUISE
+        # each one's predicted rear (relative), speed, margin and the steps its bound holds
+        rears, speeds, margins, actives = [], [], [], []
+        for sv in active_vehicles:
+            s_hat, v_hat, margin = self._future(sv, t_k)
+            half = 0.5 * (sv.vehicle.length_m + obs.ego_length_m)
+            rears.append(s_hat - half - origin)
+            speeds.append(v_hat)
+            margins.append(margin)
+            if sv.situation.state is DrivingState.AIA:
+                actives.append(t_k >= sv.situation.t_merge_s - 1e-9)
+            else:
+                actives.append(np.ones_like(t_k, bool))
+        # references: follow the vehicle whose target position is the lowest at each step (the
+        # one that binds); cruise towards v_C when no vehicle calls for more than cruising
+        if active_vehicles:
+            if len(rears) == 1:
+                y_ref = rears[0] - p.d_f0_m
+                v_ref = np.clip(speeds[0], 0.0, p.v_max_mps)
+            else:
+                targets = np.stack(rears) - p.d_f0_m  # (n_vehicles, N)
+                binding = np.argmin(targets, axis=0)
+                cols = np.arange(lay.n_steps)
+                y_ref = targets[binding, cols]
+                v_ref = np.clip(np.stack(speeds)[binding, cols], 0.0, p.v_max_mps)
         else:
             tc = cfg.cruise_time_constant_s
             decay = np.exp(-self._t_rel / tc)
@@ -275,22 +321,51 @@ class MPCPlanner:
         lower[st + 1 : st + 3 * lay.n_steps : 3] = np.minimum(0.0, v_floor - 1e-3)
         upper[st + 1 : st + 3 * lay.n_steps : 3] = p.v_max_mps
         lower[lay.rows_eps] = 0.0
-        if hdv is not None and sit.state is not DrivingState.CRUISE:
-            active = t_k >= sit.t_merge_s - 1e-9 if sit.state is DrivingState.AIA else np.ones_like(t_k, bool)
-            ub = lead_rear - p.d_s0_m - cfg.headway_buffer_m - margin
-            upper[lay.rows_headway] = np.where(active, ub, BIG)
+        forced = emergency
+        rear_limited = False
+        if active_vehicles:
+            # the headway row's bound at step k: the lowest over the vehicles active at k (its
+            # left-hand side s_k + ∂ v_k − ε_k is the same for all, so the minimum is exact)
+            bounds = [
+                np.where(a, rear - p.d_s0_m - cfg.headway_buffer_m - m, BIG)
+                for rear, m, a in zip(rears, margins, actives, strict=True)
+            ]
+            active = actives[0] if len(actives) == 1 else np.logical_or.reduce(actives)
+            upper[lay.rows_headway] = bounds[0] if len(bounds) == 1 else np.minimum.reduce(bounds)
             if lay.with_ttc_row:
-                ub_ttc = lead_rear + cfg.ttc_time_s * v_hat - margin
-                upper[lay.rows_ttc] = np.where(active, ub_ttc, BIG)
+                ttc_bounds = [
+                    np.where(a, rear + cfg.ttc_time_s * v - m, BIG)
+                    for rear, v, m, a in zip(rears, speeds, margins, actives, strict=True)
+                ]
+                upper[lay.rows_ttc] = ttc_bounds[0] if len(ttc_bounds) == 1 else np.minimum.reduce(ttc_bounds)
             # escalation before the solve: if even braking at the comfort limits from now on
             # cannot keep the headway rows, plan with the maximum-braking bounds at once
+            comfort_path = None
             if not emergency and sit.state is not DrivingState.RTA and np.isfinite(cfg.escalate_slack_m):
-                s_c, v_c = self._braking_path(
+                comfort_path = self._braking_path(
                     ego.v_mps, ego.a_mps2, -p.a_comfort_mps2, -p.jerk_max_mps3, j_hi
                 )
+                s_c, v_c = comfort_path
                 excess = s_c + p.ds_coef_s * v_c - upper[lay.rows_headway]
                 emergency = bool(np.any(active & (excess > cfg.escalate_slack_m)))
-        rta = sit.state is DrivingState.RTA or emergency
+            # a follower close behind: no maximum braking unless braking at comfort limits would
+            # run into a vehicle ahead (the headway row stays, soft: the plan may enter D_S)
+            if (
+                not forced
+                and cfg.rear_guard
+                and (sit.state is DrivingState.RTA or emergency)
+                and self._follower_close(scene)
+            ):
+                if comfort_path is None:
+                    comfort_path = self._braking_path(
+                        ego.v_mps, ego.a_mps2, -p.a_comfort_mps2, -p.jerk_max_mps3, j_hi
+                    )
+                contact = np.minimum.reduce(
+                    [np.where(a, rear - m, BIG) for rear, m, a in zip(rears, margins, actives, strict=True)]
+                )
+                if np.all(comfort_path[0] <= contact - cfg.headway_buffer_m):
+                    rear_limited, emergency = True, False
+        rta = (sit.state is DrivingState.RTA and not rear_limited) or emergency
         a_lo = -(p.a_d_mps2 if rta else p.a_comfort_mps2)
         j_lo = -(p.jerk_emergency_mps3 if rta else p.jerk_max_mps3)
         # reachability guard: bounds the jerk limits cannot reach from a_0 in k steps are relaxed
@@ -311,6 +386,35 @@ class MPCPlanner:
             situation=sit,
             origin_s_m=origin,
             emergency_braking=rta and sit.state is not DrivingState.RTA,
+            max_braking=rta,
+            rear_limited=rear_limited,
+            scene=scene,
+        )
+
+    def _future(self, sv: SceneVehicle, t_k: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A vehicle's predicted station, speed and station margin on the QP's steps.
+
+        Its forecast (extended past its end by :func:`~mpcmerge.planning.scene.future_on`), or
+        constant speed from its current state with zero margin.
+        """
+        pred = sv.prediction
+        if pred is not None:
+            s_hat, v_hat, margin = future_on(pred, t_k)
+            return s_hat, v_hat, margin if self.config.use_margins else 0.0 * t_k
+        state = sv.vehicle.state
+        return state.s_m + state.v_mps * self._t_rel, np.full_like(t_k, state.v_mps), np.zeros_like(t_k)
+
+    def _follower_close(self, scene: Scene) -> bool:
+        """Whether the scene's follower is close.
+
+        Close: its TTC to the ADS below ``rear_ttc_s``, or its gap below its own safety distance
+        D_S (eq. 15 at its speed).
+        """
+        f = scene.follower
+        if f is None:
+            return False
+        return scene.rear_ttc_s < self.config.rear_ttc_s or scene.rear_gap_m < self.config.strategy.d_s(
+            f.state.v_mps
         )
 
     def _braking_path(
@@ -436,8 +540,17 @@ class MPCPlanner:
         tol = 0.05 + 10.0 * cfg.eps_rel * scale
         return bool(np.all(az <= data.upper + tol) and np.all(az >= data.lower - tol))
 
-    def plan(self, observation: Observation, prediction: Prediction | None) -> PlanResult:
-        """Plan one step: update the QP data, warm-start, solve, check, command ``a_1``."""
+    def plan(self, observation: Observation, prediction: Predictions) -> PlanResult:
+        """Plan one step: update the QP data, warm-start, solve, check, command ``a_1``.
+
+        ``prediction``: a mapping vehicle id → forecast, one forecast (for
+        ``observation.others[0]``) or ``None`` (every vehicle at constant speed).
+
+        Raises
+        ------
+        ConfigError
+            On a bad forecast (see :meth:`qp_data`); a failed solve is never raised (fallback).
+        """
         t0 = time.perf_counter()
         cfg = self.config
         p = cfg.strategy
@@ -453,12 +566,12 @@ class MPCPlanner:
             or float(np.max(z[lay.eps(1) : lay.eps(lay.n_steps) + 1])) > cfg.escalate_slack_m
         )
         if (
-            needs_slack
-            and not data.emergency_braking
-            and data.situation.state is not DrivingState.RTA
+            not data.max_braking
             and np.isfinite(cfg.escalate_slack_m)
+            and (not feasible or z is None or (needs_slack and not data.rear_limited))
         ):
-            # the same decision (qp_data reads the previous state, not this step's), harder braking
+            # the same decision (qp_data reads the previous states, not this step's), harder
+            # braking; a plan kept at comfort for a close follower is expected to use slack
             hard = self.qp_data(observation, prediction, emergency=True)
             t_hard = time.perf_counter()
             z2, status2, more, feasible2 = self._solve_checked(hard)
@@ -467,6 +580,9 @@ class MPCPlanner:
             if feasible2:
                 data, z, status, feasible, escalated = hard, z2, status2, True, True
         self._state = data.situation.state
+        scene = data.scene
+        assert scene is not None
+        self._vehicle_states = scene.vehicle_states
         if feasible:
             assert z is not None
             a_cmd = float(z[lay.a(1)])
@@ -503,4 +619,7 @@ class MPCPlanner:
             planned_v_mps=planned_v,
             iterations=iters,
             braking_escalated=escalated,
+            critical_vehicle_id=scene.critical_id,
+            vehicle_states=self._vehicle_states,
+            rear_limited=data.rear_limited,
         )

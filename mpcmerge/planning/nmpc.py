@@ -70,11 +70,18 @@ import numpy as np
 import scipy.sparse as sp
 
 from mpcmerge.exceptions import ConfigError
-from mpcmerge.planning.base import DrivingState, Observation, PlanResult, PlanStatus, VehicleState
+from mpcmerge.planning.base import (
+    DrivingState,
+    Observation,
+    PlanResult,
+    PlanStatus,
+    Predictions,
+    VehicleState,
+)
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, QPData, SolverFallbackWarning
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.qp import BIG
-from mpcmerge.prediction.base import Prediction
+from mpcmerge.planning.scene import future_on
 
 __all__ = ["NMPCConfig", "NMPCReference", "NMPCSolution", "TTCData"]
 
@@ -284,6 +291,7 @@ class NMPCReference:
         except RuntimeError as exc:
             raise ConfigError(f"NMPCReference: IPOPT rejected the options ({exc})") from exc
         self._state: DrivingState | None = None
+        self._vehicle_states: dict[int, DrivingState] = {}
         self._last: NMPCSolution | None = None
         self._warned = False
         self.n_fallbacks = 0
@@ -303,15 +311,17 @@ class NMPCReference:
     def reset(self) -> None:
         """Forget the driving state and the warm start (start of a new episode)."""
         self._state = None
+        self._vehicle_states = {}
         self._last = None
         self.qp.reset()
 
-    def qp_data(self, obs: Observation, prediction: Prediction | None, *, emergency: bool = False) -> QPData:
+    def qp_data(self, obs: Observation, prediction: Predictions, *, emergency: bool = False) -> QPData:
         """The QP planner's data for this step, with this planner's driving state (its hysteresis)."""
         self.qp._state = self._state
+        self.qp._vehicle_states = self._vehicle_states
         return self.qp.qp_data(obs, prediction, emergency=emergency)
 
-    def ttc_data(self, obs: Observation, prediction: Prediction | None, data: QPData) -> TTCData:
+    def ttc_data(self, obs: Observation, prediction: Predictions, data: QPData) -> TTCData:
         """Predicted gaps and HDV speeds of the TTC constraint for the step of ``data``.
 
         The active steps are those of the QP's headway row; the gap is read back from its bound
@@ -322,13 +332,15 @@ class NMPCReference:
         ub = data.upper[lay.rows_headway]
         active = ub < _INF_BOUND
         gap = np.where(active, ub + cfg.strategy.d_s0_m + cfg.headway_buffer_m, 0.0)
-        hdv = obs.hdv
-        if hdv is not None and prediction is not None:
-            _, _, v_hat = prediction.at(obs.t_s + self._t_rel)
-        elif hdv is not None:
-            v_hat = np.full(lay.n_steps, hdv.state.v_mps)
+        # the speed of the vehicle that decided the state (a scene's critical vehicle; this
+        # reference has one TTC row, so other vehicles enter through the headway bound only)
+        critical = data.scene.critical if data.scene is not None else None
+        if critical is not None and critical.prediction is not None:
+            _, v_hat, _ = future_on(critical.prediction, obs.t_s + self._t_rel)
+        elif critical is not None:
+            v_hat = np.full(lay.n_steps, critical.vehicle.state.v_mps)
         else:
-            v_hat = np.zeros(lay.n_steps)
+            v_hat = np.zeros(lay.n_steps)  # no headway row is active: the TTC row is not either
         return TTCData(gap_m=gap, v_hdv_mps=np.asarray(v_hat, dtype=float), active=active)
 
     def ttc_residual(self, z: np.ndarray, ttc: TTCData) -> np.ndarray:
@@ -473,7 +485,7 @@ class NMPCReference:
             return bool(np.all(residual[ttc.active] >= -(0.05 + smooth_gap)))
         return True
 
-    def plan(self, observation: Observation, prediction: Prediction | None) -> PlanResult:
+    def plan(self, observation: Observation, prediction: Predictions) -> PlanResult:
         """Plan one step as :meth:`MPCPlanner.plan` does, with IPOPT on the reference problem.
 
         The same decision, the same escalation to the maximum-braking bounds when the plan needs
@@ -488,13 +500,8 @@ class NMPCReference:
         sol = self.solve(data, ttc, warm=self._last)
         solve_s, iters = sol.solve_time_s, sol.iterations
         escalated = data.emergency_braking  # escalated before the solve (comfort braking cannot hold)
-        needs_slack = sol.z is None or sol.max_slack_m > mpc.escalate_slack_m
-        if (
-            needs_slack
-            and not data.emergency_braking
-            and data.situation.state is not DrivingState.RTA
-            and np.isfinite(mpc.escalate_slack_m)
-        ):
+        needs_slack = sol.max_slack_m > mpc.escalate_slack_m and not data.rear_limited
+        if not data.max_braking and np.isfinite(mpc.escalate_slack_m) and (sol.z is None or needs_slack):
             hard = self.qp_data(observation, prediction, emergency=True)
             ttc_hard = self.ttc_data(observation, prediction, hard)
             sol_hard = self.solve(hard, ttc_hard, warm=self._last)
@@ -503,6 +510,8 @@ class NMPCReference:
             if sol_hard.z is not None:
                 data, sol, escalated = hard, sol_hard, True
         self._state = data.situation.state
+        if data.scene is not None:
+            self._vehicle_states = data.scene.vehicle_states
         self._last = sol if sol.z is not None else None
         lay = self.layout
         if sol.z is not None:
@@ -540,6 +549,9 @@ class NMPCReference:
             planned_v_mps=planned_v,
             iterations=iters,
             braking_escalated=escalated,
+            critical_vehicle_id=data.scene.critical_id if data.scene is not None else None,
+            vehicle_states=self._vehicle_states,
+            rear_limited=data.rear_limited,
         )
 
 

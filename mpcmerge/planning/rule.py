@@ -6,9 +6,17 @@ import time
 
 import numpy as np
 
-from mpcmerge.planning.base import DrivingState, Observation, PlanResult, PlanStatus
+from mpcmerge.planning.base import (
+    DrivingState,
+    Observation,
+    PlanResult,
+    PlanStatus,
+    Predictions,
+    SurroundingVehicle,
+)
 from mpcmerge.planning.params import StrategyParams
-from mpcmerge.planning.situation import Situation, assess
+from mpcmerge.planning.scene import Scene, assess_scene, future_on, predictions_by_id
+from mpcmerge.planning.situation import Situation
 from mpcmerge.prediction.base import Prediction
 
 __all__ = ["RuleBasedPlanner"]
@@ -40,6 +48,11 @@ class RuleBasedPlanner:
 
     The command is ``a = k (v_ref − v)``, limited to ``[−a_d, a_max]`` in RTA and
     ``[−a_comfort, a_max]`` otherwise, and to the jerk limits over one interval.
+
+    **Scenes** (:mod:`mpcmerge.planning.scene`): the state is the scene's (the most severe over
+    leaders and mergers), and ``v_ref`` is the lowest of the references of the vehicles whose own
+    state is not CRUISE (each by its own state's law; RTA's ramp starts when the scene enters RTA).
+    The law is the paper's: it does not look at the follower.
     """
 
     name = "rule"
@@ -48,18 +61,30 @@ class RuleBasedPlanner:
         self.params = params or StrategyParams()
         self.dt_s = float(dt_s)
         self._state: DrivingState | None = None
+        self._vehicle_states: dict[int, DrivingState] = {}
         self._rta_start: tuple[float, float] | None = None  # (t0, v0)
 
     def reset(self) -> None:
-        """Forget the driving state and the RTA start (start of a new episode)."""
+        """Forget the driving states and the RTA start (start of a new episode)."""
         self._state = None
+        self._vehicle_states = {}
         self._rta_start = None
 
-    def reference_speed(self, obs: Observation, prediction: Prediction | None, sit: Situation) -> float:
-        """The reference velocity v_ADS(t) of the step's driving state [m/s]."""
+    def reference_speed(
+        self,
+        obs: Observation,
+        prediction: Prediction | None,
+        sit: Situation,
+        vehicle: SurroundingVehicle | None = None,
+    ) -> float:
+        """The reference velocity v_ADS(t) of a driving state [m/s].
+
+        ``sit`` is the decision for ``vehicle`` (default ``obs.others[0]``), ``prediction`` its
+        forecast.
+        """
         p = self.params
         v = obs.ego.v_mps
-        hdv = obs.hdv
+        hdv = obs.hdv if vehicle is None else vehicle
         if sit.state is DrivingState.CRUISE or hdv is None:
             return p.v_cruise_mps
         if sit.state is DrivingState.FOLLOW:
@@ -73,21 +98,42 @@ class RuleBasedPlanner:
         horizon = min(p.prediction_horizon_s, max(sit.t_merge_s - obs.t_s, 1.0))
         if prediction is not None:
             grid = obs.t_s + np.linspace(0.0, horizon, 51)
-            _, _, v_hat = prediction.at(grid)
+            _, v_hat, _ = future_on(prediction, grid)
             mean_v = float(np.mean(v_hat))
         else:  # pragma: no cover - AIA needs a prediction
             mean_v = hdv.state.v_mps
         return mean_v - (p.d_f(v) - sit.gap_m) / horizon
 
-    def plan(self, observation: Observation, prediction: Prediction | None) -> PlanResult:
-        """Plan one step (see the class notes)."""
+    def scene_reference_speed(self, obs: Observation, scene: Scene) -> float:
+        """The most restrictive reference of a scene [m/s].
+
+        The lowest over the vehicles whose own state is not CRUISE (``v_C`` when there is none).
+        """
+        active = scene.active
+        if not active:
+            return self.params.v_cruise_mps
+        return min(self.reference_speed(obs, sv.prediction, sv.situation, sv.vehicle) for sv in active)
+
+    def plan(self, observation: Observation, prediction: Predictions) -> PlanResult:
+        """Plan one step (see the class notes).
+
+        ``prediction``: a mapping vehicle id → forecast, one forecast (for
+        ``observation.others[0]``) or ``None``.
+
+        Raises
+        ------
+        ConfigError
+            On a bad forecast (an unknown vehicle id, a stale or empty forecast).
+        """
         t0 = time.perf_counter()
         p = self.params
-        sit = assess(observation, prediction, p, self._state)
+        scene = assess_scene(observation, predictions_by_id(observation, prediction), p, self._vehicle_states)
+        sit = scene.situation
         if sit.state is not DrivingState.RTA:
             self._rta_start = None
-        v_ref = self.reference_speed(observation, prediction, sit)
+        v_ref = self.scene_reference_speed(observation, scene)
         self._state = sit.state
+        self._vehicle_states = scene.vehicle_states
         v, a = observation.ego.v_mps, observation.ego.a_mps2
         rta = sit.state is DrivingState.RTA
         a_lo = -(p.a_d_mps2 if rta else p.a_comfort_mps2)
@@ -106,4 +152,6 @@ class RuleBasedPlanner:
             solve_time_s=time.perf_counter() - t0,
             step_time_s=time.perf_counter() - t0,
             v_ref_mps=float(v_ref),
+            critical_vehicle_id=scene.critical_id,
+            vehicle_states=self._vehicle_states,
         )

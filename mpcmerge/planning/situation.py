@@ -6,11 +6,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mpcmerge.planning.base import DrivingState, Observation
+from mpcmerge.planning.base import DrivingState, Observation, SurroundingVehicle
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.prediction.base import Prediction
 
-__all__ = ["Situation", "assess", "gap_m"]
+__all__ = ["Situation", "assess", "assess_vehicle", "gap_m", "predicted_merge_time"]
 
 
 @dataclass(frozen=True)
@@ -20,11 +20,12 @@ class Situation:
     state: DrivingState
     """The driving state."""
     gap_m: float
-    """ΔD: bumper-to-bumper distance from the ADS's front to the HDV's rear now [m] (``inf`` without HDV)."""
+    """ΔD: bumper-to-bumper distance from the ADS's front to the vehicle's rear now [m] (``inf``
+    without a vehicle)."""
     merged: bool
-    """Whether the HDV's centre is in the ADS's lane."""
+    """Whether the vehicle's centre is in the ADS's lane."""
     t_merge_s: float
-    """Time the HDV entered (or is predicted to enter) the lane [s]; ``inf`` if not within t_p."""
+    """Time the vehicle entered (or is predicted to enter) the lane [s]; ``inf`` if not within t_p."""
     predicted_gap_at_merge_m: float
     """ΔD at ``t_merge_s`` if the ADS kept its speed (``inf`` if no merge is predicted)."""
 
@@ -35,10 +36,21 @@ def gap_m(s_lead: float, s_ego: float, length_lead: float, length_ego: float) ->
 
 
 def predicted_merge_time(
-    prediction: Prediction, boundary_d_m: float, t_now: float, horizon_s: float
+    prediction: Prediction,
+    boundary_d_m: float,
+    t_now: float,
+    horizon_s: float,
+    left_boundary_d_m: float = float("inf"),
 ) -> float:
-    """First predicted time within ``horizon_s`` at which the centre is left of the boundary (inf if none)."""
-    inside = (prediction.d_m >= boundary_d_m) & (prediction.t_s <= t_now + horizon_s + 1e-9)
+    """First predicted time within ``horizon_s`` at which the centre is in the lane (inf if none).
+
+    The lane is ``[boundary_d_m, left_boundary_d_m)``; with the default ``inf`` everything left of
+    the boundary (the two-body replay).
+    """
+    d = prediction.d_m
+    inside = (d >= boundary_d_m) & (prediction.t_s <= t_now + horizon_s + 1e-9)
+    if left_boundary_d_m != float("inf"):
+        inside &= d < left_boundary_d_m
     if not inside.any():
         return float("inf")
     return float(prediction.t_s[int(np.argmax(inside))])
@@ -50,9 +62,26 @@ def assess(
     params: StrategyParams,
     previous: DrivingState | None,
 ) -> Situation:
-    """Decide the driving state (eqs. 13–19 and Fig. 6).
+    """Decide the driving state for ``obs.others[0]`` (the HDV of the two-body replay).
 
-    * No HDV, or an HDV wholly behind the ADS (gap below −(L_HDV + L_ADS)): CRUISE.
+    The one-vehicle form of :func:`assess_vehicle`, which documents the rules; no vehicle: CRUISE.
+    """
+    return assess_vehicle(obs, obs.hdv, prediction, params, previous)
+
+
+def assess_vehicle(
+    obs: Observation,
+    hdv: SurroundingVehicle | None,
+    prediction: Prediction | None,
+    params: StrategyParams,
+    previous: DrivingState | None,
+) -> Situation:
+    """Decide the driving state the ADS would have for one vehicle ``hdv`` (eqs. 13–19, Fig. 6).
+
+    ``previous`` is the state the planner had for that vehicle at the last step (AIA's
+    hysteresis). A scene runs this for each of its vehicles (:mod:`mpcmerge.planning.scene`).
+
+    * No vehicle, or a vehicle wholly behind the ADS (gap below −(L_HDV + L_ADS)): CRUISE.
     * HDV in the ADS's lane: ΔD > D_C → CRUISE; D_S < ΔD ≤ D_C → FOLLOW; ΔD ≤ D_S → RTA. Avoidance
       in advance acts before the merge; an HDV that is in the lane and inside D_S needs real-time
       avoidance whatever was predicted (the paper's Scenario 2 keeps "AIA" until the gap reaches
@@ -65,7 +94,6 @@ def assess(
     The distances use the ADS speed of the previous step, as eqs. 13, 15 and 16 (``v_ADS(t-1)``);
     the observation's speed is that speed.
     """
-    hdv = obs.hdv
     inf = float("inf")
     if hdv is None:
         return Situation(DrivingState.CRUISE, inf, False, inf, inf)
@@ -84,7 +112,9 @@ def assess(
         return Situation(state, gap, True, obs.t_s, gap)
     if prediction is None:
         return Situation(DrivingState.CRUISE, gap, False, inf, inf)
-    t_m = predicted_merge_time(prediction, obs.lane_boundary_d_m, obs.t_s, params.prediction_horizon_s)
+    t_m = predicted_merge_time(
+        prediction, obs.lane_boundary_d_m, obs.t_s, params.prediction_horizon_s, obs.lane_left_boundary_d_m
+    )
     if not np.isfinite(t_m):
         return Situation(DrivingState.CRUISE, gap, False, inf, inf)
     s_hdv_m, _, _ = prediction.at(t_m)

@@ -265,8 +265,13 @@ class WindowPredictor(abc.ABC):
         *,
         dt_s: float = 0.1,
         p_aggressive: Sequence[float | None] | None = None,
+        vehicle_ids: Sequence[int | None] | None = None,
     ) -> list[Prediction]:
-        """:meth:`predict_batch` from ``(t_s, states)`` arrays (see :meth:`predict_arrays`)."""
+        """:meth:`predict_batch` from ``(t_s, states)`` arrays (see :meth:`predict_arrays`).
+
+        ``vehicle_ids`` (one per history) is accepted for the protocol's batch form and unused: a
+        window predictor needs only the states.
+        """
         span = self.input_step_s * (self.window_steps - 1)
         arrays = []
         for t_s, states in histories:

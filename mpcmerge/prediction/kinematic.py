@@ -8,6 +8,8 @@ training pipeline like those of the learned models.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import pandas as pd
 
@@ -257,6 +259,35 @@ class OraclePredictor:
         t = np.asarray(t_s, dtype=float)
         check_states(t[-1:], np.asarray(states)[-1:], first_row=len(t) - 1)
         return self._future(vehicle_id, float(t[-1]), horizon_s, dt_s, p_aggressive)
+
+    def predict_arrays_batch(
+        self,
+        histories: Sequence[tuple[np.ndarray, np.ndarray]],
+        horizon_s: float,
+        *,
+        dt_s: float = 0.1,
+        p_aggressive: Sequence[float | None] | None = None,
+        vehicle_ids: Sequence[int | None] | None = None,
+    ) -> list[Prediction]:
+        """:meth:`predict_arrays` of several vehicles (``vehicle_ids``: one id per history).
+
+        Raises
+        ------
+        ConfigError
+            If the lists disagree in length, or as :meth:`predict_arrays`.
+        """
+        n = len(histories)
+        ps = list(p_aggressive) if p_aggressive is not None else [None] * n
+        ids = list(vehicle_ids) if vehicle_ids is not None else [None] * n
+        if len(ps) != n or len(ids) != n:
+            raise ConfigError(
+                f"OraclePredictor.predict_arrays_batch: {n} histories, {len(ps)} style probabilities, "
+                f"{len(ids)} vehicle ids"
+            )
+        return [
+            self.predict_arrays(t, x, horizon_s, dt_s=dt_s, p_aggressive=p, vehicle_id=vid)
+            for (t, x), p, vid in zip(histories, ps, ids, strict=True)
+        ]
 
     def _future(
         self, vid: int | None, t_now: float, horizon_s: float, dt_s: float, p_aggressive: float | None

@@ -315,7 +315,7 @@ class RefreshingPredictor:
     ) -> list[Prediction]:
         batch = getattr(self.predictor, "predict_arrays_batch", None)
         if batch is not None:
-            out: list[Prediction] = batch(histories, horizon_s, dt_s=dt_s, p_aggressive=ps)
+            out: list[Prediction] = batch(histories, horizon_s, dt_s=dt_s, p_aggressive=ps, vehicle_ids=ids)
             return out
         single = self.predictor.predict_arrays  # type: ignore[attr-defined]  # checked in __init__
         return [

@@ -1,0 +1,289 @@
+"""Scenes: every perceived vehicle, its role and its own driving state, and the scene's state.
+
+Both planners plan against a *scene* (docs/planning.md, "Scenes"):
+
+* **Roles.** A vehicle whose centre is in the ADS's lane is a **leader** unless it is wholly
+  behind the ADS (gap below −(L + L_ADS)); the nearest such vehicle behind is the **follower**
+  (rear-end risk, no headway row). A vehicle outside the lane with a forecast that enters the lane
+  band within t_p, not wholly behind the ADS at that time, is a **merger**. Every other vehicle
+  (other lanes, further followers, vehicles without a forecast that are not in the lane) is
+  **other**: perceived, kept for the metrics, not planned against.
+* **States.** The four-state decision (:func:`~mpcmerge.planning.situation.assess_vehicle`) runs
+  for each leader and merger with that vehicle's own previous state (AIA's hysteresis). The
+  scene's state is the most severe, RTA > AIA > FOLLOW > CRUISE; the vehicle that has it is the
+  **critical** one (ties: the smallest gap, for AIA the smallest predicted gap at the merge).
+  A cruising scene has no critical vehicle.
+* **Forecasts.** ``plan`` takes a mapping vehicle id → :class:`Prediction`, one
+  :class:`Prediction` (for ``others[0]``, as before scenes) or ``None``. A vehicle without a
+  forecast moves at constant speed and keeps its lateral offset. A forecast that ends before a
+  time asked of it is extended at constant speed from its last step, its margin growing at
+  :data:`EXTENSION_MARGIN_RATE_MPS` or at the forecast's own mean growth rate if larger
+  (:func:`future_on`); it is never held still.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from mpcmerge.exceptions import ConfigError
+from mpcmerge.planning.base import DrivingState, Observation, Predictions, SurroundingVehicle
+from mpcmerge.planning.params import StrategyParams
+from mpcmerge.planning.situation import Situation, assess_vehicle, gap_m
+from mpcmerge.prediction.base import Prediction
+
+__all__ = [
+    "EXTENSION_MARGIN_RATE_MPS",
+    "SEVERITY",
+    "Role",
+    "Scene",
+    "SceneVehicle",
+    "assess_scene",
+    "future_on",
+    "predictions_by_id",
+]
+
+EXTENSION_MARGIN_RATE_MPS = 0.5
+"""Least growth of a forecast's margin past its last step [m/s] (a speed error of 0.5 m/s)."""
+
+SEVERITY: dict[DrivingState, int] = {
+    DrivingState.CRUISE: 0,
+    DrivingState.FOLLOW: 1,
+    DrivingState.AIA: 2,
+    DrivingState.RTA: 3,
+}
+"""Order of the driving states for the scene's state (the most severe wins)."""
+
+_NO_VEHICLE = Situation(DrivingState.CRUISE, float("inf"), False, float("inf"), float("inf"))
+
+
+class Role(StrEnum):
+    """What a perceived vehicle is to the ADS (module docstring)."""
+
+    LEADER = "leader"
+    """Ahead in the ADS's lane (not wholly behind it)."""
+    MERGER = "merger"
+    """Predicted to enter the ADS's lane within t_p, not wholly behind the ADS."""
+    FOLLOWER = "follower"
+    """The nearest vehicle wholly behind the ADS in its lane."""
+    OTHER = "other"
+    """Anything else: kept for the metrics only."""
+
+
+@dataclass(frozen=True)
+class SceneVehicle:
+    """A leader or merger with its own decision."""
+
+    vehicle: SurroundingVehicle
+    """The perceived vehicle."""
+    role: Role
+    """``LEADER`` or ``MERGER``."""
+    situation: Situation
+    """The four-state decision for this vehicle alone."""
+    prediction: Prediction | None
+    """Its forecast (``None``: constant speed)."""
+
+    @property
+    def key_gap_m(self) -> float:
+        """The gap that orders vehicles of equal severity [m].
+
+        The predicted gap at the merge in AIA, else the current gap.
+        """
+        sit = self.situation
+        return sit.predicted_gap_at_merge_m if sit.state is DrivingState.AIA else sit.gap_m
+
+
+@dataclass(frozen=True)
+class Scene:
+    """The decision of one step over every perceived vehicle."""
+
+    state: DrivingState
+    """The scene's driving state (the most severe of its vehicles')."""
+    critical: SceneVehicle | None
+    """The vehicle that decided the state (``None`` when the scene cruises)."""
+    relevant: tuple[SceneVehicle, ...]
+    """Leaders and mergers, in the order of ``Observation.others``."""
+    roles: dict[int, Role] = field(default_factory=dict)
+    """Every perceived vehicle's role, by id."""
+    follower: SurroundingVehicle | None = None
+    """The nearest vehicle wholly behind the ADS in its lane."""
+    rear_gap_m: float = float("inf")
+    """Bumper-to-bumper gap from the follower's front to the ADS's rear [m]."""
+    rear_ttc_s: float = float("inf")
+    """The follower's time to collision with the ADS at constant speeds [s] (``inf``: not closing)."""
+
+    @property
+    def situation(self) -> Situation:
+        """The critical vehicle's decision (a cruising one without vehicles if none)."""
+        return self.critical.situation if self.critical is not None else _NO_VEHICLE
+
+    @property
+    def critical_id(self) -> int | None:
+        """Id of the critical vehicle."""
+        return self.critical.vehicle.vehicle_id if self.critical is not None else None
+
+    @property
+    def vehicle_states(self) -> dict[int, DrivingState]:
+        """Each leader's and merger's own state, by id."""
+        return {sv.vehicle.vehicle_id: sv.situation.state for sv in self.relevant}
+
+    @property
+    def active(self) -> tuple[SceneVehicle, ...]:
+        """The relevant vehicles the plan reacts to: those whose own state is not CRUISE."""
+        return tuple(sv for sv in self.relevant if sv.situation.state is not DrivingState.CRUISE)
+
+
+def predictions_by_id(observation: Observation, predictions: Predictions) -> dict[int, Prediction]:
+    """The forecasts of a step as a mapping vehicle id → :class:`Prediction`, checked.
+
+    A single :class:`Prediction` is the forecast of ``observation.others[0]`` (ignored when
+    nothing is perceived, as before scenes); ``None`` gives no forecast.
+
+    Raises
+    ------
+    ConfigError
+        For a forecast of an id that is not in ``observation.others``, a forecast that is not a
+        :class:`Prediction` or has no step, or one whose first time lies before the observation's
+        time (stale); the message names the vehicle.
+    """
+    if predictions is None:
+        return {}
+    if isinstance(predictions, Prediction):
+        if not observation.others:
+            return {}
+        out = {observation.others[0].vehicle_id: predictions}
+    elif isinstance(predictions, Mapping):
+        out = dict(predictions)
+        ids = {o.vehicle_id for o in observation.others}
+        unknown = [vid for vid in out if vid not in ids]
+        if unknown:
+            raise ConfigError(
+                f"plan: a prediction for vehicle {unknown[0]!r}, which is not in Observation.others "
+                f"(ids {sorted(ids)}); forecast only perceived vehicles"
+            )
+    else:
+        raise ConfigError(
+            f"plan: predictions must be a Prediction, a mapping vehicle id -> Prediction or None, "
+            f"got {type(predictions).__name__}"
+        )
+    t_now = observation.t_s
+    for vid, pred in out.items():
+        if not isinstance(pred, Prediction):
+            raise ConfigError(
+                f"plan: the prediction for vehicle {vid!r} is a {type(pred).__name__}, not a Prediction"
+            )
+        if len(pred.t_s) == 0:
+            raise ConfigError(f"plan: the prediction for vehicle {vid!r} has no step")
+        if pred.t_s[0] < t_now:
+            raise ConfigError(
+                f"plan: the prediction for vehicle {vid!r} is stale: its first time "
+                f"{float(pred.t_s[0]):.3f} s lies before the observation's time {t_now:.3f} s; "
+                "forecast from the latest observation"
+            )
+    return out
+
+
+def future_on(
+    prediction: Prediction, t_s: np.ndarray, *, margin_rate_mps: float = EXTENSION_MARGIN_RATE_MPS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Station, speed and station margin of a forecast at times ``t_s`` (shape ``(N,)``).
+
+    Inside the forecast's grid: linear interpolation (as :meth:`Prediction.at`). Past its last
+    step ``t_H``: constant speed, ``s = s_H + v_H (t − t_H)``, ``v = v_H``, and the margin grows,
+    ``m = m_H + r (t − t_H)`` with ``r = max(margin_rate_mps, (m_H − m_1)/(t_H − t_1))``. Before the
+    first step the first values are held.
+    """
+    s = np.interp(t_s, prediction.t_s, prediction.s_m)
+    v = np.interp(t_s, prediction.t_s, prediction.v_mps)
+    m = np.interp(t_s, prediction.t_s, prediction.s_margin_m)
+    t_end = float(prediction.t_s[-1])
+    if t_s[-1] > t_end:
+        past = t_s > t_end
+        dt = t_s[past] - t_end
+        rate = margin_rate_mps
+        if len(prediction.t_s) > 1:
+            span = t_end - float(prediction.t_s[0])
+            rate = max(rate, float(prediction.s_margin_m[-1] - prediction.s_margin_m[0]) / span)
+        s[past] = prediction.s_m[-1] + prediction.v_mps[-1] * dt
+        v[past] = prediction.v_mps[-1]
+        m[past] = prediction.s_margin_m[-1] + rate * dt
+    return s, v, m
+
+
+def assess_scene(
+    observation: Observation,
+    predictions: Mapping[int, Prediction],
+    params: StrategyParams,
+    previous: Mapping[int, DrivingState],
+) -> Scene:
+    """Roles, each relevant vehicle's state and the scene's state (module docstring).
+
+    Parameters
+    ----------
+    observation
+        The ADS and every perceived vehicle.
+    predictions
+        Checked forecasts by vehicle id (:func:`predictions_by_id`).
+    params
+        The four-state logic's distances and t_p.
+    previous
+        Each vehicle's state at the last step (AIA's hysteresis).
+    """
+    ego = observation.ego
+    relevant: list[SceneVehicle] = []
+    roles: dict[int, Role] = {}
+    follower: SurroundingVehicle | None = None
+    follower_gap = -float("inf")
+    for vehicle in observation.others:
+        vid = vehicle.vehicle_id
+        gap = gap_m(vehicle.state.s_m, ego.s_m, vehicle.length_m, observation.ego_length_m)
+        behind = -(vehicle.length_m + observation.ego_length_m)
+        pred = predictions.get(vid)
+        if vehicle.in_ego_lane:
+            if gap <= behind:  # wholly behind in the lane: the nearest is the follower
+                roles[vid] = Role.OTHER
+                if gap > follower_gap:
+                    follower, follower_gap = vehicle, gap
+                continue
+            sit = assess_vehicle(observation, vehicle, pred, params, previous.get(vid))
+            roles[vid] = Role.LEADER
+            relevant.append(SceneVehicle(vehicle, Role.LEADER, sit, pred))
+            continue
+        if pred is None:  # constant speed and offset: it never enters the lane
+            roles[vid] = Role.OTHER
+            continue
+        sit = assess_vehicle(observation, vehicle, pred, params, previous.get(vid))
+        if np.isfinite(sit.t_merge_s) and sit.predicted_gap_at_merge_m > behind:
+            roles[vid] = Role.MERGER
+            relevant.append(SceneVehicle(vehicle, Role.MERGER, sit, pred))
+        else:
+            roles[vid] = Role.OTHER
+    rear_gap = rear_ttc = float("inf")
+    if follower is not None:
+        roles[follower.vehicle_id] = Role.FOLLOWER
+        rear_gap = -follower_gap - (follower.length_m + observation.ego_length_m)
+        closing = follower.state.v_mps - ego.v_mps
+        rear_ttc = max(rear_gap, 0.0) / closing if closing > 0 else float("inf")
+    critical: SceneVehicle | None = None
+    for sv in relevant:
+        if sv.situation.state is DrivingState.CRUISE:
+            continue
+        if critical is None:
+            critical = sv
+            continue
+        rank, best = SEVERITY[sv.situation.state], SEVERITY[critical.situation.state]
+        if rank > best or (rank == best and sv.key_gap_m < critical.key_gap_m):
+            critical = sv
+    state = critical.situation.state if critical is not None else DrivingState.CRUISE
+    return Scene(
+        state=state,
+        critical=critical,
+        relevant=tuple(relevant),
+        roles=roles,
+        follower=follower,
+        rear_gap_m=rear_gap,
+        rear_ttc_s=rear_ttc,
+    )

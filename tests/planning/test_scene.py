@@ -1,0 +1,340 @@
+"""Scenes: every perceived vehicle, one QP (docs/planning.md, "Scenes")."""
+
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mpcmerge.exceptions import ConfigError
+from mpcmerge.planning.base import DrivingState, Observation, SurroundingVehicle, VehicleState
+from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
+from mpcmerge.planning.params import StrategyParams
+from mpcmerge.planning.qp import BIG
+from mpcmerge.planning.rule import RuleBasedPlanner
+from mpcmerge.planning.scene import (
+    EXTENSION_MARGIN_RATE_MPS,
+    Role,
+    assess_scene,
+    future_on,
+    predictions_by_id,
+)
+from mpcmerge.prediction.base import Prediction
+from tests.planning.golden.make_one_vehicle import OUT as GOLDEN
+from tests.planning.golden.make_one_vehicle import replay
+
+L = 4.6
+HALF = L  # half of the two lengths (both 4.6 m)
+P = StrategyParams()
+
+
+def car(vid, s, v, *, d=1.75, in_lane=True, length=L):
+    return SurroundingVehicle(vid, VehicleState(s, v), d_m=d, length_m=length, in_ego_lane=in_lane)
+
+
+def scene_obs(*others, v_ego=14.0, a_ego=0.0, t=0.0, left=3.5):
+    return Observation(
+        t_s=t,
+        ego=VehicleState(0.0, v_ego, a_ego),
+        others=tuple(others),
+        ego_length_m=L,
+        lane_boundary_d_m=0.0,
+        lane_left_boundary_d_m=left,
+    )
+
+
+def line(t0, s0, v, d0, d_rate, *, horizon=10.0, dt=0.1, margin=0.0, d_max=1.75):
+    t = t0 + dt * np.arange(1, round(horizon / dt) + 1)
+    tau = t - t0
+    return Prediction(
+        t_s=t,
+        s_m=s0 + v * tau,
+        d_m=np.minimum(d0 + d_rate * tau, d_max),
+        v_mps=np.full_like(t, v),
+        s_margin_m=np.full_like(t, margin),
+        d_margin_m=np.zeros_like(t),
+        predictor="test",
+    )
+
+
+# -- one vehicle: the commands of the planners before scenes ---------------------------------------
+
+
+def _sequences():
+    z = np.load(GOLDEN)
+    for k in range(int(z["n_sequences"])):
+        yield k, {n[len(f"s{k}_") :]: z[n] for n in z.files if n.startswith(f"s{k}_")}
+
+
+def test_one_vehicle_scenes_give_the_stored_commands():
+    """10 recorded sequences (tests/planning/golden/make_one_vehicle.py, planners of c63de1f)."""
+    seqs = list(_sequences())
+    assert len(seqs) == 10
+    kinds = {str(seq["kind"]) for _, seq in seqs}
+    assert kinds == {"oracle", "cv", "none"}
+    states = set()
+    for _, seq in seqs:
+        out = replay(seq)
+        assert np.max(np.abs(out["mpc_a"] - seq["mpc_a"])) <= 1e-9
+        assert np.max(np.abs(out["rule_a"] - seq["rule_a"])) <= 1e-9
+        assert (out["mpc_state"] == seq["mpc_state"]).all()
+        assert (out["rule_state"] == seq["rule_state"]).all()
+        assert (out["mpc_status"] == seq["mpc_status"]).all()
+        states |= {str(s) for s in seq["mpc_state"]}
+    assert states == {"cruise", "follow", "aia", "rta"}  # the reference covers every state
+
+
+# -- several vehicles, one QP ----------------------------------------------------------------------
+
+
+def test_two_leaders_the_lower_bound_binds_at_each_step():
+    # B is nearer and faster, A farther and slower: B binds for t < 2.5 s, A after
+    a, b = car(1, 30.0, 10.0), car(2, 20.0, 14.0)
+    planner = MPCPlanner()
+    obs = scene_obs(a, b)
+    data = planner.qp_data(obs, None)
+    lay = planner.layout
+    t = planner._t_rel
+    bound_a = 30.0 + 10.0 * t - HALF - P.d_s0_m - planner.config.headway_buffer_m
+    bound_b = 20.0 + 14.0 * t - HALF - P.d_s0_m - planner.config.headway_buffer_m
+    np.testing.assert_allclose(data.upper[lay.rows_headway], np.minimum(bound_a, bound_b), atol=1e-12)
+    assert data.situation.state is DrivingState.FOLLOW
+    # the distance reference follows the binding vehicle: y_ref = rear − D_f0
+    y_ref = np.minimum(30.0 + 10.0 * t, 20.0 + 14.0 * t) - HALF - P.d_f0_m
+    q_s = data.q[lay.s(np.arange(1, lay.n_steps + 1))]
+    np.testing.assert_allclose(q_s, -2 * planner.config.weights.w_y * y_ref, atol=1e-12)
+    res = planner.plan(obs, None)
+    assert res.critical_vehicle_id == 2  # tie in FOLLOW: the nearer one
+    assert res.vehicle_states == {1: DrivingState.FOLLOW, 2: DrivingState.FOLLOW}
+    lhs = res.planned_s_m + P.ds_coef_s * res.planned_v_mps
+    assert np.all(lhs <= np.minimum(bound_a, bound_b) + 0.06)
+    # the same QP structure whatever the number of vehicles
+    assert planner.P.shape[0] == lay.n_var and data.q.shape == (lay.n_var,)
+
+
+def test_a_merger_behind_a_slower_leader():
+    # leader 40 m ahead at 10 m/s in the lane; a merger beside-ahead at 12 m/s enters at t = 2.9 s
+    leader = car(1, 45.0, 10.0)
+    merger = car(2, 15.0, 12.0, d=-1.75, in_lane=False)
+    obs = scene_obs(leader, merger, v_ego=13.72)
+    pred = {2: line(0.0, 15.0, 12.0, -1.75, 0.6)}
+    planner = MPCPlanner()
+    data = planner.qp_data(obs, pred)
+    scene = data.scene
+    assert scene.roles == {1: Role.LEADER, 2: Role.MERGER}
+    assert scene.state is DrivingState.AIA and scene.critical_id == 2
+    t_merge = scene.critical.situation.t_merge_s
+    assert t_merge == pytest.approx(3.0, abs=0.051)  # d = -1.75 + 0.6 t crosses 0 at 2.92 s
+    lay = planner.layout
+    t = planner._t_rel
+    buf = P.d_s0_m + planner.config.headway_buffer_m
+    lead_bound = 45.0 + 10.0 * t - HALF - buf
+    merge_bound = np.where(t >= t_merge - 1e-9, 15.0 + 12.0 * t - HALF - buf, BIG)
+    np.testing.assert_allclose(data.upper[lay.rows_headway], np.minimum(lead_bound, merge_bound), atol=1e-9)
+    before = t < t_merge - 1e-9
+    np.testing.assert_allclose(data.upper[lay.rows_headway][before], lead_bound[before], atol=1e-9)
+    res = planner.plan(obs, pred)
+    assert res.state is DrivingState.AIA and res.critical_vehicle_id == 2
+    assert res.accel_mps2 < 0.0  # it makes room before the merge
+    lhs = res.planned_s_m + P.ds_coef_s * res.planned_v_mps
+    assert np.all(lhs <= np.minimum(lead_bound, merge_bound) + 0.6)  # the soft row holds (slack ≤ 0.5)
+    rule = RuleBasedPlanner().plan(obs, pred)
+    assert rule.state is DrivingState.AIA and rule.critical_vehicle_id == 2
+
+
+def test_roles_in_the_lane_band():
+    ego_lane = car(1, 30.0, 14.0)
+    follower = car(2, -20.0, 15.0)
+    further_back = car(3, -60.0, 15.0)
+    left_lane = car(4, 10.0, 14.0, d=5.25, in_lane=False)
+    left_merger = car(5, 12.0, 14.0, d=5.25, in_lane=False)
+    wholly_behind_merger = car(6, -30.0, 14.0, d=-1.75, in_lane=False)
+    obs = scene_obs(ego_lane, follower, further_back, left_lane, left_merger, wholly_behind_merger)
+    preds = {
+        4: line(0.0, 10.0, 14.0, 5.25, 0.0, d_max=9.0),  # keeps its lane
+        5: line(0.0, 12.0, 14.0, 5.25, -0.7, d_max=9.0),  # moves right into the ADS's lane
+        6: line(0.0, -30.0, 14.0, -1.75, 0.7),
+    }
+    scene = assess_scene(obs, predictions_by_id(obs, preds), P, {})
+    assert scene.roles == {
+        1: Role.LEADER,
+        2: Role.FOLLOWER,
+        3: Role.OTHER,
+        4: Role.OTHER,
+        5: Role.MERGER,
+        6: Role.OTHER,
+    }
+    assert scene.follower is follower
+    rear_gap = 20.0 - L
+    assert scene.rear_gap_m == pytest.approx(rear_gap)
+    assert scene.rear_ttc_s == pytest.approx(rear_gap / 1.0)
+    # without the left boundary (the two-body default) vehicle 4 would count as entering at once
+    wide = Observation(t_s=0.0, ego=obs.ego, others=obs.others, ego_length_m=L)
+    assert assess_scene(wide, predictions_by_id(wide, preds), P, {}).roles[4] == Role.MERGER
+
+
+def test_scene_state_is_the_most_severe():
+    far = car(1, 60.0, 14.0)  # FOLLOW (D_S < gap <= D_C)
+    near = car(2, 8.0, 10.0)  # RTA (gap 3.4 m)
+    res = MPCPlanner().plan(scene_obs(far, near), None)
+    assert res.state is DrivingState.RTA and res.critical_vehicle_id == 2
+    assert res.vehicle_states == {1: DrivingState.FOLLOW, 2: DrivingState.RTA}
+    rule = RuleBasedPlanner()
+    r = rule.plan(scene_obs(far, near), None)
+    assert r.state is DrivingState.RTA and r.critical_vehicle_id == 2
+    assert MPCPlanner().plan(scene_obs(), None).critical_vehicle_id is None
+
+
+def test_rule_planner_takes_the_most_restrictive_reference():
+    a, b = car(1, 40.0, 12.0), car(2, 30.0, 13.0)  # both FOLLOW at v = 14
+    rule = RuleBasedPlanner()
+    res = rule.plan(scene_obs(a, b), None)
+    gap_a, gap_b = 40.0 - L, 30.0 - L
+    ref = min(12.0 + P.delta_per_s * (gap_a - P.d_f(14.0)), 13.0 + P.delta_per_s * (gap_b - P.d_f(14.0)))
+    assert res.v_ref_mps == pytest.approx(ref)
+    assert res.state is DrivingState.FOLLOW
+
+
+# -- a follower close behind ------------------------------------------------------------------------
+
+
+def test_close_follower_keeps_comfort_braking_when_it_suffices():
+    # RTA (gap 8 m < D_S = 10.8 m) but closing slowly: comfort braking avoids contact
+    leader = car(1, 8.0 + L, 13.0)
+    follower = car(2, -(4.0 + L), 15.0)  # 4 m behind, closing at 1 m/s: rear TTC 4 s, inside D_S(15)
+    obs = scene_obs(leader, follower)
+    guarded = MPCPlanner().plan(obs, None)
+    comfort_step = -P.jerk_max_mps3 * 0.1  # the most the comfort jerk allows in one step from a = 0
+    assert guarded.state is DrivingState.RTA and guarded.rear_limited
+    assert guarded.accel_mps2 >= comfort_step - 1e-6
+    free = MPCPlanner(MPCConfig(rear_guard=False)).plan(obs, None)
+    assert not free.rear_limited
+    assert free.accel_mps2 < comfort_step - 0.1  # RTA's braking jerk
+    alone = MPCPlanner().plan(scene_obs(leader), None)
+    assert not alone.rear_limited  # no follower: RTA's maximum-braking bounds
+    data = MPCPlanner(MPCConfig(rear_guard=False)).qp_data(obs, None)
+    lay = MPCPlanner().layout
+    assert data.lower[lay.rows_jerk][0] == -P.jerk_emergency_mps3
+    assert MPCPlanner().qp_data(obs, None).lower[lay.rows_jerk][0] == -P.jerk_max_mps3
+
+
+def test_close_follower_does_not_stop_braking_that_avoids_a_collision():
+    leader = car(1, 3.0 + L, 6.0)  # 3 m ahead, closing at 8 m/s: comfort braking cannot avoid it
+    follower = car(2, -(3.0 + L), 14.0)
+    res = MPCPlanner().plan(scene_obs(leader, follower), None)
+    assert res.state is DrivingState.RTA and not res.rear_limited
+    assert res.accel_mps2 < -P.jerk_max_mps3 * 0.1 - 0.1  # harder than comfort braking can start
+
+
+# -- forecasts: checks and the extension rule -------------------------------------------------------
+
+
+def test_bad_scene_input_is_a_config_error_naming_the_vehicle():
+    with pytest.raises(ConfigError, match="vehicle id 3 appears 2 times"):
+        scene_obs(car(3, 10.0, 14.0), car(3, 20.0, 14.0))
+    obs = scene_obs(car(1, 20.0, 14.0))
+    planner = MPCPlanner()
+    with pytest.raises(ConfigError, match=r"vehicle 9, which is not in Observation\.others"):
+        planner.plan(obs, {9: line(0.0, 20.0, 14.0, 1.75, 0.0)})
+    stale = line(-1.0, 20.0, 14.0, 1.75, 0.0)  # made a second ago: first step at -0.9 s
+    with pytest.raises(ConfigError, match="vehicle 1 is stale"):
+        planner.plan(obs, {1: stale})
+    with pytest.raises(ConfigError, match="vehicle 1 is stale"):
+        RuleBasedPlanner().plan(obs, stale)  # a single forecast is checked too
+    with pytest.raises(ConfigError, match="vehicle 1 is a str"):
+        planner.plan(obs, {1: "soon"})
+    empty = Prediction(*(np.zeros(0) for _ in range(6)), predictor="empty")
+    with pytest.raises(ConfigError, match="vehicle 1 has no step"):
+        planner.plan(obs, {1: empty})
+    with pytest.raises(ConfigError, match="mapping vehicle id"):
+        planner.plan(obs, [line(0.0, 20.0, 14.0, 1.75, 0.0)])
+    with pytest.raises(ConfigError, match="left of"):
+        Observation(t_s=0.0, ego=VehicleState(0.0, 1.0), lane_boundary_d_m=1.0, lane_left_boundary_d_m=0.0)
+
+
+def test_a_single_forecast_without_vehicles_is_ignored():
+    res = MPCPlanner().plan(scene_obs(), line(0.0, 20.0, 14.0, 1.75, 0.0))
+    assert res.state is DrivingState.CRUISE
+
+
+def test_short_forecast_is_extended_at_constant_speed_with_a_growing_margin():
+    pred = line(0.0, 20.0, 12.0, 1.75, 0.0, horizon=3.0, margin=0.4)  # ends at 3.0 s
+    t = 0.1 * np.arange(1, 101)
+    s, v, m = future_on(pred, t)
+    inside = t <= 3.0 + 1e-12
+    np.testing.assert_allclose(s[inside], 20.0 + 12.0 * t[inside], atol=1e-9)
+    np.testing.assert_allclose(s[~inside], 20.0 + 12.0 * t[~inside], atol=1e-9)  # not held at 56 m
+    np.testing.assert_allclose(v, 12.0)
+    np.testing.assert_allclose(m[~inside], 0.4 + EXTENSION_MARGIN_RATE_MPS * (t[~inside] - 3.0), atol=1e-9)
+    # a forecast whose own margin grows faster keeps its rate
+    t3 = 0.1 * np.arange(1, 31)
+    fast = Prediction(t3, 20 + 12 * t3, np.full_like(t3, 1.75), np.full_like(t3, 12.0), 2.0 * t3, 0 * t3, "p")
+    _, _, m2 = future_on(fast, t)
+    assert m2[-1] == pytest.approx(6.0 + 2.0 * 7.0, rel=1e-9)  # (6.0 - 0.2) / (3.0 - 0.1) = 2 m/s
+    # in the QP: the leader's bound keeps moving past the forecast's end
+    planner = MPCPlanner()
+    data = planner.qp_data(scene_obs(car(1, 20.0, 12.0)), {1: pred})
+    ub = data.upper[planner.layout.rows_headway]
+    expect = 20.0 + 12.0 * t - HALF - 1.5 - m
+    np.testing.assert_allclose(ub, expect, atol=1e-9)
+
+
+# -- invariants over random scenes ------------------------------------------------------------------
+
+_state = st.fixed_dictionaries(
+    {
+        "s": st.floats(-300.0, 300.0),
+        "v": st.floats(0.0, 45.0),
+        "d": st.floats(-6.0, 9.0),
+        "length": st.floats(2.5, 20.0),
+        "predict": st.booleans(),
+        "d_rate": st.floats(-2.0, 2.0),
+        "a": st.floats(-8.0, 4.0),
+    }
+)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    vehicles=st.lists(_state, min_size=0, max_size=30),
+    v_ego=st.floats(0.0, 35.0),
+    a_ego=st.floats(-6.0, 2.0),
+    t0=st.floats(0.0, 1e4),
+)
+def test_random_scenes_always_give_a_feasible_command(vehicles, v_ego, a_ego, t0):
+    others, preds = [], {}
+    for i, x in enumerate(vehicles):
+        in_lane = 0.0 <= x["d"] < 3.5
+        others.append(car(i, x["s"], x["v"], d=x["d"], in_lane=in_lane, length=x["length"]))
+        if x["predict"]:
+            t = t0 + 0.1 * np.arange(1, 101)
+            tau = t - t0
+            v = np.maximum(x["v"] + x["a"] * tau, 0.0)
+            preds[i] = Prediction(
+                t_s=t,
+                s_m=x["s"] + np.cumsum(v) * 0.1,
+                d_m=x["d"] + x["d_rate"] * tau,
+                v_mps=v,
+                s_margin_m=0.3 * tau,
+                d_margin_m=0.05 * tau,
+                predictor="random",
+            )
+    obs = Observation(
+        t_s=t0,
+        ego=VehicleState(0.0, v_ego, a_ego),
+        others=tuple(others),
+        ego_length_m=L,
+        lane_left_boundary_d_m=3.5,
+    )
+    mpc = MPCPlanner()
+    data = mpc.qp_data(obs, preds)  # raises ConfigError if any l > u
+    assert np.all(data.lower <= data.upper)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SolverFallbackWarning)
+        for planner in (mpc, RuleBasedPlanner()):
+            res = planner.plan(obs, preds)
+            assert np.isfinite(res.accel_mps2)
+            assert -P.a_d_mps2 - 1e-9 <= res.accel_mps2 <= P.a_max_mps2 + 1e-9
+            if res.critical_vehicle_id is not None:
+                assert res.vehicle_states[res.critical_vehicle_id] is res.state
