@@ -11,8 +11,11 @@ Stages, each into its own folder under ``--out`` (default ``runs/demo``):
 4. ``prediction``: the predictors on held-out vehicles (``mpcmerge predict evaluate``);
 5. ``planning``: the closed loop, rule and MPC planners × no prediction, the oracle and the
    transformer (fed the online style estimate), on :attr:`DemoConfig.plan_events` events evenly
-   spaced by id, with the Scenario figures (``mpcmerge plan evaluate``);
-6. ``report.md`` and ``report.html``: the tables and figures of all stages.
+   spaced by id, with the Scenario figures (``mpcmerge plan evaluate``; the two-body replay);
+6. ``traffic``: the same planners and predictors (and constant velocity) in recorded traffic,
+   every recorded vehicle within 150 m replayed, on :attr:`DemoConfig.traffic_events` events
+   (``mpcmerge plan evaluate --traffic recorded``);
+7. ``report.md`` and ``report.html``: the tables and figures of all stages.
 
 A stage is skipped when its folder holds a ``demo_stage.json`` for the same key: the hash of its
 configuration and of the keys of the stages it reads. The file is written last, after every output
@@ -37,9 +40,9 @@ from typing import Any
 from mpcmerge import __version__
 from mpcmerge.data.io import atomic_open, cache_key, file_sha256, write_json
 
-__all__ = ["STAGES", "DemoConfig", "run_demo"]
+__all__ = ["STAGES", "DemoConfig", "run_demo", "traffic_table"]
 
-STAGES = ("data", "style", "models", "prediction", "planning")
+STAGES = ("data", "style", "models", "prediction", "planning", "traffic")
 """The demo's stages, in order (the report is always rebuilt)."""
 STAGE_FILE = "demo_stage.json"
 
@@ -60,6 +63,8 @@ class DemoConfig:
     """Events of the closed loop (evenly spaced by id; ``None``: all)."""
     plan_horizon_s: float = 10.0
     """t_p of the closed loop [s]."""
+    traffic_events: int | None = 30
+    """Events of the recorded-traffic closed loop (evenly spaced by id; ``None``: all)."""
     workers: int = 2
     """Processes of the closed loop."""
     seed: int = 0
@@ -244,7 +249,26 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 
     _run_stage("planning", folders["planning"], plan_key, cfg.force, planning, walls)
 
-    # 6. the report
+    # 6. the closed loop in recorded traffic
+    traffic_args = cli_args(
+        *("plan", "evaluate", "--data", str(folders["data"]), "--out", str(folders["traffic"])),
+        *("--traffic", "recorded", "--events", str(cfg.traffic_events), "--model", str(folders["models"])),
+        *("--style-model", str(folders["style"] / "classifier_clusters.json")),
+        *("--workers", str(cfg.workers), "--n-boot", "1000", "--seed", str(cfg.seed)),
+        *("--planners", "rule", "mpc", "--predictors", "none", "cv", "oracle", "transformer"),
+        *("--horizons", repr(float(cfg.plan_horizon_s))),
+    )
+    traffic_settings = {k: v for k, v in vars(traffic_args).items() if k not in skip}
+    traffic_key = cache_key("traffic", data_key, models_key, style_key, traffic_settings)
+
+    def traffic() -> None:
+        from mpcmerge.sim.commands import cmd_evaluate
+
+        cmd_evaluate(traffic_args)
+
+    _run_stage("traffic", folders["traffic"], traffic_key, cfg.force, traffic, walls)
+
+    # 7. the report
     walls["total"] = round(time.perf_counter() - t_start, 1)
     text = report_markdown(out, data_summary, walls)
     with atomic_open(out / "report.md", "w") as fh:
@@ -305,6 +329,14 @@ def _summary_lines(out: Path, data_summary: dict[str, Any]) -> list[str]:
             f"{run['collisions']} collisions, {run['fallbacks']} fallbacks, "
             f"TET {run['tet_s']['mean']:.2f} s, max decel p95 {run['max_decel_mps2']['p95']:.2f} m/s²"
         )
+    traffic = out / "traffic" / "metrics.json"
+    if traffic.exists():
+        for run in _load(traffic)["runs"]:
+            lines.append(
+                f"  recorded traffic {run['planner']}+{run['predictor']}: {run['n_episodes']} episodes, "
+                f"{run['collisions_at_fault']} at fault, {run['collisions_not_at_fault']} not at fault, "
+                f"{run['n_vehicles_seen']:.1f} vehicles seen per episode"
+            )
     return lines
 
 
@@ -396,8 +428,36 @@ def report_markdown(out: Path, data_summary: dict[str, Any], walls: dict[str, An
         fig = out / "planning" / f"planning_scenario_{pop}.png"
         if fig.exists():
             lines += ["", f"![{pop} HDV: RTA vs AIA](planning/{fig.name})"]
+    traffic = out / "traffic" / "metrics.json"
+    if traffic.exists():
+        lines += ["", *traffic_table(_load(traffic))]
     lines += ["", "Full grids and the paper's tables beside ours: docs/planning.md, docs/prediction.md.", ""]
     return "\n".join(lines)
+
+
+def traffic_table(metrics: dict[str, Any]) -> list[str]:
+    """The recorded-traffic section of the report: one row per planner + predictor."""
+    cfg = metrics["config"]
+    lines = [
+        "## Closed loop in recorded traffic",
+        "",
+        f"{cfg['n_events_run']} events, t_p = {cfg['horizons_s']} s; every recorded vehicle within "
+        f"{cfg['sensor_range_m']:.0f} m of the ADS replays its record (non-reactive). At fault: the ADS "
+        "ran into a vehicle ahead in its lane; not at fault: a vehicle ran into it (mostly replayed "
+        "followers, which do not brake for it) or cut in beside it.",
+        "",
+        "| planner + predictor | episodes | at fault | not at fault (rear-end) | vehicles seen | "
+        "min TTC p10 / median [s] | rear TTC p10 [s] | TET mean [s] | max decel p95 [m/s²] | fallbacks |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in metrics["runs"]:
+        lines.append(
+            f"| {r['planner']} + {r['predictor']} | {r['n_episodes']} | {r['collisions_at_fault']} "
+            f"| {r['collisions_not_at_fault']} ({r['collisions_rear_end']}) | {_f(r['n_vehicles_seen'], 1)} "
+            f"| {_f(r['min_ttc_s']['p10'])} / {_f(r['min_ttc_s']['median'])} | {_f(r['rear_ttc_s']['p10'])} "
+            f"| {_f(r['tet_s']['mean'], 3)} | {_f(r['max_decel_mps2']['p95'])} | {r['fallbacks']} |"
+        )
+    return lines
 
 
 def write_html(markdown_text: str, path: Path, *, title: str) -> None:

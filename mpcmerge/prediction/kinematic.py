@@ -224,6 +224,20 @@ class OraclePredictor:
         self.vehicle_id = vehicle_id
         self._tracks = vehicle_series(tracks)
 
+    @classmethod
+    def from_series(
+        cls, series: dict[int, tuple[np.ndarray, np.ndarray]], *, vehicle_id: int | None = None
+    ) -> OraclePredictor:
+        """An oracle over records already split by vehicle (not copied).
+
+        ``series``: id → ``(t, states)``, as :func:`~mpcmerge.prediction.windows.vehicle_series`
+        gives them.
+        """
+        oracle = cls.__new__(cls)
+        oracle.vehicle_id = vehicle_id
+        oracle._tracks = series
+        return oracle
+
     def predict(
         self,
         history: pd.DataFrame,

@@ -1,4 +1,4 @@
-"""Closed loop: the HDV replays its recorded merge, the ADS obeys its planner through a longitudinal model."""
+"""Closed loop: recorded vehicles replay their records, the ADS obeys its planner (a longitudinal model)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,9 @@ from mpcmerge.data.events import MergeEvent
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import Observation, Planner, PlanStatus, SurroundingVehicle, VehicleState
 from mpcmerge.planning.model import actuator_lag_model
-from mpcmerge.prediction.base import HISTORY_COLUMNS, Predictor
-from mpcmerge.prediction.windows import STATE_COLUMNS
-from mpcmerge.sim.metrics import drac_mps2, overlapping, rms_jerk_mps3, tet_s, tit_s2, ttc_s
+from mpcmerge.prediction.base import Prediction, Predictor
+from mpcmerge.sim.metrics import rms_jerk_mps3, scene_safety, tet_s, tit_s2
+from mpcmerge.sim.traffic import Traffic, hdv_traffic
 from mpcmerge.style.classifier import StyleClassifier
 from mpcmerge.style.online import OnlineStyleEstimator
 
@@ -128,9 +128,13 @@ class Episode:
     population: str
     """HDV ground-truth population."""
     series: pd.DataFrame = field(repr=False)
-    """One row per control step: t_s, s/v/a of the ADS, a_cmd, s/v/d of the HDV, in_lane, gap_m,
-    p_aggressive, ttc_s, state, status, escalated (MPC: maximum-braking bounds outside RTA),
-    solve_time_s, step_time_s."""
+    """One row per control step: t_s, s/v/a of the ADS, a_cmd, s/v/d of the HDV, in_lane, gap_m
+    (to the HDV), p_aggressive, state, status, escalated (MPC: maximum-braking bounds outside
+    RTA), rear_limited, critical_id (-1: none), n_seen (vehicles perceived), solve_time_s,
+    step_time_s, and the safety over every vehicle (:func:`~mpcmerge.sim.metrics.scene_safety`):
+    ttc_s, drac_mps2, lead_gap_m, contact_at_fault, contact_not_at_fault, contact_rear_end,
+    rear_gap_m, rear_ttc_s.
+    With the HDV alone these are the HDV's."""
     metrics: dict[str, Any]
     """See :func:`episode_metrics`."""
 
@@ -140,27 +144,56 @@ def episode_metrics(
 ) -> dict[str, Any]:
     """Safety, comfort, efficiency and solver metrics of one episode's series.
 
-    ``overlap_m`` is the sum of the two vehicle lengths (a collision is an overlap in the lane).
+    The safety columns of :func:`run_episode` (``ttc_s``, ``drac_mps2``, ``lead_gap_m``, the
+    contacts, the rear gap and TTC, ``n_seen``) are read where the series has them; a series
+    without them (the HDV's columns only) is scored against the HDV alone, ``overlap_m`` being the
+    sum of the two lengths (a collision is an overlap in the lane).
     """
-    lane = series["in_lane"].to_numpy()
+    if "contact_at_fault" not in series:  # HDV columns only: score against the HDV alone
+        series = series.assign(
+            **_safety_columns(
+                series["gap_m"].to_numpy(dtype=float)[None, :],
+                series["in_lane"].to_numpy(dtype=bool)[None, :],
+                series["v_ego_mps"].to_numpy(dtype=float),
+                series["v_hdv_mps"].to_numpy(dtype=float)[None, :],
+                np.array([overlap_m]),
+            )
+        )
     ttc = series["ttc_s"].to_numpy()
-    gap = series["gap_m"].to_numpy()
-    ahead = lane & (gap > -overlap_m)  # the HDV in the lane and not wholly behind the ADS
+    lead_gap = series["lead_gap_m"].to_numpy(dtype=float)
+    ahead = np.isfinite(lead_gap)  # a vehicle ahead in the lane (not wholly behind the ADS)
     finite = ttc[np.isfinite(ttc) & ahead]
-    drac = drac_mps2(gap, series["v_ego_mps"], series["v_hdv_mps"], lane, overlap_m)
+    drac = series["drac_mps2"].to_numpy(dtype=float)
+    at_fault = series["contact_at_fault"].to_numpy(dtype=bool)
+    not_at_fault = series["contact_not_at_fault"].to_numpy(dtype=bool)
+    rear_ttc = series["rear_ttc_s"].to_numpy(dtype=float)
+    rear_gap = series["rear_gap_m"].to_numpy(dtype=float)
     a = series["a_ego_mps2"].to_numpy()
     solve = series["solve_time_s"].to_numpy()
     counts = Counter(series["state"])
+    seen = series["n_seen"].to_numpy() if "n_seen" in series else np.ones(len(series))
     return {
-        "collision": bool(np.any(overlapping(gap, lane, overlap_m))),
+        "collision": bool(np.any(at_fault | not_at_fault)),
+        "collision_at_fault": bool(np.any(at_fault)),
+        "collision_not_at_fault": bool(np.any(not_at_fault)),
+        "collision_rear_end": bool(series["contact_rear_end"].any())
+        if "contact_rear_end" in series
+        else False,
+        "contacts_at_fault": int(series.attrs.get("contacts_at_fault", int(np.any(at_fault)))),
+        "contacts_not_at_fault": int(series.attrs.get("contacts_not_at_fault", int(np.any(not_at_fault)))),
         "fallbacks": int(np.sum(series["status"].to_numpy() == PlanStatus.FALLBACK.value)),
         "escalated_steps": int(series["escalated"].sum()) if "escalated" in series else 0,
+        "rear_limited_steps": int(series["rear_limited"].sum()) if "rear_limited" in series else 0,
         "min_ttc_s": float(ttc.min()) if len(ttc) else float("inf"),
         "mean_finite_ttc_s": float(finite.mean()) if len(finite) else float("inf"),
         "tet_s": tet_s(ttc, dt_s, ttc_star_s),
         "tit_s2": tit_s2(ttc, dt_s, ttc_star_s),
         "max_drac_mps2": float(drac.max()) if len(drac) else 0.0,
-        "min_gap_in_lane_m": float(gap[ahead].min()) if ahead.any() else float("inf"),
+        "min_gap_in_lane_m": float(lead_gap[ahead].min()) if ahead.any() else float("inf"),
+        "min_rear_ttc_s": float(rear_ttc.min()) if len(rear_ttc) else float("inf"),
+        "min_rear_gap_m": float(rear_gap.min()) if len(rear_gap) else float("inf"),
+        "n_vehicles_seen": int(series.attrs.get("n_vehicles_seen", int(seen.max(initial=0)))),
+        "mean_vehicles_perceived": float(np.mean(seen)) if len(seen) else 0.0,
         "max_decel_mps2": float(max(0.0, -a.min())),
         "rms_jerk_mps3": rms_jerk_mps3(a, dt_s),
         "mean_speed_mps": float(series["v_ego_mps"].mean()),
@@ -169,6 +202,14 @@ def episode_metrics(
         "solve_ms_median": float(np.median(solve) * 1e3),
         "solve_ms_p99": float(np.percentile(solve, 99) * 1e3),
     }
+
+
+def _safety_columns(
+    gap: np.ndarray, in_lane: np.ndarray, v_ego: np.ndarray, v_other: np.ndarray, overlap: np.ndarray
+) -> dict[str, np.ndarray]:
+    """The per-step safety columns of the series (:func:`~mpcmerge.sim.metrics.scene_safety`)."""
+    out = scene_safety(gap, in_lane, v_ego, v_other, overlap)
+    return {k: v for k, v in out.items() if v.ndim == 1}
 
 
 def _prediction_horizon_s(planner: Planner, dt_s: float) -> float:
@@ -182,99 +223,146 @@ def _prediction_horizon_s(planner: Planner, dt_s: float) -> float:
     return max(t_p, steps * dt_s)
 
 
+def _forecast(
+    predictor: Any,
+    traffic: Traffic,
+    vids: list[int],
+    uptos: list[int],
+    horizon_s: float,
+    dt_s: float,
+    ps: list[float | None],
+) -> list[Prediction]:
+    """Forecasts of several vehicles: one batched call where the predictor has an array path."""
+    series = traffic.series
+    histories = [(series[v][0][:u], series[v][1][:u]) for v, u in zip(vids, uptos, strict=True)]
+    batch = getattr(predictor, "predict_arrays_batch", None)
+    if batch is not None:
+        out: list[Prediction] = batch(histories, horizon_s, dt_s=dt_s, p_aggressive=ps, vehicle_ids=vids)
+        return out
+    single = getattr(predictor, "predict_arrays", None)
+    if single is not None:
+        return [
+            single(t, x, horizon_s, dt_s=dt_s, p_aggressive=p, vehicle_id=v)
+            for (t, x), p, v in zip(histories, ps, vids, strict=True)
+        ]
+    return [
+        predictor.predict(traffic.history_frame(v).iloc[:u], horizon_s, dt_s=dt_s, p_aggressive=p)
+        for v, u, p in zip(vids, uptos, ps, strict=True)
+    ]
+
+
 def run_episode(
     scenario: Scenario,
     planner: Planner,
     predictor: Predictor | None = None,
     style: StyleClassifier | None = None,
+    traffic: Traffic | None = None,
 ) -> Episode:
     """Run one closed loop and return its series and metrics.
 
-    Every control step: the HDV's recorded state is interpolated at ``t``; its history up to ``t``
-    goes to the predictor (if any) for a forecast over the planner's prediction horizon; the planner
-    returns a command; the ADS moves by the longitudinal model (with the configured actuator lag)
-    for one interval. The ADS's speed never goes below 0.
+    Every control step: the other vehicles' recorded states are interpolated at ``t``; the ADS
+    perceives them (:class:`~mpcmerge.sim.traffic.Traffic`: the HDV alone by default, or every
+    recorded vehicle within sensor range); the predictor (if any) forecasts, in one batched call,
+    those that may matter (the HDV in the two-body replay; in recorded traffic the vehicles in the
+    ADS's lane or a lane next to it that are not wholly behind it) over the planner's prediction
+    horizon, from their histories up to ``t``; the planner returns a command; the ADS moves by the
+    longitudinal model (with the configured actuator lag) for one interval. The ADS's speed never
+    goes below 0.
 
-    With a fitted ``style`` classifier (and a predictor), an :class:`OnlineStyleEstimator` receives
-    every recorded HDV sample after its point A up to ``t`` (what a sensor at the data rate sees)
-    and its ``p_aggressive`` goes to the predictor; before A, and without a classifier, the
+    With a fitted ``style`` classifier (and a predictor), an :class:`OnlineStyleEstimator` per
+    merging vehicle (the HDV, and in recorded traffic every vehicle with a recorded merge event)
+    receives its recorded samples after its point A up to ``t`` (what a sensor at the data rate
+    sees), and its ``p_aggressive`` goes to the predictor; before A, and without a classifier, the
     predictor gets ``None`` (its own prior). Point A is the event's recorded one (detecting A
-    online is not modelled). The series records the probability used (NaN for none).
+    online is not modelled). The series records the HDV's probability (NaN for none).
     """
     cfg = scenario.config
     dt = cfg.dt_s
     ad, bd = actuator_lag_model(dt, cfg.actuator_lag_s)
-    hdv = scenario.hdv
-    th = hdv["t_s"].to_numpy()
-    cols = {c: hdv[c].to_numpy() for c in ("s_m", "vs_mps", "d_m")}
     n = int(np.floor((scenario.t1_s - scenario.t0_s) / dt + 1e-9)) + 1
     times = scenario.t0_s + dt * np.arange(n)
+    if traffic is None:
+        traffic = hdv_traffic(
+            scenario.hdv, scenario.hdv_length_m, scenario.boundary_d_m, times, scenario.t_a_s
+        )
+    if traffic.s_m.shape[1] != n:
+        raise ConfigError(
+            f"run_episode: the traffic has {traffic.s_m.shape[1]} steps, the episode {n}; build it "
+            "on the episode's control grid"
+        )
     x = np.array([scenario.ego0.s_m, scenario.ego0.v_mps, scenario.ego0.a_mps2])
     planner.reset()
     reset = getattr(predictor, "reset", None)
     if callable(reset):
         reset()  # e.g. a RefreshingPredictor's kept forecasts belong to the last episode
     pred_horizon = _prediction_horizon_s(planner, dt)
-    estimator = None
-    if style is not None and predictor is not None and np.isfinite(scenario.t_a_s):
-        estimator = OnlineStyleEstimator(
-            style,
-            t_a_s=scenario.t_a_s,
-            d_a_m=float(np.interp(scenario.t_a_s, th, cols["d_m"])),
-            boundary_d_m=scenario.boundary_d_m,
-        )
-    next_sample = int(np.searchsorted(th, scenario.t_a_s, side="right")) if estimator else 0
-    p_aggr: float | None = None
-    # select the history columns once: slicing rows of this frame each step is cheap, selecting a
-    # list of columns each step is not (pandas copies through its indexers); predictors with an
-    # array path (``predict_arrays``) get views of the state arrays instead of a table
-    history_frame = hdv[[c for c in ("vehicle_id", *HISTORY_COLUMNS) if c in hdv.columns]]
-    fast = getattr(predictor, "predict_arrays", None)
-    states = np.column_stack([hdv[c].to_numpy(dtype=float) for c in STATE_COLUMNS])
-    vehicle_id = int(hdv["vehicle_id"].iloc[0])
+    estimators: dict[int, list[Any]] = {}  # id -> [estimator, next sample, p]
+    if style is not None and predictor is not None:
+        for vid, (t_a, d_a, boundary) in traffic.merge_points.items():
+            est = OnlineStyleEstimator(style, t_a_s=t_a, d_a_m=d_a, boundary_d_m=boundary)
+            t_v = traffic.series[vid][0]
+            estimators[vid] = [est, int(np.searchsorted(t_v, t_a, side="right")), None]
+    hdv_id = int(traffic.ids[0])
+    hdv_s, hdv_v, hdv_d = traffic.s_m[0], traffic.v_mps[0], traffic.d_m[0]
+    lengths = traffic.length_m
+    half_ego = 0.5 * cfg.ego_length_m
+    left = traffic.left_d_m
     rows: list[dict[str, Any]] = []
-    for t in times:
-        s_h = float(np.interp(t, th, cols["s_m"]))
-        v_h = float(np.interp(t, th, cols["vs_mps"]))
-        d_h = float(np.interp(t, th, cols["d_m"]))
-        in_lane = d_h >= scenario.boundary_d_m
-        other = SurroundingVehicle(
-            vehicle_id=vehicle_id,
-            state=VehicleState(s_m=s_h, v_mps=v_h),
-            d_m=d_h,
-            length_m=scenario.hdv_length_m,
-            in_ego_lane=bool(in_lane),
+    ego_s = np.empty(n)
+    ego_v = np.empty(n)
+    seen_ids: set[int] = set()
+    for k, t in enumerate(times):
+        ego_s[k], ego_v[k] = x[0], x[1]
+        s_col, v_col, d_col = traffic.s_m[:, k], traffic.v_mps[:, k], traffic.d_m[:, k]
+        with np.errstate(invalid="ignore"):
+            perceived = np.abs(s_col - x[0]) <= traffic.sensor_range_m  # NaN (not on the road): no
+        idx = np.flatnonzero(perceived)
+        lane = traffic.in_lane(d_col)
+        others = tuple(
+            SurroundingVehicle(
+                vehicle_id=int(traffic.ids[i]),
+                state=VehicleState(s_m=float(s_col[i]), v_mps=float(v_col[i])),
+                d_m=float(d_col[i]),
+                length_m=float(lengths[i]),
+                in_ego_lane=bool(lane[i]),
+            )
+            for i in idx
         )
+        seen_ids.update(int(traffic.ids[i]) for i in idx)
         obs = Observation(
             t_s=float(t),
             ego=VehicleState(s_m=float(x[0]), v_mps=float(x[1]), a_mps2=float(x[2])),
-            others=(other,),
+            others=others,
             ego_length_m=cfg.ego_length_m,
-            lane_boundary_d_m=scenario.boundary_d_m,
+            lane_boundary_d_m=traffic.right_d_m,
+            lane_left_boundary_d_m=left,
         )
-        prediction = None
-        if predictor is not None:
-            upto = int(np.searchsorted(th, t + 1e-9))
-            if estimator is not None and next_sample < upto:
-                for i in range(next_sample, upto):
-                    estimator.push(float(th[i]), float(cols["d_m"][i]))
-                next_sample = upto
-                p_aggr = estimator.estimate().p_aggressive
-            if fast is not None:
-                prediction = fast(
-                    th[:upto],
-                    states[:upto],
-                    pred_horizon,
-                    dt_s=dt,
-                    p_aggressive=p_aggr,
-                    vehicle_id=vehicle_id,
-                )
-            else:
-                prediction = predictor.predict(
-                    history_frame.iloc[:upto], pred_horizon, dt_s=dt, p_aggressive=p_aggr
-                )
-        res = planner.plan(obs, prediction)
-        gap = s_h - float(x[0]) - 0.5 * (scenario.hdv_length_m + cfg.ego_length_m)
+        predictions: dict[int, Prediction] = {}
+        if predictor is not None and len(idx):
+            # who may matter: not wholly behind the ADS, in its lane or a lane next to it
+            gap = s_col[idx] - x[0] - (0.5 * lengths[idx] + half_ego)
+            wanted = idx[(gap > -(lengths[idx] + cfg.ego_length_m)) & traffic.forecast_band(d_col[idx])]
+            if not traffic.recorded:
+                wanted = idx  # the two-body replay forecasts the HDV at every step
+            vids = [int(traffic.ids[i]) for i in wanted]
+            uptos = [int(np.searchsorted(traffic.series[v][0], t + 1e-9)) for v in vids]
+            ps: list[float | None] = []
+            for vid, upto in zip(vids, uptos, strict=True):
+                entry = estimators.get(vid)
+                if entry is not None and entry[1] < upto:
+                    est, nxt = entry[0], entry[1]
+                    t_v, x_v = traffic.series[vid]
+                    for j in range(nxt, upto):
+                        est.push(float(t_v[j]), float(x_v[j, 1]))
+                    entry[1] = upto
+                    entry[2] = est.estimate().p_aggressive
+                ps.append(entry[2] if entry is not None else None)
+            if vids:
+                forecasts = _forecast(predictor, traffic, vids, uptos, pred_horizon, dt, ps)
+                predictions = dict(zip(vids, forecasts, strict=True))
+        res = planner.plan(obs, predictions if predictor is not None else None)
+        hdv_entry = estimators.get(hdv_id)
+        p_hdv = hdv_entry[2] if hdv_entry is not None else None
         rows.append(
             {
                 "t_s": float(t),
@@ -282,15 +370,18 @@ def run_episode(
                 "v_ego_mps": float(x[1]),
                 "a_ego_mps2": float(x[2]),
                 "a_cmd_mps2": res.accel_mps2,
-                "s_hdv_m": s_h,
-                "v_hdv_mps": v_h,
-                "d_hdv_m": d_h,
-                "in_lane": bool(in_lane),
-                "gap_m": gap,
-                "p_aggressive": float("nan") if p_aggr is None else p_aggr,
+                "s_hdv_m": float(hdv_s[k]),
+                "v_hdv_mps": float(hdv_v[k]),
+                "d_hdv_m": float(hdv_d[k]),
+                "in_lane": bool(lane[0]),
+                "gap_m": float(hdv_s[k]) - float(x[0]) - 0.5 * (float(lengths[0]) + cfg.ego_length_m),
+                "p_aggressive": float("nan") if p_hdv is None else p_hdv,
                 "state": res.state.value,
                 "status": res.status.value,
                 "escalated": bool(res.braking_escalated),
+                "rear_limited": bool(getattr(res, "rear_limited", False)),
+                "critical_id": -1 if res.critical_vehicle_id is None else int(res.critical_vehicle_id),
+                "n_seen": len(idx),
                 "solve_time_s": res.solve_time_s,
                 "step_time_s": res.step_time_s,
             }
@@ -299,10 +390,19 @@ def run_episode(
         if x[1] < 0.0:  # the ADS stops; it does not reverse
             x[1], x[2] = 0.0, max(x[2], 0.0)
     series = pd.DataFrame(rows)
-    overlap = scenario.hdv_length_m + cfg.ego_length_m
-    series["ttc_s"] = ttc_s(
-        series["gap_m"], series["v_ego_mps"], series["v_hdv_mps"], series["in_lane"], overlap
+    gaps = traffic.s_m - ego_s[None, :] - 0.5 * (lengths[:, None] + cfg.ego_length_m)
+    safety = scene_safety(
+        gaps, traffic.in_lane(traffic.d_m), ego_v, traffic.v_mps, lengths + cfg.ego_length_m
     )
+    for name, values in safety.items():
+        if values.ndim == 1:
+            series[name] = values
+    series.attrs.update(
+        contacts_at_fault=int(safety["contacts_at_fault"]),
+        contacts_not_at_fault=int(safety["contacts_not_at_fault"]),
+        n_vehicles_seen=len(seen_ids),
+    )
+    overlap = scenario.hdv_length_m + cfg.ego_length_m
     return Episode(
         planner=planner.name,
         predictor=predictor.name if predictor is not None else "none",

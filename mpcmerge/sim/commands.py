@@ -72,8 +72,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         keep_series=True,
         style_model_path=args.style_model,
         prediction_interval_s=args.prediction_interval,
+        traffic=args.traffic,
+        traffic_config=_traffic_config(args),
     )
-    update, close = _progress(f"{args.planner}+{args.predictor}")
+    update, close = _progress(f"{args.traffic}: {args.planner}+{args.predictor}")
     try:
         rows, episodes = run_tasks(tasks, workers=args.workers, progress=update)
     finally:
@@ -87,6 +89,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     write_json(
         _jsonable(
             {
+                "traffic": args.traffic,
                 "planner": args.planner,
                 "predictor": args.predictor,
                 "prediction_horizon_s": args.horizon,
@@ -98,13 +101,31 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         out / "metrics.json",
     )
     for run in summary["runs"]:
-        print(
-            f"{run['planner']}+{run['predictor']}: {run['n_episodes']} episodes, "
-            f"{run['collisions']} collisions, {run['fallbacks']} fallbacks, "
-            f"TET mean {run['tet_s']['mean']:.2f} s, max decel p95 {run['max_decel_mps2']['p95']:.2f} m/s²"
-        )
+        print(_run_line(run))
     print(f"wrote {out / 'series.parquet'}, {out / 'metrics.json'} in {time.perf_counter() - t0:.1f} s")
     return 0
+
+
+def _fmt_s(x: float | None) -> str:
+    return "inf" if x is None else f"{x:.2f}"
+
+
+def _run_line(run: dict[str, Any]) -> str:
+    """One line of a ``runs`` entry for the terminal."""
+    return (
+        f"{run['traffic']:>8} {run['planner']:>4}+{run['predictor']:<11} n={run['n_episodes']:<4} "
+        f"collisions={run['collisions']:<3} (at fault {run['collisions_at_fault']}, "
+        f"not {run['collisions_not_at_fault']}) fallbacks={run['fallbacks']:<3} "
+        f"minTTC p10/median={_fmt_s(run['min_ttc_s']['p10'])}/{_fmt_s(run['min_ttc_s']['median'])} s  "
+        f"rear TTC p10={_fmt_s(run['rear_ttc_s']['p10'])} s  TET mean={run['tet_s']['mean']:.2f} s  "
+        f"max decel p95={run['max_decel_mps2']['p95']:.2f} m/s²"
+    )
+
+
+def _traffic_config(args: argparse.Namespace) -> Any:
+    from mpcmerge.sim.traffic import TrafficConfig
+
+    return TrafficConfig(sensor_range_m=args.sensor_range)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -112,6 +133,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from mpcmerge.data.dataset import load_dataset
     from mpcmerge.data.io import atomic_open, write_json, write_parquet
     from mpcmerge.sim.evaluate import (
+        TABLE3_HORIZONS_S,
         EpisodeTask,
         build_tasks,
         run_task,
@@ -123,17 +145,20 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     ds = load_dataset(args.data)
+    horizons = [round(h, 2) for h in TABLE3_HORIZONS_S] if args.paper_horizons else args.horizons
     tasks = build_tasks(
         ds,
         args.planners,
         args.predictors,
-        args.horizons,
+        horizons,
         n_events=args.events,
         model_path=args.model,
         style_model_path=args.style_model,
         prediction_interval_s=args.prediction_interval,
+        traffic=args.traffic,
+        traffic_config=_traffic_config(args),
     )
-    update, close = _progress("closed loop")
+    update, close = _progress(f"closed loop ({args.traffic} traffic)")
     try:
         rows, _ = run_tasks(tasks, workers=args.workers, progress=update)
     finally:
@@ -143,20 +168,29 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     summary = _jsonable(summarise(rows, n_boot=args.n_boot, seed=args.seed))
     summary["config"] = {
         "data": str(args.data),
+        "traffic": args.traffic,
+        "sensor_range_m": args.sensor_range if args.traffic == "recorded" else None,
         "events": args.events,
         "n_events_run": int(rows["event_id"].nunique()),
         "planners": list(args.planners),
         "predictors": list(args.predictors),
-        "horizons_s": [float(h) for h in args.horizons],
+        "horizons_s": [float(h) for h in horizons],
     }
+    two_body = args.traffic == "hdv"  # Table 3 and the Scenario figures are the paper's protocol
+    written = ["metrics.json", "episodes.parquet"]
+    markdown = ""
+    if two_body:
+        write_json(summary["table3"], out / "table3.json")
+        with_prediction = [q for q in args.predictors if q != "none"] or ["oracle"]
+        markdown = "\n".join(table3_markdown(summary, predictor=q) for q in with_prediction)
+        with atomic_open(out / "table3.md", "w") as fh:
+            fh.write(markdown)
+        written += ["table3.json", "table3.md"]
+    else:
+        summary.pop("table3")
     write_json(summary, out / "metrics.json")
-    write_json(summary["table3"], out / "table3.json")
-    with_prediction = [q for q in args.predictors if q != "none"] or ["oracle"]
-    markdown = "\n".join(table3_markdown(summary, predictor=q) for q in with_prediction)
-    with atomic_open(out / "table3.md", "w") as fh:
-        fh.write(markdown)
     figures = []
-    if not args.no_figures and "rule" in args.planners and "none" in args.predictors:
+    if two_body and not args.no_figures and "rule" in args.planners and "none" in args.predictors:
         by_id = {int(t.event.features["event_id"]): t for t in tasks}
         for pop in ("aggressive", "normal"):
             eid = choose_scenario_event(rows, pop)
@@ -178,16 +212,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             )
             figures.append(path)
     for run in summary["runs"]:
-        ttc = run["min_ttc_s"]["median"]
-        print(
-            f"{run['planner']:>4}+{run['predictor']:<11} n={run['n_episodes']:<4} "
-            f"collisions={run['collisions']:<3} fallbacks={run['fallbacks']:<4} "
-            f"minTTC median={'inf' if ttc is None else f'{ttc:.2f}'} s  "
-            f"TET mean={run['tet_s']['mean']:.2f} s  "
-            f"max decel p95={run['max_decel_mps2']['p95']:.2f} m/s²"
-        )
-    print(markdown)
-    written = ["metrics.json", "table3.json", "table3.md", "episodes.parquet", *(p.name for p in figures)]
+        print(_run_line(run))
+    if markdown:
+        print(markdown)
+    written += [p.name for p in figures]
     print(f"wrote {', '.join(written)} to {out} in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -218,7 +246,8 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_commands(groups: Any) -> None:
     """Add the ``plan`` group to the CLI's sub-parsers ``groups``."""
-    from mpcmerge.sim.evaluate import PLANNERS, PREDICTORS, TABLE3_HORIZONS_S
+    from mpcmerge.sim.evaluate import DEFAULT_HORIZON_S, PLANNERS, PREDICTORS
+    from mpcmerge.sim.traffic import TRAFFIC_MODES
 
     plan = groups.add_parser("plan", help="closed-loop planning: simulate and evaluate the planners")
     cmds = plan.add_subparsers(dest="command", required=True)
@@ -228,6 +257,20 @@ def add_commands(groups: Any) -> None:
         p.add_argument("--out", required=True, help="output folder")
         p.add_argument(
             "--events", type=int, default=None, help="run N events, evenly spaced by id (default all)"
+        )
+        p.add_argument(
+            "--traffic",
+            choices=TRAFFIC_MODES,
+            default="hdv",
+            help="who else is on the road: 'hdv' = the merging HDV alone (the paper's two-body replay, "
+            "default; Table 3), 'recorded' = every recorded vehicle within --sensor-range replays its record",
+        )
+        p.add_argument(
+            "--sensor-range",
+            type=float,
+            default=150.0,
+            metavar="M",
+            help="recorded traffic: vehicles within M metres ahead and behind are perceived (default 150)",
         )
         add_model_arguments(p)
         p.add_argument("--workers", type=int, default=2, help="processes (default 2; 1 = sequential)")
@@ -251,8 +294,13 @@ def add_commands(groups: Any) -> None:
         "--horizons",
         nargs="+",
         type=float,
-        default=[round(h, 2) for h in TABLE3_HORIZONS_S],
-        help="prediction horizons t_p [s] (default: the paper's 3.33 … 30)",
+        default=[DEFAULT_HORIZON_S],
+        help="prediction horizons t_p [s] (default 10)",
+    )
+    ev.add_argument(
+        "--paper-horizons",
+        action="store_true",
+        help="all nine horizons of the paper's Table 3 (3.33 … 30 s; hours on all events)",
     )
     ev.add_argument("--no-figures", action="store_true", help="skip the scenario figures")
     ev.set_defaults(func=cmd_evaluate)

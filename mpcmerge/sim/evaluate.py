@@ -34,6 +34,7 @@ from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.rule import RuleBasedPlanner
 from mpcmerge.prediction.base import Predictor
 from mpcmerge.sim.closed_loop import Episode, ScenarioConfig, make_scenario, run_episode
+from mpcmerge.sim.traffic import TRAFFIC_MODES, TrafficConfig, TrafficIndex, recorded_traffic
 
 __all__ = [
     "DEFAULT_HORIZON_S",
@@ -76,14 +77,24 @@ PAPER_TABLE3: dict[str, dict[str, float]] = {
 
 METRIC_KEYS = (
     "collision",
+    "collision_at_fault",
+    "collision_not_at_fault",
+    "collision_rear_end",
+    "contacts_at_fault",
+    "contacts_not_at_fault",
     "fallbacks",
     "escalated_steps",
+    "rear_limited_steps",
     "min_ttc_s",
     "mean_finite_ttc_s",
     "tet_s",
     "tit_s2",
     "max_drac_mps2",
     "min_gap_in_lane_m",
+    "min_rear_ttc_s",
+    "min_rear_gap_m",
+    "n_vehicles_seen",
+    "mean_vehicles_perceived",
     "max_decel_mps2",
     "rms_jerk_mps3",
     "mean_speed_mps",
@@ -120,11 +131,22 @@ class EpisodeTask:
     """Refresh period of the forecast (:class:`~mpcmerge.prediction.refresh.RefreshingPredictor`:
     the model runs again for the HDV after this long, or at once when it leaves its forecast or
     its style estimate moves); ``None``: a new forecast every control step."""
+    traffic: str = "hdv"
+    """``"hdv"``: the two-body replay (the paper's protocol); ``"recorded"``: every recorded vehicle
+    within sensor range replays its record (:mod:`mpcmerge.sim.traffic`)."""
+    data_folder: str | None = None
+    """The data folder whose tracks recorded traffic replays (loaded once per process)."""
+    traffic_config: TrafficConfig | None = None
+    """Sensor range of recorded traffic (``None``: the defaults)."""
 
     def __post_init__(self) -> None:
         dt = self.prediction_interval_s
         if dt is not None and not (math.isfinite(dt) and dt >= 0):
             raise ConfigError(f"prediction_interval_s must be a finite number >= 0 or None, got {dt!r}")
+        if self.traffic not in TRAFFIC_MODES:
+            raise ConfigError(f"traffic must be one of {TRAFFIC_MODES}, got {self.traffic!r}")
+        if self.traffic == "recorded" and self.data_folder is None:
+            raise ConfigError("traffic='recorded' needs data_folder: the data folder whose tracks it replays")
 
 
 def make_planner(name: str, horizon_s: float = DEFAULT_HORIZON_S, dt_s: float = 0.1) -> Any:
@@ -195,6 +217,15 @@ def make_predictor(
     raise ConfigError(f"unknown predictor {name!r}; expected one of {PREDICTORS}")
 
 
+@functools.lru_cache(maxsize=2)
+def _cached_traffic_index(folder: str) -> TrafficIndex:
+    """A data folder's tracks indexed for replay, once per process (tasks of a grid share it)."""
+    from mpcmerge.data.dataset import load_dataset
+
+    ds = load_dataset(folder)
+    return TrafficIndex.from_tracks(ds.tracks, ds.events)
+
+
 @functools.lru_cache(maxsize=4)
 def _cached_model(kind: str, path: str) -> Any:
     """A trained model loaded once per process (tasks of a grid share it; it is only read)."""
@@ -210,8 +241,26 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     """Run one episode; return its tidy metrics row (and the episode if ``keep_series``)."""
     scenario = make_scenario(task.event, task.hdv_track, task.scenario_config)
     planner = make_planner(task.planner, task.horizon_s, scenario.config.dt_s)
+    traffic = None
+    if task.traffic == "recorded":
+        assert task.data_folder is not None  # checked by EpisodeTask
+        index = _cached_traffic_index(str(task.data_folder))
+        cfg = scenario.config
+        n = int(np.floor((scenario.t1_s - scenario.t0_s) / cfg.dt_s + 1e-9)) + 1
+        traffic = recorded_traffic(
+            index,
+            task.event,
+            scenario.t0_s + cfg.dt_s * np.arange(n),
+            ego_s0_m=scenario.ego0.s_m,
+            ego_length_m=cfg.ego_length_m,
+            config=task.traffic_config,
+        )
     if task.predictor == "transformer" and task.model_path is not None:
         predictor = _cached_model("transformer", str(task.model_path))
+    elif task.predictor == "oracle" and traffic is not None:
+        from mpcmerge.prediction.kinematic import OraclePredictor
+
+        predictor = OraclePredictor.from_series(traffic.series)  # every replayed vehicle's future
     else:
         predictor = make_predictor(task.predictor, task.hdv_track, task.model_path)
     style = None if task.style_model_path is None else _cached_model("style", str(task.style_model_path))
@@ -222,13 +271,14 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     with warnings.catch_warnings():
         # a failed QP solve is counted in the metrics (fallbacks), not raised
         warnings.simplefilter("ignore", SolverFallbackWarning)
-        episode = run_episode(scenario, planner, predictor, style)
+        episode = run_episode(scenario, planner, predictor, style, traffic)
     row: dict[str, Any] = {
         "planner": task.planner,
         "predictor": task.predictor,
         "horizon_s": round(float(task.horizon_s), 4),
         "event_id": episode.event_id,
         "population": episode.population,
+        "traffic": task.traffic,
     }
     row.update({k: episode.metrics[k] for k in METRIC_KEYS})
     stats = getattr(predictor, "stats", None)
@@ -282,6 +332,8 @@ def build_tasks(
     keep_series: bool = False,
     style_model_path: str | Path | None = None,
     prediction_interval_s: float | None = None,
+    traffic: str = "hdv",
+    traffic_config: TrafficConfig | None = None,
 ) -> list[EpisodeTask]:
     """The tasks of a grid (see :func:`run_grid`)."""
     events = dataset.merge_events()
@@ -309,6 +361,9 @@ def build_tasks(
             keep_series=keep_series,
             style_model_path=None if style_model_path is None else str(style_model_path),
             prediction_interval_s=prediction_interval_s,
+            traffic=traffic,
+            data_folder=str(dataset.folder) if traffic == "recorded" else None,
+            traffic_config=traffic_config,
         )
         for (p, q, h) in settings
         for e in events
@@ -367,6 +422,8 @@ def run_grid(
     scenario_config: ScenarioConfig | None = None,
     style_model_path: str | Path | None = None,
     prediction_interval_s: float | None = None,
+    traffic: str = "hdv",
+    traffic_config: TrafficConfig | None = None,
 ) -> pd.DataFrame:
     """Run every planner × predictor × horizon on every selected event; one row per episode.
 
@@ -397,11 +454,16 @@ def run_grid(
         :class:`EpisodeTask`).
     prediction_interval_s
         Forecast refresh period (see :class:`EpisodeTask`; ``None``: every step).
+    traffic
+        ``"hdv"`` (the two-body replay) or ``"recorded"`` (every recorded vehicle within sensor
+        range; :mod:`mpcmerge.sim.traffic`).
+    traffic_config
+        Sensor range of recorded traffic.
 
     Returns
     -------
     pandas.DataFrame
-        Columns ``planner, predictor, horizon_s, event_id, population`` and the metrics of
+        Columns ``planner, predictor, horizon_s, event_id, population, traffic`` and the metrics of
         :func:`mpcmerge.sim.closed_loop.episode_metrics` (``time_<state>_s`` for the time per state),
         in grid order (planner, predictor, horizon, event id).
     """
@@ -416,6 +478,8 @@ def run_grid(
         scenario_config=scenario_config,
         style_model_path=style_model_path,
         prediction_interval_s=prediction_interval_s,
+        traffic=traffic,
+        traffic_config=traffic_config,
     )
     rows, _ = run_tasks(tasks, workers=workers, progress=progress)
     return rows
@@ -481,16 +545,31 @@ def _mean(x: np.ndarray) -> float:
     return float(np.mean(x))
 
 
+def _count(g: pd.DataFrame, column: str) -> int:
+    return int(g[column].sum()) if column in g else 0
+
+
 def _run_entry(g: pd.DataFrame) -> dict[str, Any]:
     ttc = g["min_ttc_s"].to_numpy(dtype=float)
+    rear = g["min_rear_ttc_s"].to_numpy(dtype=float) if "min_rear_ttc_s" in g else np.full(len(g), np.inf)
     return {
+        "traffic": str(g["traffic"].iloc[0]) if "traffic" in g else "hdv",
         "planner": str(g["planner"].iloc[0]),
         "predictor": str(g["predictor"].iloc[0]),
         "n_episodes": len(g),
         "collisions": int(g["collision"].sum()),
+        "collisions_at_fault": _count(g, "collision_at_fault"),
+        "collisions_not_at_fault": _count(g, "collision_not_at_fault"),
+        "collisions_rear_end": _count(g, "collision_rear_end"),
         "fallbacks": int(g["fallbacks"].sum()),
-        "escalated_steps": int(g["escalated_steps"].sum()) if "escalated_steps" in g else 0,
+        "escalated_steps": _count(g, "escalated_steps"),
+        "rear_limited_steps": _count(g, "rear_limited_steps"),
+        "n_vehicles_seen": round(float(g["n_vehicles_seen"].mean()), 2) if "n_vehicles_seen" in g else 1.0,
         "min_ttc_s": {"p10": _finite_or_none(_quantile(ttc, 0.1)), "median": _finite_or_none(_median(ttc))},
+        "rear_ttc_s": {
+            "p10": _finite_or_none(_quantile(rear, 0.1)),
+            "median": _finite_or_none(_median(rear)),
+        },
         "tet_s": {"mean": round(float(g["tet_s"].mean()), 4)},
         "max_decel_mps2": {"p95": round(float(np.percentile(g["max_decel_mps2"], 95)), 4)},
         "rms_jerk_mps3": {"mean": round(float(g["rms_jerk_mps3"].mean()), 4)},
@@ -510,10 +589,15 @@ def _horizon_key(h: float | None) -> str:
 def summarise(rows: pd.DataFrame, *, n_boot: int = 1000, seed: int = 0) -> dict[str, Any]:
     """The ``runs`` list and Table 3 of a grid's rows (see :func:`run_grid`).
 
-    ``runs``: one entry per planner × predictor at t_p = :data:`DEFAULT_HORIZON_S` (predictor
-    ``"none"`` has no t_p), with ``min_ttc_s`` quantiles over episodes (``null``: infinite, the
-    ADS never closes on the HDV), ``solve_ms.median`` the median of the per-episode medians and
-    ``solve_ms.p99`` the 99th percentile of the per-episode 99th percentiles.
+    ``runs``: one entry per traffic × planner × predictor at t_p = :data:`DEFAULT_HORIZON_S`
+    (predictor ``"none"`` has no t_p), with ``min_ttc_s`` quantiles over episodes of the
+    per-episode minimum TTC to any vehicle ahead in the lane (``null``: infinite, the ADS never
+    closes on one), ``rear_ttc_s`` likewise of the follower's TTC to the ADS, ``collisions``
+    (episodes with any overlap) split into ``collisions_at_fault`` (the ADS ran into a vehicle
+    ahead in its lane) and ``collisions_not_at_fault`` (episodes may have both),
+    ``n_vehicles_seen`` (mean over episodes of the distinct vehicles perceived),
+    ``solve_ms.median`` the median of the per-episode medians and ``solve_ms.p99`` the 99th
+    percentile of the per-episode 99th percentiles.
 
     ``table3``: per planner, predictor, horizon (``null`` = without prediction) and population
     (``normal``, ``aggressive``, and ``all``), with 95 % percentile-bootstrap intervals over
@@ -529,7 +613,8 @@ def summarise(rows: pd.DataFrame, *, n_boot: int = 1000, seed: int = 0) -> dict[
     if rows.empty:
         raise ConfigError("no episodes to summarise")
     runs = []
-    for _, group in rows.groupby(["planner", "predictor"], sort=False):
+    keys = ["traffic", "planner", "predictor"] if "traffic" in rows else ["planner", "predictor"]
+    for _, group in rows.groupby(keys, sort=False):
         g = group[(group["predictor"] == "none") | np.isclose(group["horizon_s"], DEFAULT_HORIZON_S)]
         if len(g):
             runs.append(_run_entry(g))

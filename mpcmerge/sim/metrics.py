@@ -4,8 +4,9 @@ TTC follows the paper's eq. 24, with the gap measured bumper to bumper::
 
     TTC(t) = (X_HDV − X_ADS − L) / (V_ADS − V_HDV)   while V_ADS > V_HDV and the HDV is in the lane
 
-and is ``inf`` otherwise (not closing, or no conflict). TET and TIT follow Minderhoud & Bovy
-(2001) with threshold TTC* (3 s): ``TET = Σ dt·1[0 ≤ TTC < TTC*]``,
+and is ``inf`` otherwise (not closing, or no conflict). With several vehicles
+(:func:`scene_safety`) the TTC of a step is the smallest over the vehicles ahead in the lane.
+TET and TIT follow Minderhoud & Bovy (2001) with threshold TTC* (3 s): ``TET = Σ dt·1[0 ≤ TTC < TTC*]``,
 ``TIT = Σ dt·(TTC* − TTC)·1[0 ≤ TTC < TTC*]``. DRAC is the deceleration that would avoid the
 collision, ``(V_ADS − V_HDV)² / (2 gap)`` while closing.
 """
@@ -15,17 +16,17 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["drac_mps2", "overlapping", "rms_jerk_mps3", "tet_s", "tit_s2", "ttc_s"]
+__all__ = ["drac_mps2", "overlapping", "rms_jerk_mps3", "scene_safety", "tet_s", "tit_s2", "ttc_s"]
 
 
-def overlapping(gap_m: ArrayLike, in_lane: ArrayLike, overlap_m: float) -> np.ndarray:
+def overlapping(gap_m: ArrayLike, in_lane: ArrayLike, overlap_m: ArrayLike) -> np.ndarray:
     """Steps where the two vehicles overlap in one lane: ``−overlap_m < gap ≤ 0`` (a collision).
 
     ``overlap_m`` is the sum of the two lengths: a gap below ``−overlap_m`` means the HDV is
     wholly behind the ADS.
     """
     gap = np.asarray(gap_m, dtype=float)
-    return np.asarray(in_lane, dtype=bool) & (gap <= 0) & (gap > -overlap_m)
+    return np.asarray(in_lane, dtype=bool) & (gap <= 0) & (gap > -np.asarray(overlap_m, dtype=float))
 
 
 def ttc_s(
@@ -33,7 +34,7 @@ def ttc_s(
     v_ego_mps: ArrayLike,
     v_lead_mps: ArrayLike,
     in_lane: ArrayLike,
-    overlap_m: float = np.inf,
+    overlap_m: ArrayLike = np.inf,
 ) -> np.ndarray:
     """Time to collision per step [s] (eq. 24); ``inf`` where not closing or the HDV is not in the lane.
 
@@ -42,7 +43,7 @@ def ttc_s(
     """
     gap = np.asarray(gap_m, dtype=float)
     closing = np.asarray(v_ego_mps, dtype=float) - np.asarray(v_lead_mps, dtype=float)
-    lane = np.asarray(in_lane, dtype=bool) & (gap > -overlap_m)
+    lane = np.asarray(in_lane, dtype=bool) & (gap > -np.asarray(overlap_m, dtype=float))
     out = np.full(gap.shape, np.inf)
     conflict = lane & (closing > 0)
     with np.errstate(over="ignore"):  # a vanishing closing speed gives an infinite TTC
@@ -69,7 +70,7 @@ def drac_mps2(
     v_ego_mps: ArrayLike,
     v_lead_mps: ArrayLike,
     in_lane: ArrayLike,
-    overlap_m: float = np.inf,
+    overlap_m: ArrayLike = np.inf,
 ) -> np.ndarray:
     """Deceleration rate to avoid a crash per step [m/s²].
 
@@ -77,7 +78,7 @@ def drac_mps2(
     """
     gap = np.asarray(gap_m, dtype=float)
     closing = np.asarray(v_ego_mps, dtype=float) - np.asarray(v_lead_mps, dtype=float)
-    lane = np.asarray(in_lane, dtype=bool) & (gap > -overlap_m)
+    lane = np.asarray(in_lane, dtype=bool) & (gap > -np.asarray(overlap_m, dtype=float))
     out = np.zeros(gap.shape)
     m = lane & (closing > 0)
     with np.errstate(over="ignore", under="ignore"):
@@ -91,3 +92,122 @@ def rms_jerk_mps3(accel_mps2: ArrayLike, dt_s: float) -> float:
     if len(a) < 2:
         return 0.0
     return float(np.sqrt(np.mean((np.diff(a) / dt_s) ** 2)))
+
+
+def scene_safety(
+    gap_m: np.ndarray,
+    in_lane: np.ndarray,
+    v_ego_mps: np.ndarray,
+    v_other_mps: np.ndarray,
+    overlap_m: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """Per-step safety of the ADS among ``n`` vehicles over ``T`` steps.
+
+    Parameters
+    ----------
+    gap_m
+        ``(n, T)`` bumper-to-bumper gaps from the ADS's front to each vehicle's rear [m] (``NaN``
+        where the vehicle is not on the road).
+    in_lane
+        ``(n, T)``: the vehicle's centre is in the ADS's lane.
+    v_ego_mps
+        ``(T,)`` the ADS's speed [m/s].
+    v_other_mps
+        ``(n, T)`` the vehicles' speeds [m/s].
+    overlap_m
+        ``(n,)`` each vehicle's length plus the ADS's [m].
+
+    Returns
+    -------
+    dict
+        Arrays of shape ``(T,)``: ``ttc_s`` (smallest TTC over the vehicles ahead in the lane,
+        eq. 24), ``drac_mps2`` (largest DRAC), ``lead_gap_m`` (smallest gap to a vehicle ahead in
+        the lane, ``inf`` if none), ``contact_at_fault`` / ``contact_not_at_fault`` (an overlap in
+        the lane is going on, by who caused it; ``contact_rear_end``: the not-at-fault ones of a
+        vehicle that came from behind), ``rear_gap_m`` and ``rear_ttc_s`` (the nearest
+        vehicle wholly behind in the lane: gap from its front to the ADS's rear, and its TTC with
+        the ADS), and the counts ``contacts_at_fault``, ``contacts_not_at_fault`` (shape ``()``).
+
+    Notes
+    -----
+    A contact is a run of steps in which a vehicle overlaps the ADS in its lane
+    (:func:`overlapping`). It is **at fault** (the ADS ran into it) when, at the step before it
+    began, the vehicle was in the ADS's lane ahead of it with a positive gap: a leader, or a
+    merging vehicle already ahead. Otherwise the other vehicle caused it: a follower running into
+    the ADS, or a vehicle cutting in beside it (nuPlan counts the same way). A contact at the first
+    step is at fault when the vehicle's centre is ahead of the ADS's.
+
+    The vehicles *ahead* (TTC, DRAC, lead gap) are those in the lane not wholly behind the ADS
+    (as for the merging HDV of the two-body replay, which may be beside it), except a follower
+    while it touches the ADS's rear: a rear-end collision is not a conflict ahead.
+    """
+    present = np.isfinite(gap_m)
+    gap = np.where(present, gap_m, -1e9)
+    lane = np.asarray(in_lane, dtype=bool) & present
+    v_other = np.where(present, v_other_mps, 0.0)
+    v_ego = np.asarray(v_ego_mps, dtype=float)[None, :]
+    over = np.asarray(overlap_m, dtype=float)[:, None]
+    n, steps = gap.shape
+    if n == 0:
+        inf, no = np.full(steps, np.inf), np.zeros(steps, dtype=bool)
+        zero = np.array(0)
+        return {
+            "ttc_s": inf,
+            "drac_mps2": np.zeros(steps),
+            "lead_gap_m": inf.copy(),
+            "contact_at_fault": no,
+            "contact_not_at_fault": no.copy(),
+            "contact_rear_end": no.copy(),
+            "rear_gap_m": inf.copy(),
+            "rear_ttc_s": inf.copy(),
+            "contacts_at_fault": zero,
+            "contacts_not_at_fault": zero.copy(),
+        }
+    contact = overlapping(gap, lane, over)
+    before = np.zeros_like(contact)
+    before[:, 1:] = contact[:, :-1]
+    starts = contact & ~before
+    was_ahead = np.zeros_like(contact)
+    was_ahead[:, 1:] = (lane & (gap > 0))[:, :-1]
+    was_ahead[:, 0] = gap[:, 0] > -0.5 * over[:, 0]  # the centre ahead of the ADS's
+    was_behind = np.zeros_like(contact)
+    was_behind[:, 1:] = (lane & (gap <= -over))[:, :-1]
+    at_fault = _runs(contact, starts, starts & was_ahead)
+    rear_end = _runs(contact, starts, starts & was_behind)  # a follower ran into the ADS
+    not_at_fault = contact & ~at_fault
+    # vehicles ahead in the lane: not wholly behind the ADS, and not a follower touching its rear
+    ahead = lane & (gap > -over) & ~rear_end
+    ttc = np.where(ahead, ttc_s(gap, v_ego, v_other, lane, over), np.inf).min(axis=0)
+    drac = np.where(ahead, drac_mps2(gap, v_ego, v_other, lane, over), 0.0).max(axis=0)
+    lead_gap = np.where(ahead, gap, np.inf).min(axis=0)
+    behind = lane & (gap <= -over)
+    g_behind = np.where(behind, gap, -np.inf)
+    j = np.argmax(g_behind, axis=0)
+    cols = np.arange(steps)
+    has = behind.any(axis=0)
+    rear_gap = np.where(has, -g_behind[j, cols] - over[j, 0], np.inf)
+    closing = v_other[j, cols] - v_ego[0]
+    rear_ttc = np.full(steps, np.inf)
+    m = has & (closing > 0)
+    rear_ttc[m] = np.maximum(rear_gap[m], 0.0) / closing[m]
+    return {
+        "ttc_s": ttc,
+        "drac_mps2": drac,
+        "lead_gap_m": lead_gap,
+        "contact_at_fault": at_fault.any(axis=0),
+        "contact_not_at_fault": not_at_fault.any(axis=0),
+        "rear_gap_m": rear_gap,
+        "rear_ttc_s": rear_ttc,
+        "contact_rear_end": rear_end.any(axis=0),
+        "contacts_at_fault": np.array(int((starts & was_ahead).sum())),
+        "contacts_not_at_fault": np.array(int((starts & ~was_ahead).sum())),
+    }
+
+
+def _runs(contact: np.ndarray, starts: np.ndarray, kind_start: np.ndarray) -> np.ndarray:
+    """The steps of the contacts (runs of ``contact`` along axis 1) whose first step is in ``kind_start``."""
+    out = np.zeros_like(contact)
+    out[:, 0] = kind_start[:, 0]
+    for k in range(1, contact.shape[1]):  # a contact keeps the kind of its first step
+        out[:, k] = contact[:, k] & (kind_start[:, k] | (out[:, k - 1] & ~starts[:, k]))
+    return out

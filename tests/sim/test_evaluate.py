@@ -14,13 +14,20 @@ from mpcmerge.sim.evaluate import bootstrap_ci, run_grid, select_events, summari
 from tests.data.synthetic import merge_scene
 
 RUN_KEYS = {
+    "traffic",
     "planner",
     "predictor",
     "n_episodes",
     "collisions",
+    "collisions_at_fault",
+    "collisions_not_at_fault",
+    "collisions_rear_end",
     "fallbacks",
     "escalated_steps",
+    "rear_limited_steps",
+    "n_vehicles_seen",
     "min_ttc_s",
+    "rear_ttc_s",
     "tet_s",
     "max_decel_mps2",
     "rms_jerk_mps3",
