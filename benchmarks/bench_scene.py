@@ -99,13 +99,14 @@ def _future(oracle: OraclePredictor, vid: int, t_now: float) -> Prediction:
     return oracle.predict_arrays(t[:upto], x[:upto], 10.0, dt_s=0.1, vehicle_id=vid)
 
 
-def _far(obs: Observation, keep: int) -> Observation:
-    """The scene with every vehicle but ``keep`` moved two lanes to the left (irrelevant)."""
+def _far(obs: Observation, preds: dict[int, Prediction], keep: int) -> tuple[Observation, dict]:
+    """The scene with every vehicle but ``keep`` moved two lanes to the left, forecasts too."""
     moved = tuple(
         o if o.vehicle_id == keep else dataclasses.replace(o, d_m=o.d_m + 7.0, in_ego_lane=False)
         for o in obs.others
     )
-    return dataclasses.replace(obs, others=moved)
+    shifted = {vid: p if vid == keep else dataclasses.replace(p, d_m=p.d_m + 7.0) for vid, p in preds.items()}
+    return dataclasses.replace(obs, others=moved), shifted
 
 
 def replay(episodes: list[list[tuple[Observation, dict]]], mode: str) -> dict[str, np.ndarray]:
@@ -119,10 +120,10 @@ def replay(episodes: list[list[tuple[Observation, dict]]], mode: str) -> dict[st
             assert probe is not None
             keep = probe.critical_id if probe.critical_id is not None else obs.others[0].vehicle_id
             one_obs = dataclasses.replace(obs, others=tuple(o for o in obs.others if o.vehicle_id == keep))
-            scene_obs = _far(obs, keep) if mode == "irrelevant" else obs
+            scene_obs, scene_preds = _far(obs, preds, keep) if mode == "irrelevant" else (obs, preds)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", SolverFallbackWarning)
-                a = scene_planner.plan(scene_obs, preds)
+                a = scene_planner.plan(scene_obs, scene_preds)
                 b = one_planner.plan(one_obs, {keep: preds[keep]})
             times["scene_step"].append(a.step_time_s)
             times["one_step"].append(b.step_time_s)

@@ -292,7 +292,7 @@ class MPCPlanner:
         # references: follow the vehicle whose target position is the lowest at each step (the
         # one that binds); cruise towards v_C when no vehicle calls for more than cruising
         if active_vehicles:
-            if len(rears) == 1:
+            if len(rears) == 1:  # the arithmetic of the one-vehicle planner, exactly
                 y_ref = rears[0] - p.d_f0_m
                 v_ref = np.clip(speeds[0], 0.0, p.v_max_mps)
             else:
@@ -325,19 +325,19 @@ class MPCPlanner:
         rear_limited = False
         if active_vehicles:
             # the headway row's bound at step k: the lowest over the vehicles active at k (its
-            # left-hand side s_k + ∂ v_k − ε_k is the same for all, so the minimum is exact)
-            bounds = [
-                np.where(a, rear - p.d_s0_m - cfg.headway_buffer_m - m, BIG)
-                for rear, m, a in zip(rears, margins, actives, strict=True)
-            ]
-            active = actives[0] if len(actives) == 1 else np.logical_or.reduce(actives)
-            upper[lay.rows_headway] = bounds[0] if len(bounds) == 1 else np.minimum.reduce(bounds)
+            # left-hand side s_k + ∂ v_k − ε_k is the same for all, so the minimum is exact);
+            # with several vehicles the same arithmetic on (vehicles, N) arrays
+            one = len(rears) == 1
+            rear_a = rears[0] if one else np.stack(rears)
+            margin_a = margins[0] if one else np.stack(margins)
+            active_a = actives[0] if one else np.stack(actives)
+            bound = np.where(active_a, rear_a - p.d_s0_m - cfg.headway_buffer_m - margin_a, BIG)
+            active = active_a if one else active_a.any(axis=0)
+            upper[lay.rows_headway] = bound if one else bound.min(axis=0)
             if lay.with_ttc_row:
-                ttc_bounds = [
-                    np.where(a, rear + cfg.ttc_time_s * v - m, BIG)
-                    for rear, v, m, a in zip(rears, speeds, margins, actives, strict=True)
-                ]
-                upper[lay.rows_ttc] = ttc_bounds[0] if len(ttc_bounds) == 1 else np.minimum.reduce(ttc_bounds)
+                speed_a = speeds[0] if one else np.stack(speeds)
+                ttc_bound = np.where(active_a, rear_a + cfg.ttc_time_s * speed_a - margin_a, BIG)
+                upper[lay.rows_ttc] = ttc_bound if one else ttc_bound.min(axis=0)
             # escalation before the solve: if even braking at the comfort limits from now on
             # cannot keep the headway rows, plan with the maximum-braking bounds at once
             comfort_path = None
@@ -360,9 +360,9 @@ class MPCPlanner:
                     comfort_path = self._braking_path(
                         ego.v_mps, ego.a_mps2, -p.a_comfort_mps2, -p.jerk_max_mps3, j_hi
                     )
-                contact = np.minimum.reduce(
-                    [np.where(a, rear - m, BIG) for rear, m, a in zip(rears, margins, actives, strict=True)]
-                )
+                contact = np.where(active_a, rear_a - margin_a, BIG)
+                if not one:
+                    contact = contact.min(axis=0)
                 if np.all(comfort_path[0] <= contact - cfg.headway_buffer_m):
                     rear_limited, emergency = True, False
         rta = (sit.state is DrivingState.RTA and not rear_limited) or emergency

@@ -32,7 +32,7 @@ import numpy as np
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState, Observation, Predictions, SurroundingVehicle
 from mpcmerge.planning.params import StrategyParams
-from mpcmerge.planning.situation import Situation, assess_vehicle, gap_m
+from mpcmerge.planning.situation import Situation, assess_entry, assess_vehicle, gap_m, merge_index
 from mpcmerge.prediction.base import Prediction
 
 __all__ = [
@@ -213,6 +213,43 @@ def future_on(
     return s, v, m
 
 
+def _entry_steps(
+    observation: Observation,
+    outside: list[tuple[int, SurroundingVehicle, Prediction]],
+    params: StrategyParams,
+) -> list[int]:
+    """For each vehicle outside the lane, the first forecast step within t_p in the lane (-1: none).
+
+    :func:`~mpcmerge.planning.situation.merge_index` for all of them at once: forecasts with as
+    many steps within t_p are stacked, so a scene costs a few array operations, not a few per
+    vehicle.
+    """
+    right, left = observation.lane_boundary_d_m, observation.lane_left_boundary_d_m
+    if len(outside) == 1:
+        pred = outside[0][2]
+        return [merge_index(pred, right, observation.t_s, params.prediction_horizon_s, left)]
+    limit = observation.t_s + params.prediction_horizon_s + 1e-9
+    counts = []
+    for _, _, pred in outside:
+        t = pred.t_s
+        counts.append(len(t) if t[-1] <= limit else int(np.searchsorted(t, limit, side="right")))
+    out = [-1] * len(outside)
+    groups: dict[int, list[int]] = {}
+    for i, n in enumerate(counts):
+        if n > 0:
+            groups.setdefault(n, []).append(i)
+    for n, members in groups.items():
+        d = np.stack([outside[i][2].d_m[:n] for i in members])  # (vehicles, steps)
+        inside = d >= right
+        if left != float("inf"):
+            inside &= d < left
+        first = inside.argmax(axis=1)
+        hit = inside[np.arange(len(members)), first]
+        for i, f, h in zip(members, first.tolist(), hit.tolist(), strict=True):
+            out[i] = f if h else -1
+    return out
+
+
 def assess_scene(
     observation: Observation,
     predictions: Mapping[int, Prediction],
@@ -233,42 +270,49 @@ def assess_scene(
         Each vehicle's state at the last step (AIA's hysteresis).
     """
     ego = observation.ego
-    relevant: list[SceneVehicle] = []
+    relevant: list[tuple[int, SceneVehicle]] = []  # (position in others, vehicle)
     roles: dict[int, Role] = {}
     follower: SurroundingVehicle | None = None
     follower_gap = -float("inf")
-    for vehicle in observation.others:
+    outside: list[tuple[int, SurroundingVehicle, Prediction]] = []  # (position, vehicle, forecast)
+    for pos, vehicle in enumerate(observation.others):
         vid = vehicle.vehicle_id
-        gap = gap_m(vehicle.state.s_m, ego.s_m, vehicle.length_m, observation.ego_length_m)
-        behind = -(vehicle.length_m + observation.ego_length_m)
         pred = predictions.get(vid)
         if vehicle.in_ego_lane:
-            if gap <= behind:  # wholly behind in the lane: the nearest is the follower
+            gap = gap_m(vehicle.state.s_m, ego.s_m, vehicle.length_m, observation.ego_length_m)
+            if gap <= -(vehicle.length_m + observation.ego_length_m):  # wholly behind in the lane
                 roles[vid] = Role.OTHER
-                if gap > follower_gap:
+                if gap > follower_gap:  # the nearest is the follower
                     follower, follower_gap = vehicle, gap
                 continue
             sit = assess_vehicle(observation, vehicle, pred, params, previous.get(vid))
             roles[vid] = Role.LEADER
-            relevant.append(SceneVehicle(vehicle, Role.LEADER, sit, pred))
-            continue
-        if pred is None:  # constant speed and offset: it never enters the lane
+            relevant.append((pos, SceneVehicle(vehicle, Role.LEADER, sit, pred)))
+        elif pred is None:  # constant speed and offset: it never enters the lane
             roles[vid] = Role.OTHER
-            continue
-        sit = assess_vehicle(observation, vehicle, pred, params, previous.get(vid))
-        if np.isfinite(sit.t_merge_s) and sit.predicted_gap_at_merge_m > behind:
-            roles[vid] = Role.MERGER
-            relevant.append(SceneVehicle(vehicle, Role.MERGER, sit, pred))
         else:
-            roles[vid] = Role.OTHER
+            roles[vid] = Role.OTHER  # until its forecast says otherwise
+            outside.append((pos, vehicle, pred))
+    n_leaders = len(relevant)
+    for (pos, vehicle, pred), index in zip(outside, _entry_steps(observation, outside, params), strict=True):
+        if index < 0:
+            continue
+        vid = vehicle.vehicle_id
+        sit = assess_entry(observation, vehicle, pred, index, params, previous.get(vid))
+        if sit.predicted_gap_at_merge_m > -(vehicle.length_m + observation.ego_length_m):
+            roles[vid] = Role.MERGER  # not wholly behind the ADS when it enters
+            relevant.append((pos, SceneVehicle(vehicle, Role.MERGER, sit, pred)))
+    if len(relevant) > n_leaders:
+        relevant.sort(key=lambda item: item[0])  # in the order of Observation.others
     rear_gap = rear_ttc = float("inf")
     if follower is not None:
         roles[follower.vehicle_id] = Role.FOLLOWER
         rear_gap = -follower_gap - (follower.length_m + observation.ego_length_m)
         closing = follower.state.v_mps - ego.v_mps
         rear_ttc = max(rear_gap, 0.0) / closing if closing > 0 else float("inf")
+    vehicles = tuple(sv for _, sv in relevant)
     critical: SceneVehicle | None = None
-    for sv in relevant:
+    for sv in vehicles:
         if sv.situation.state is DrivingState.CRUISE:
             continue
         if critical is None:
@@ -281,7 +325,7 @@ def assess_scene(
     return Scene(
         state=state,
         critical=critical,
-        relevant=tuple(relevant),
+        relevant=vehicles,
         roles=roles,
         follower=follower,
         rear_gap_m=rear_gap,

@@ -10,7 +10,15 @@ from mpcmerge.planning.base import DrivingState, Observation, SurroundingVehicle
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.prediction.base import Prediction
 
-__all__ = ["Situation", "assess", "assess_vehicle", "gap_m", "predicted_merge_time"]
+__all__ = [
+    "Situation",
+    "assess",
+    "assess_entry",
+    "assess_vehicle",
+    "gap_m",
+    "merge_index",
+    "predicted_merge_time",
+]
 
 
 @dataclass(frozen=True)
@@ -47,13 +55,31 @@ def predicted_merge_time(
     The lane is ``[boundary_d_m, left_boundary_d_m)``; with the default ``inf`` everything left of
     the boundary (the two-body replay).
     """
-    d = prediction.d_m
-    inside = (d >= boundary_d_m) & (prediction.t_s <= t_now + horizon_s + 1e-9)
+    i = merge_index(prediction, boundary_d_m, t_now, horizon_s, left_boundary_d_m)
+    return float(prediction.t_s[i]) if i >= 0 else float("inf")
+
+
+def merge_index(
+    prediction: Prediction,
+    boundary_d_m: float,
+    t_now: float,
+    horizon_s: float,
+    left_boundary_d_m: float = float("inf"),
+) -> int:
+    """Index of the first forecast step within ``horizon_s`` whose centre is in the lane (-1: none).
+
+    As :func:`predicted_merge_time`; a scene runs it for every vehicle outside the lane, so it
+    reads only the steps within the horizon.
+    """
+    n = int(np.searchsorted(prediction.t_s, t_now + horizon_s + 1e-9, side="right"))
+    if n == 0:
+        return -1
+    d = prediction.d_m[:n]
+    inside = d >= boundary_d_m
     if left_boundary_d_m != float("inf"):
         inside &= d < left_boundary_d_m
-    if not inside.any():
-        return float("inf")
-    return float(prediction.t_s[int(np.argmax(inside))])
+    i = int(inside.argmax())
+    return i if inside[i] else -1
 
 
 def assess(
@@ -112,14 +138,36 @@ def assess_vehicle(
         return Situation(state, gap, True, obs.t_s, gap)
     if prediction is None:
         return Situation(DrivingState.CRUISE, gap, False, inf, inf)
-    t_m = predicted_merge_time(
+    i = merge_index(
         prediction, obs.lane_boundary_d_m, obs.t_s, params.prediction_horizon_s, obs.lane_left_boundary_d_m
     )
-    if not np.isfinite(t_m):
+    return assess_entry(obs, hdv, prediction, i, params, previous)
+
+
+def assess_entry(
+    obs: Observation,
+    hdv: SurroundingVehicle,
+    prediction: Prediction,
+    index: int,
+    params: StrategyParams,
+    previous: DrivingState | None,
+) -> Situation:
+    """The decision for a vehicle outside the lane whose forecast enters it at step ``index``.
+
+    ``index`` is :func:`merge_index` of the forecast (-1: it does not enter within t_p: CRUISE);
+    the rest as :func:`assess_vehicle`.
+    """
+    inf = float("inf")
+    v = obs.ego.v_mps
+    gap = gap_m(hdv.state.s_m, obs.ego.s_m, hdv.length_m, obs.ego_length_m)
+    if index < 0:
         return Situation(DrivingState.CRUISE, gap, False, inf, inf)
-    s_hdv_m, _, _ = prediction.at(t_m)
+    behind = -(hdv.length_m + obs.ego_length_m)
+    i = index
+    t_m = float(prediction.t_s[i])
+    s_hdv_m = float(prediction.s_m[i])  # the forecast at its own step t_m
     s_ego_m = obs.ego.s_m + v * (t_m - obs.t_s)
-    gap_at_merge = gap_m(float(s_hdv_m), s_ego_m, hdv.length_m, obs.ego_length_m)
+    gap_at_merge = gap_m(s_hdv_m, s_ego_m, hdv.length_m, obs.ego_length_m)
     # enter AIA when the merge would be inside D_S; once in AIA, stay until the merge unless the
     # predicted distance grows beyond D_C (hysteresis: braking in advance raises the predicted
     # distance, and leaving at D_S would make the state chatter)

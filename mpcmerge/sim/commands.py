@@ -74,6 +74,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         prediction_interval_s=args.prediction_interval,
         traffic=args.traffic,
         traffic_config=_traffic_config(args),
+        rear_guard=not args.no_rear_guard,
     )
     update, close = _progress(f"{args.traffic}: {args.planner}+{args.predictor}")
     try:
@@ -157,6 +158,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         prediction_interval_s=args.prediction_interval,
         traffic=args.traffic,
         traffic_config=_traffic_config(args),
+        rear_guard=not args.no_rear_guard,
     )
     update, close = _progress(f"closed loop ({args.traffic} traffic)")
     try:
@@ -170,6 +172,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         "data": str(args.data),
         "traffic": args.traffic,
         "sensor_range_m": args.sensor_range if args.traffic == "recorded" else None,
+        "rear_guard": not args.no_rear_guard,
         "events": args.events,
         "n_events_run": int(rows["event_id"].nunique()),
         "planners": list(args.planners),
@@ -271,6 +274,12 @@ def add_commands(groups: Any) -> None:
             default=150.0,
             metavar="M",
             help="recorded traffic: vehicles within M metres ahead and behind are perceived (default 150)",
+        )
+        p.add_argument(
+            "--no-rear-guard",
+            action="store_true",
+            help="MPC: brake as hard as RTA allows even with a follower close behind (default: comfort "
+            "braking when it keeps clear of the vehicles ahead)",
         )
         add_model_arguments(p)
         p.add_argument("--workers", type=int, default=2, help="processes (default 2; 1 = sequential)")

@@ -138,6 +138,9 @@ class EpisodeTask:
     """The data folder whose tracks recorded traffic replays (loaded once per process)."""
     traffic_config: TrafficConfig | None = None
     """Sensor range of recorded traffic (``None``: the defaults)."""
+    rear_guard: bool = True
+    """The MPC's :attr:`~mpcmerge.planning.mpc.MPCConfig.rear_guard` (comfort braking for a close
+    follower when it keeps clear of the vehicles ahead)."""
 
     def __post_init__(self) -> None:
         dt = self.prediction_interval_s
@@ -149,16 +152,19 @@ class EpisodeTask:
             raise ConfigError("traffic='recorded' needs data_folder: the data folder whose tracks it replays")
 
 
-def make_planner(name: str, horizon_s: float = DEFAULT_HORIZON_S, dt_s: float = 0.1) -> Any:
+def make_planner(
+    name: str, horizon_s: float = DEFAULT_HORIZON_S, dt_s: float = 0.1, *, rear_guard: bool = True
+) -> Any:
     """A fresh planner with ``StrategyParams(prediction_horizon_s=horizon_s)``.
 
-    For the MPC, t_p is when AIA can trigger; its QP horizon stays at :class:`MPCConfig`'s default.
+    For the MPC, t_p is when AIA can trigger; its QP horizon stays at :class:`MPCConfig`'s default;
+    ``rear_guard`` is :attr:`MPCConfig.rear_guard` (the rule planner has none).
     """
     params = StrategyParams(prediction_horizon_s=float(horizon_s))
     if name == "rule":
         return RuleBasedPlanner(params, dt_s=dt_s)
     if name == "mpc":
-        return MPCPlanner(MPCConfig(strategy=params, dt_s=dt_s))
+        return MPCPlanner(MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard))
     raise ConfigError(f"unknown planner {name!r}; expected one of {PLANNERS}")
 
 
@@ -240,7 +246,7 @@ def _cached_model(kind: str, path: str) -> Any:
 def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     """Run one episode; return its tidy metrics row (and the episode if ``keep_series``)."""
     scenario = make_scenario(task.event, task.hdv_track, task.scenario_config)
-    planner = make_planner(task.planner, task.horizon_s, scenario.config.dt_s)
+    planner = make_planner(task.planner, task.horizon_s, scenario.config.dt_s, rear_guard=task.rear_guard)
     traffic = None
     if task.traffic == "recorded":
         assert task.data_folder is not None  # checked by EpisodeTask
@@ -282,6 +288,8 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     }
     row.update({k: episode.metrics[k] for k in METRIC_KEYS})
     stats = getattr(predictor, "stats", None)
+    if not task.rear_guard:
+        row["rear_guard"] = False
     if stats is not None:  # a RefreshingPredictor: how often the model ran
         row["prediction_interval_s"] = task.prediction_interval_s
         row["prediction_model_share"] = round(stats.model_share, 4)
@@ -334,6 +342,7 @@ def build_tasks(
     prediction_interval_s: float | None = None,
     traffic: str = "hdv",
     traffic_config: TrafficConfig | None = None,
+    rear_guard: bool = True,
 ) -> list[EpisodeTask]:
     """The tasks of a grid (see :func:`run_grid`)."""
     events = dataset.merge_events()
@@ -364,6 +373,7 @@ def build_tasks(
             traffic=traffic,
             data_folder=str(dataset.folder) if traffic == "recorded" else None,
             traffic_config=traffic_config,
+            rear_guard=rear_guard,
         )
         for (p, q, h) in settings
         for e in events
@@ -424,6 +434,7 @@ def run_grid(
     prediction_interval_s: float | None = None,
     traffic: str = "hdv",
     traffic_config: TrafficConfig | None = None,
+    rear_guard: bool = True,
 ) -> pd.DataFrame:
     """Run every planner × predictor × horizon on every selected event; one row per episode.
 
@@ -459,6 +470,8 @@ def run_grid(
         range; :mod:`mpcmerge.sim.traffic`).
     traffic_config
         Sensor range of recorded traffic.
+    rear_guard
+        The MPC's rear guard (:attr:`~mpcmerge.planning.mpc.MPCConfig.rear_guard`).
 
     Returns
     -------
@@ -480,6 +493,7 @@ def run_grid(
         prediction_interval_s=prediction_interval_s,
         traffic=traffic,
         traffic_config=traffic_config,
+        rear_guard=rear_guard,
     )
     rows, _ = run_tasks(tasks, workers=workers, progress=progress)
     return rows
