@@ -43,11 +43,12 @@ def test_an_interrupted_stage_is_not_taken_for_complete(tmp_path):
 @pytest.mark.slow
 def test_the_demo_end_to_end_on_a_short_simulation(tmp_path):
     cfg = DemoConfig(
-        out=str(tmp_path / "demo"), sim_minutes=6.0, style_repeats=3, max_epochs=1, plan_events=4, workers=1
+        out=str(tmp_path / "demo"), sim_minutes=6.0, style_repeats=3, max_epochs=1, plan_events=4, traffic_events=2, workers=1
     )
     first = run_demo(cfg)
     report = (tmp_path / "demo" / "report.md").read_text()
     assert "## Closed loop" in report and "transformer" in report
+    assert "## Closed loop in recorded traffic" in report
     assert (tmp_path / "demo" / "report.html").read_text().startswith("<!DOCTYPE html>")
     again = run_demo(cfg)
     assert all(str(v).startswith("cached") for k, v in again["walls"].items() if k != "total")
@@ -61,5 +62,7 @@ def test_the_demo_calls_the_stages_with_every_argument_of_their_commands():
 
     args = cli_args("plan", "evaluate", "--data", "d", "--out", "o", "--horizons", "10.0")
     assert args.prediction_interval is None and args.horizons == [10.0] and callable(args.func)
+    traffic = cli_args("plan", "evaluate", "--data", "d", "--out", "o", "--traffic", "recorded")
+    assert traffic.traffic == "recorded" and traffic.sensor_range == 150.0 and not traffic.no_rear_guard
     style = cli_args("style", "evaluate", "--data", "d", "--out", "o", "--repeats", "3")
     assert style.repeats == 3 and style.C == 1.0

@@ -22,9 +22,11 @@ L = 4.5
 
 
 def _scene_tracks():
-    # the HDV (1) merges 2 m ahead of where the ADS will be; a leader (2) and the target-lane
+    # the HDV (1) merges ahead of the ADS; a leader (2, which the ADS follows at 12 m/s) and the target-lane
     # follower (3) in lane 1; a car in lane 2 beside the merge (4); a car 2 km ahead in lane 1 (5)
-    base = merge_scene(dt=0.1, t_start_lc=8.0, lcd=3.0, duration=22.0, v_hdv=10.0, gap_leader=40.0)
+    base = merge_scene(
+        dt=0.1, t_start_lc=8.0, lcd=3.0, duration=22.0, v_hdv=10.0, gap_leader=40.0, v_leader=12.0
+    )
     t = np.sort(base["t_s"].unique())
     n = len(t)
     lane2 = vehicle(
@@ -76,9 +78,11 @@ class CountingCV(ConstantVelocityPredictor):
     def __init__(self):
         super().__init__()
         self.calls = []
+        self.styles = []
 
     def predict_arrays_batch(self, histories, horizon_s, *, dt_s=0.1, p_aggressive=None, vehicle_ids=None):
         self.calls.append(list(vehicle_ids))
+        self.styles.append(dict(zip(vehicle_ids, p_aggressive, strict=True)))
         return super().predict_arrays_batch(histories, horizon_s, dt_s=dt_s, p_aggressive=p_aggressive)
 
 
@@ -238,3 +242,25 @@ def test_plan_evaluate_defaults_to_t_p_10_and_the_paper_grid_is_an_option():
     assert args.horizons == [10.0] and not args.paper_horizons and args.traffic == "hdv"
     args = _parser().parse_args(["plan", "evaluate", "--data", "d", "--out", "o", "--paper-horizons"])
     assert args.paper_horizons
+
+
+def test_recorded_traffic_with_style_estimates_and_a_refreshed_forecast(data_dir):
+    """The demo's path: online style per merging vehicle, forecasts refreshed every 0.5 s."""
+    from mpcmerge.planning.mpc import MPCPlanner
+    from mpcmerge.prediction.refresh import RefreshingPredictor
+    from tests.style.test_online import fitted
+
+    _, _, classifier = fitted()
+    scenario, traffic, _ = _traffic(data_dir)
+    inner = CountingCV()
+    predictor = RefreshingPredictor(inner, interval_s=0.5)
+    ep = run_episode(scenario, MPCPlanner(), predictor, classifier, traffic)
+    p = ep.series["p_aggressive"].to_numpy()
+    after_a = ep.series["t_s"].to_numpy() > scenario.t_a_s + 0.05  # a sample after A
+    assert np.isnan(p[~after_a]).all()
+    assert np.isfinite(p[after_a]).all()  # the HDV's estimate from its point A on
+    given = [s[1] for s in inner.styles if 1 in s]
+    assert given[0] is None and given[-1] is not None and 0.0 <= given[-1] <= 1.0  # the model got it
+    assert 0.0 < predictor.stats.model_share < 0.5  # the model ran for some vehicles at some steps
+    assert {1, 2, 4} <= {v for call in inner.calls for v in call}
+    assert not ep.metrics["collision_at_fault"]
