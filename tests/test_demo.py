@@ -43,7 +43,13 @@ def test_an_interrupted_stage_is_not_taken_for_complete(tmp_path):
 @pytest.mark.slow
 def test_the_demo_end_to_end_on_a_short_simulation(tmp_path):
     cfg = DemoConfig(
-        out=str(tmp_path / "demo"), sim_minutes=6.0, style_repeats=3, max_epochs=1, plan_events=4, traffic_events=2, workers=1
+        out=str(tmp_path / "demo"),
+        sim_minutes=6.0,
+        style_repeats=3,
+        max_epochs=1,
+        plan_events=4,
+        traffic_events=2,
+        workers=1,
     )
     first = run_demo(cfg)
     report = (tmp_path / "demo" / "report.md").read_text()
