@@ -1,10 +1,15 @@
 """Planners compared: rule vs MPC × predictors on the same closed-loop episodes, with 95 % CIs.
 
 Every planner × predictor runs on the same merge events at t_p = 10 s (`mpcmerge.sim.evaluate.run_grid`:
-the HDV replays its recorded merge, the ADS starts 2 m behind its LCP at 13.72 m/s). Reported per
-cell, each with a percentile bootstrap over episodes (1000 resamples, seed 0):
+the ADS starts 2 m behind the HDV's LCP at 13.72 m/s), in the two-body replay (the HDV alone) and/or
+in recorded traffic (every recorded vehicle within 150 m; `--traffic`). Reported per traffic ×
+planner × predictor (× the MPC's rear guard, where it was switched off), each with a percentile
+bootstrap over episodes (1000 resamples, seed 0):
 
-* safety: collisions (rate), min TTC (median over episodes), TET and TIT at TTC* = 3 s (mean),
+* collisions: episodes with one, at fault (the ADS ran into a vehicle ahead in its lane), not at
+  fault, and of those the rear-ends (a follower ran into the ADS);
+* safety: collisions (rate), min TTC (median over episodes), rear TTC (the follower's, p10 over
+  episodes), TET and TIT at TTC* = 3 s (mean),
   maximum DRAC (median over episodes: it is unbounded as the gap closes, so its mean and high
   quantiles only count collisions);
 * comfort: maximum deceleration (mean, p95), RMS jerk (mean), steps escalated to maximum braking;
@@ -14,8 +19,9 @@ cell, each with a percentile bootstrap over episodes (1000 resamples, seed 0):
 * solver: fallbacks, median of the episodes' median solve times.
 
     python -m benchmarks.bench_planners --data /tmp/dfinal --models /tmp/pred_models \\
-        --style /tmp/style_out/dfinal/classifier_clusters.json [--events N] [--workers 2]
-    python -m benchmarks.bench_planners --rows DIR/rows_*.parquet   # summarise rows of an earlier grid
+        --style /tmp/style_out/dfinal/classifier_clusters.json [--events N] [--workers 2] \\
+        [--traffic hdv recorded]
+    python -m benchmarks.bench_planners --rows DIR/episodes.parquet ...   # rows of earlier grids
 
 Writes ``bench_planners.json`` and ``bench_planners.md`` into ``--out`` (default benchmarks/results).
 """
@@ -46,6 +52,7 @@ METRICS: dict[str, tuple[str, str, Any]] = {
     # key: (column, label, statistic)
     "collision_rate": ("collision", "collision rate", np.mean),
     "min_ttc_median_s": ("min_ttc_s", "min TTC median [s]", _quantile(0.5)),
+    "rear_ttc_p10_s": ("min_rear_ttc_s", "rear TTC p10 [s]", _quantile(0.1)),
     "tet_mean_s": ("tet_s", "TET mean [s]", np.mean),
     "tit_mean_s2": ("tit_s2", "TIT mean [s²]", np.mean),
     "max_drac_median_mps2": ("max_drac_mps2", "max DRAC median [m/s²]", _quantile(0.5)),
@@ -60,13 +67,29 @@ METRICS: dict[str, tuple[str, str, Any]] = {
 def summarise_planners(rows: pd.DataFrame, n_boot: int = 1000, seed: int = 0) -> list[dict[str, Any]]:
     """One entry per planner × predictor (t_p = 10 s): every metric with its 95 % CI."""
     out = []
-    at_10 = rows[(rows["predictor"] == "none") | np.isclose(rows["horizon_s"], 10.0)]
-    for (planner, predictor), g in at_10.groupby(["planner", "predictor"], sort=True):
+    at_10 = rows[(rows["predictor"] == "none") | np.isclose(rows["horizon_s"], 10.0)].copy()
+    if "traffic" not in at_10:
+        at_10["traffic"] = "hdv"  # rows of a grid from before scenes
+    if "rear_guard" not in at_10:
+        at_10["rear_guard"] = True
+    at_10["rear_guard"] = [True if pd.isna(x) else bool(x) for x in at_10["rear_guard"]]
+    for c in ("collision_at_fault", "collision_not_at_fault", "collision_rear_end"):
+        if c not in at_10:
+            at_10[c] = np.nan  # rows of a grid from before scenes
+    if "min_rear_ttc_s" not in at_10:
+        at_10["min_rear_ttc_s"] = np.inf
+    keys = ["traffic", "planner", "predictor", "rear_guard"]
+    for (traffic, planner, predictor, rear_guard), g in at_10.groupby(keys, sort=True):
         entry: dict[str, Any] = {
+            "traffic": traffic,
             "planner": planner,
             "predictor": predictor,
+            "rear_guard": bool(rear_guard),
             "n_episodes": len(g),
             "collisions": int(g["collision"].sum()),
+            "collisions_at_fault": int(g["collision_at_fault"].fillna(0).sum()),
+            "collisions_not_at_fault": int(g["collision_not_at_fault"].fillna(0).sum()),
+            "collisions_rear_end": int(g["collision_rear_end"].fillna(0).sum()),
             "fallbacks": int(g["fallbacks"].sum()),
             "escalated_steps": int(g["escalated_steps"].sum()) if "escalated_steps" in g else 0,
             "solve_ms_median": float(np.median(g["solve_ms_median"])),
@@ -104,6 +127,9 @@ def main() -> None:
     parser.add_argument("--events", type=int, default=None, help="events evenly spaced by id (default all)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--rows", nargs="*", default=None, help="parquet rows of an earlier grid instead")
+    parser.add_argument(
+        "--traffic", nargs="+", choices=("hdv", "recorded"), default=["hdv"], help="closed loops to run"
+    )
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
     t0 = time.perf_counter()
@@ -115,16 +141,30 @@ def main() -> None:
         from mpcmerge.sim.evaluate import run_grid
 
         predictors = ["none", "oracle", "cv"] + (["transformer"] if args.models else [])
-        rows = run_grid(
-            load_dataset(args.data),
-            predictors=predictors,
-            horizons_s=(10.0,),
-            n_events=args.events,
-            workers=args.workers,
-            model_path=args.models,
-            style_model_path=args.style,
+        ds = load_dataset(args.data)
+        rows = pd.concat(
+            [
+                run_grid(
+                    ds,
+                    predictors=predictors,
+                    horizons_s=(10.0,),
+                    n_events=args.events,
+                    workers=args.workers,
+                    model_path=args.models,
+                    style_model_path=args.style,
+                    traffic=traffic,
+                )
+                for traffic in args.traffic
+            ],
+            ignore_index=True,
         )
-        source = {"data": args.data, "models": args.models, "style": args.style, "events": args.events}
+        source = {
+            "data": args.data,
+            "models": args.models,
+            "style": args.style,
+            "events": args.events,
+            "traffic": args.traffic,
+        }
     entries = summarise_planners(rows)
     result = {
         "benchmark": "planners",
@@ -142,20 +182,23 @@ def main() -> None:
         f"Machine: {result['machine']['cpu']}, {result['machine']['cores']} cores; "
         f"{result['machine']['utc']}; source: {json.dumps(source)}.",
         "",
-        "| planner + predictor | n | collisions | fallbacks | escalated steps | "
-        + " | ".join(METRICS[k][1] for k in keys)
-        + " |",
-        "|---" * (5 + len(keys)) + "|",
+        "| traffic | planner + predictor | n | collisions | at fault | not at fault (rear-end) | fallbacks "
+        "| escalated steps | " + " | ".join(METRICS[k][1] for k in keys) + " |",
+        "|---" * (8 + len(keys)) + "|",
     ]
     for e in entries:
+        name = f"{e['planner']} + {e['predictor']}" + ("" if e["rear_guard"] else " (no rear guard)")
         lines.append(
-            f"| {e['planner']} + {e['predictor']} | {e['n_episodes']} | {e['collisions']} | {e['fallbacks']} "
+            f"| {e['traffic']} | {name} | {e['n_episodes']} | {e['collisions']} | {e['collisions_at_fault']} "
+            f"| {e['collisions_not_at_fault']} ({e['collisions_rear_end']}) | {e['fallbacks']} "
             f"| {e['escalated_steps']} | " + " | ".join(_fmt(e[k]) for k in keys) + " |"
         )
     lines += [
         "",
-        "min TTC `∞`: the ADS never closed on the HDV in its lane. Distance: metres travelled by the ADS "
-        "in the episode (fixed duration per event, so more distance is less travel time).",
+        "hdv: the two-body replay (the HDV alone); recorded: every recorded vehicle within 150 m. "
+        "min TTC `∞`: the ADS never closed on a vehicle ahead in its lane; rear TTC `∞`: no follower "
+        "closed on it. Distance: metres travelled by the ADS in the episode (fixed duration per event, "
+        "so more distance is less travel time).",
     ]
     with atomic_open(out / "bench_planners.md", "w") as fh:
         fh.write("\n".join(lines) + "\n")

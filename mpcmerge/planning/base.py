@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -61,7 +62,7 @@ class VehicleState:
     def __post_init__(self) -> None:
         for name in ("s_m", "v_mps", "a_mps2"):
             value = getattr(self, name)
-            if not np.isfinite(value):
+            if not math.isfinite(value):  # math: this runs for every perceived vehicle every step
                 raise ConfigError(f"VehicleState.{name} must be finite, got {value!r}")
 
 

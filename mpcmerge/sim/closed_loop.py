@@ -379,7 +379,7 @@ def run_episode(
                 "state": res.state.value,
                 "status": res.status.value,
                 "escalated": bool(res.braking_escalated),
-                "rear_limited": bool(getattr(res, "rear_limited", False)),
+                "rear_limited": bool(res.rear_limited),
                 "critical_id": -1 if res.critical_vehicle_id is None else int(res.critical_vehicle_id),
                 "n_seen": len(idx),
                 "solve_time_s": res.solve_time_s,
