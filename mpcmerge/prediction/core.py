@@ -23,6 +23,7 @@ from mpcmerge.prediction.windows import STATE_COLUMNS, resample_states
 __all__ = [
     "StyleMixturePredictor",
     "WindowPredictor",
+    "batch_lists",
     "check_p_aggressive",
     "check_states",
     "history_states",
@@ -100,6 +101,34 @@ def check_p_aggressive(p_aggressive: float | None) -> float | None:
     if not 0.0 <= p <= 1.0:
         raise ConfigError(f"p_aggressive must be in [0, 1] or None, got {p_aggressive!r}")
     return p
+
+
+def batch_lists(
+    n: int,
+    p_aggressive: Sequence[float | None] | None,
+    vehicle_ids: Sequence[int | None] | None,
+    *,
+    who: str,
+    default_ids: Sequence[int | None] | None = None,
+) -> tuple[list[float | None], list[int | None]]:
+    """One style probability and one vehicle id per history of a batch call.
+
+    ``None`` lists mean unknown probabilities and ``default_ids`` (``None`` each if not given).
+
+    Raises
+    ------
+    ConfigError
+        If a list's length is not ``n``; the message names ``who``.
+    """
+    ps: list[float | None] = list(p_aggressive) if p_aggressive is not None else [None] * n
+    ids: list[int | None]
+    if vehicle_ids is not None:
+        ids = list(vehicle_ids)
+    else:
+        ids = list(default_ids) if default_ids is not None else [None] * n
+    if len(ps) != n or len(ids) != n:
+        raise ConfigError(f"{who}: {n} histories, {len(ps)} style probabilities, {len(ids)} vehicle ids")
+    return ps, ids
 
 
 def output_grid(horizon_s: float, dt_s: float) -> np.ndarray:

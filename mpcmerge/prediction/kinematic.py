@@ -17,6 +17,7 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import Prediction
 from mpcmerge.prediction.core import (
     WindowPredictor,
+    batch_lists,
     check_p_aggressive,
     check_states,
     history_states,
@@ -290,14 +291,9 @@ class OraclePredictor:
         ConfigError
             If the lists disagree in length, or as :meth:`predict_arrays`.
         """
-        n = len(histories)
-        ps = list(p_aggressive) if p_aggressive is not None else [None] * n
-        ids = list(vehicle_ids) if vehicle_ids is not None else [None] * n
-        if len(ps) != n or len(ids) != n:
-            raise ConfigError(
-                f"OraclePredictor.predict_arrays_batch: {n} histories, {len(ps)} style probabilities, "
-                f"{len(ids)} vehicle ids"
-            )
+        ps, ids = batch_lists(
+            len(histories), p_aggressive, vehicle_ids, who="OraclePredictor.predict_arrays_batch"
+        )
         return [
             self.predict_arrays(t, x, horizon_s, dt_s=dt_s, p_aggressive=p, vehicle_id=vid)
             for (t, x), p, vid in zip(histories, ps, ids, strict=True)

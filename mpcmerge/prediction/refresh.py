@@ -31,7 +31,13 @@ import pandas as pd
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import Prediction, Predictor
-from mpcmerge.prediction.core import check_p_aggressive, check_states, history_states, output_grid
+from mpcmerge.prediction.core import (
+    batch_lists,
+    check_p_aggressive,
+    check_states,
+    history_states,
+    output_grid,
+)
 
 __all__ = ["RefreshStats", "RefreshingPredictor", "rebase"]
 
@@ -218,12 +224,7 @@ class RefreshingPredictor:
             On a malformed history.
         """
         n = len(histories)
-        ps = list(p_aggressive) if p_aggressive is not None else [None] * n
-        ids = list(vehicle_ids) if vehicle_ids is not None else list(range(n))
-        if len(ps) != n or len(ids) != n:
-            raise ConfigError(
-                f"predict_arrays_batch: {n} histories, {len(ps)} style probabilities, {len(ids)} vehicle ids"
-            )
+        ps, ids = batch_lists(n, p_aggressive, vehicle_ids, who="predict_arrays_batch", default_ids=range(n))
         output_grid(horizon_s, dt_s)  # the horizon and step are checked whatever is reused
         now: list[tuple[np.ndarray, np.ndarray]] = []
         forced: list[int] = []  # re-predicted whatever the cap
