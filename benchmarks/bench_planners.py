@@ -7,7 +7,8 @@ planner × predictor (× the MPC's rear guard, where it was switched off), each 
 bootstrap over episodes (1000 resamples, seed 0):
 
 * collisions: episodes with one, at fault (the ADS ran into a vehicle ahead in its lane), not at
-  fault, and of those the rear-ends (a follower ran into the ADS);
+  fault, of those the rear-ends (a follower ran into the ADS), and of those the ones within a
+  second of the ADS braking harder than 1 m/s²;
 * safety: collisions (rate), min TTC (median over episodes), rear TTC (the follower's, p10 over
   episodes), TET and TIT at TTC* = 3 s (mean),
   maximum DRAC (median over episodes: it is unbounded as the gap closes, so its mean and high
@@ -73,7 +74,12 @@ def summarise_planners(rows: pd.DataFrame, n_boot: int = 1000, seed: int = 0) ->
     if "rear_guard" not in at_10:
         at_10["rear_guard"] = True
     at_10["rear_guard"] = [True if pd.isna(x) else bool(x) for x in at_10["rear_guard"]]
-    for c in ("collision_at_fault", "collision_not_at_fault", "collision_rear_end"):
+    for c in (
+        "collision_at_fault",
+        "collision_not_at_fault",
+        "collision_rear_end",
+        "collision_rear_end_braking",
+    ):
         if c not in at_10:
             at_10[c] = np.nan  # rows of a grid from before scenes
     if "min_rear_ttc_s" not in at_10:
@@ -90,6 +96,7 @@ def summarise_planners(rows: pd.DataFrame, n_boot: int = 1000, seed: int = 0) ->
             "collisions_at_fault": int(g["collision_at_fault"].fillna(0).sum()),
             "collisions_not_at_fault": int(g["collision_not_at_fault"].fillna(0).sum()),
             "collisions_rear_end": int(g["collision_rear_end"].fillna(0).sum()),
+            "collisions_rear_end_braking": int(g["collision_rear_end_braking"].fillna(0).sum()),
             "fallbacks": int(g["fallbacks"].sum()),
             "escalated_steps": int(g["escalated_steps"].sum()) if "escalated_steps" in g else 0,
             "solve_ms_median": float(np.median(g["solve_ms_median"])),
@@ -182,15 +189,18 @@ def main() -> None:
         f"Machine: {result['machine']['cpu']}, {result['machine']['cores']} cores; "
         f"{result['machine']['utc']}; source: {json.dumps(source)}.",
         "",
-        "| traffic | planner + predictor | n | collisions | at fault | not at fault (rear-end) | fallbacks "
-        "| escalated steps | " + " | ".join(METRICS[k][1] for k in keys) + " |",
+        "| traffic | planner + predictor | n | collisions | at fault "
+        "| not at fault (rear-end / while braking) | fallbacks | escalated steps | "
+        + " | ".join(METRICS[k][1] for k in keys)
+        + " |",
         "|---" * (8 + len(keys)) + "|",
     ]
     for e in entries:
         name = f"{e['planner']} + {e['predictor']}" + ("" if e["rear_guard"] else " (no rear guard)")
         lines.append(
             f"| {e['traffic']} | {name} | {e['n_episodes']} | {e['collisions']} | {e['collisions_at_fault']} "
-            f"| {e['collisions_not_at_fault']} ({e['collisions_rear_end']}) | {e['fallbacks']} "
+            f"| {e['collisions_not_at_fault']} ({e['collisions_rear_end']} / "
+            f"{e['collisions_rear_end_braking']}) | {e['fallbacks']} "
             f"| {e['escalated_steps']} | " + " | ".join(_fmt(e[k]) for k in keys) + " |"
         )
     lines += [

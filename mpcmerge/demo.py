@@ -444,16 +444,19 @@ def traffic_table(metrics: dict[str, Any]) -> list[str]:
         f"{cfg['n_events_run']} events, t_p = {cfg['horizons_s']} s; every recorded vehicle within "
         f"{cfg['sensor_range_m']:.0f} m of the ADS replays its record (non-reactive). At fault: the ADS "
         "ran into a vehicle ahead in its lane; not at fault: a vehicle ran into it (mostly replayed "
-        "followers, which do not brake for it) or cut in beside it.",
+        "followers, which do not brake for it; *while braking*: within a second of the ADS braking "
+        "harder than 1 m/s²) or cut in beside it.",
         "",
-        "| planner + predictor | episodes | at fault | not at fault (rear-end) | vehicles seen | "
-        "min TTC p10 / median [s] | rear TTC p10 [s] | TET mean [s] | max decel p95 [m/s²] | fallbacks |",
+        "| planner + predictor | episodes | at fault | not at fault (rear-end / while braking) "
+        "| vehicles seen | min TTC p10 / median [s] | rear TTC p10 [s] | TET mean [s] "
+        "| max decel p95 [m/s²] | fallbacks |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in metrics["runs"]:
         lines.append(
             f"| {r['planner']} + {r['predictor']} | {r['n_episodes']} | {r['collisions_at_fault']} "
-            f"| {r['collisions_not_at_fault']} ({r['collisions_rear_end']}) | {_f(r['n_vehicles_seen'], 1)} "
+            f"| {r['collisions_not_at_fault']} ({r['collisions_rear_end']} / "
+            f"{r['collisions_rear_end_braking']}) | {_f(r['n_vehicles_seen'], 1)} "
             f"| {_f(r['min_ttc_s']['p10'])} / {_f(r['min_ttc_s']['median'])} | {_f(r['rear_ttc_s']['p10'])} "
             f"| {_f(r['tet_s']['mean'], 3)} | {_f(r['max_decel_mps2']['p95'])} | {r['fallbacks']} |"
         )

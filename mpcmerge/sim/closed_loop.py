@@ -169,6 +169,7 @@ def episode_metrics(
     rear_ttc = series["rear_ttc_s"].to_numpy(dtype=float)
     rear_gap = series["rear_gap_m"].to_numpy(dtype=float)
     a = series["a_ego_mps2"].to_numpy()
+    rear_braking = _rear_ends_while_braking(series, dt_s)
     solve = series["solve_time_s"].to_numpy()
     counts = Counter(series["state"])
     seen = series["n_seen"].to_numpy() if "n_seen" in series else np.ones(len(series))
@@ -179,6 +180,8 @@ def episode_metrics(
         "collision_rear_end": bool(series["contact_rear_end"].any())
         if "contact_rear_end" in series
         else False,
+        "collision_rear_end_braking": rear_braking > 0,
+        "rear_ends_while_braking": rear_braking,
         "contacts_at_fault": int(series.attrs.get("contacts_at_fault", int(np.any(at_fault)))),
         "contacts_not_at_fault": int(series.attrs.get("contacts_not_at_fault", int(np.any(not_at_fault)))),
         "fallbacks": int(np.sum(series["status"].to_numpy() == PlanStatus.FALLBACK.value)),
@@ -202,6 +205,23 @@ def episode_metrics(
         "solve_ms_median": float(np.median(solve) * 1e3),
         "solve_ms_p99": float(np.percentile(solve, 99) * 1e3),
     }
+
+
+REAR_END_BRAKING_MPS2 = 1.0
+"""A rear-end collision counts as *while braking* when the ADS decelerated harder than this within
+the second before it [m/s²]: the ones its braking may have provoked (the others hit an ADS that
+kept or gained speed: a replayed follower that does not see it)."""
+
+
+def _rear_ends_while_braking(series: pd.DataFrame, dt_s: float) -> int:
+    """Rear-end contacts that began within a second of the ADS braking harder than 1 m/s²."""
+    if "contact_rear_end" not in series:
+        return 0
+    rear = series["contact_rear_end"].to_numpy(dtype=bool)
+    starts = np.flatnonzero(rear & ~np.r_[False, rear[:-1]])
+    a = series["a_ego_mps2"].to_numpy(dtype=float)
+    back = max(1, round(1.0 / dt_s))
+    return int(sum(a[max(0, k - back) : k + 1].min() < -REAR_END_BRAKING_MPS2 for k in starts))
 
 
 def _safety_columns(

@@ -116,7 +116,8 @@ def _run_line(run: dict[str, Any]) -> str:
     return (
         f"{run['traffic']:>8} {run['planner']:>4}+{run['predictor']:<11} n={run['n_episodes']:<4} "
         f"collisions={run['collisions']:<3} (at fault {run['collisions_at_fault']}, "
-        f"not {run['collisions_not_at_fault']}) fallbacks={run['fallbacks']:<3} "
+        f"not {run['collisions_not_at_fault']}: rear-end {run['collisions_rear_end']}, "
+        f"{run['collisions_rear_end_braking']} while braking) fallbacks={run['fallbacks']:<3} "
         f"minTTC p10/median={_fmt_s(run['min_ttc_s']['p10'])}/{_fmt_s(run['min_ttc_s']['median'])} s  "
         f"rear TTC p10={_fmt_s(run['rear_ttc_s']['p10'])} s  TET mean={run['tet_s']['mean']:.2f} s  "
         f"max decel p95={run['max_decel_mps2']['p95']:.2f} m/s²"

@@ -80,6 +80,8 @@ METRIC_KEYS = (
     "collision_at_fault",
     "collision_not_at_fault",
     "collision_rear_end",
+    "collision_rear_end_braking",
+    "rear_ends_while_braking",
     "contacts_at_fault",
     "contacts_not_at_fault",
     "fallbacks",
@@ -575,6 +577,7 @@ def _run_entry(g: pd.DataFrame) -> dict[str, Any]:
         "collisions_at_fault": _count(g, "collision_at_fault"),
         "collisions_not_at_fault": _count(g, "collision_not_at_fault"),
         "collisions_rear_end": _count(g, "collision_rear_end"),
+        "collisions_rear_end_braking": _count(g, "collision_rear_end_braking"),
         "fallbacks": int(g["fallbacks"].sum()),
         "escalated_steps": _count(g, "escalated_steps"),
         "rear_limited_steps": _count(g, "rear_limited_steps"),
@@ -608,7 +611,9 @@ def summarise(rows: pd.DataFrame, *, n_boot: int = 1000, seed: int = 0) -> dict[
     per-episode minimum TTC to any vehicle ahead in the lane (``null``: infinite, the ADS never
     closes on one), ``rear_ttc_s`` likewise of the follower's TTC to the ADS, ``collisions``
     (episodes with any overlap) split into ``collisions_at_fault`` (the ADS ran into a vehicle
-    ahead in its lane) and ``collisions_not_at_fault`` (episodes may have both),
+    ahead in its lane) and ``collisions_not_at_fault`` (episodes may have both), of those
+    ``collisions_rear_end`` (a follower ran into the ADS) and ``collisions_rear_end_braking`` (one
+    began within a second of the ADS braking harder than 1 m/s²),
     ``n_vehicles_seen`` (mean over episodes of the distinct vehicles perceived),
     ``solve_ms.median`` the median of the per-episode medians and ``solve_ms.p99`` the 99th
     percentile of the per-episode 99th percentiles.

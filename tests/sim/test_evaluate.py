@@ -22,6 +22,7 @@ RUN_KEYS = {
     "collisions_at_fault",
     "collisions_not_at_fault",
     "collisions_rear_end",
+    "collisions_rear_end_braking",
     "fallbacks",
     "escalated_steps",
     "rear_limited_steps",

@@ -264,3 +264,30 @@ def test_recorded_traffic_with_style_estimates_and_a_refreshed_forecast(data_dir
     assert 0.0 < predictor.stats.model_share < 0.5  # the model ran for some vehicles at some steps
     assert {1, 2, 4} <= {v for call in inner.calls for v in call}
     assert not ep.metrics["collision_at_fault"]
+
+
+def test_rear_ends_while_braking_are_counted_apart():
+    # a follower closes at 5 m/s; the ADS brakes at -3 m/s² from step 10 on: the contact follows
+    steps = 30
+    t = 0.1 * np.arange(steps)
+    a = np.where(np.arange(steps) >= 10, -3.0, 0.0)
+    rear_gap = 3.0 - 0.5 * t * 10  # reaches 0 at step 6 in time, contact from step 7
+    gap = -(rear_gap + 9.1)
+    safety = scene_safety(
+        gap[None], np.ones((1, steps), bool), np.full(steps, 10.0), np.full((1, steps), 15.0), np.array([9.1])
+    )
+    base = pd.DataFrame(
+        {
+            "t_s": t,
+            "s_ego_m": 10.0 * t,
+            "v_ego_mps": 10.0,
+            "state": "cruise",
+            "status": "ok",
+            "solve_time_s": 0.0,
+            **{k: v for k, v in safety.items() if v.ndim == 1},
+        }
+    )
+    cruising = episode_metrics(base.assign(a_ego_mps2=0.0), 0.1, 9.1)
+    assert cruising["collision_rear_end"] and not cruising["collision_rear_end_braking"]
+    braking = episode_metrics(base.assign(a_ego_mps2=np.roll(a, -8)), 0.1, 9.1)  # braking from step 2
+    assert braking["collision_rear_end_braking"] and braking["rear_ends_while_braking"] == 1
