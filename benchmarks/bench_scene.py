@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import time
 import warnings
 from pathlib import Path
@@ -179,6 +180,7 @@ def main() -> None:
         "episodes_with_scenes": len(episodes),
         "target_ratio": TARGET,
         "recording_s": round(recorded_s, 1),
+        "load_average_at_end": list(os.getloadavg()),
         "results": results,
     }
     out = Path(args.out)
@@ -187,9 +189,10 @@ def main() -> None:
         "# Planning step: a 20-vehicle scene against one vehicle (`bench_scene`)",
         "",
         f"`python -m benchmarks.bench_scene --data {args.data} --events {args.events} "
-        f"--vehicles {args.vehicles}`; commit {doc['machine'].get('commit', '?')}, "
+        f"--vehicles {args.vehicles}`; commit {doc['machine'].get('git_commit', '?')}, "
         f"{doc['machine'].get('cpu', '?')}. MPC (N = 100) with the recorded future of every vehicle as "
-        f"its forecast; the two planners run side by side on the same steps. Target: ≤ {TARGET}×.",
+        f"its forecast; the two planners run side by side on the same steps. Target: ≤ {TARGET}×. "
+        f"Load average at the end: {os.getloadavg()[0]:.2f}.",
         "",
         "| scenes | steps | step median [ms] scene / one | ratio | step p99 [ms] scene / one | ratio "
         "| QP solve median / p99 ratio | assembly median [ms] scene / one | same state |",
