@@ -79,6 +79,23 @@ def _cmd_data_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _lanelet_roles(items: Sequence[str]) -> dict[int, Any]:
+    """``ID=ROLE`` items of ``--lanelet-roles`` as a mapping (a clear error for a malformed item)."""
+    from mpcmerge.exceptions import ConfigError
+    from mpcmerge.types import LaneRole
+
+    out: dict[int, Any] = {}
+    valid = [r.value for r in LaneRole]
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip().lstrip("-").isdigit() or value not in valid:
+            raise ConfigError(
+                f"--lanelet-roles {item!r}: expected ID=ROLE with an integer id and ROLE one of {valid}"
+            )
+        out[int(key)] = LaneRole(value)
+    return out
+
+
 def _cmd_data_read(args: argparse.Namespace) -> int:
     from mpcmerge.data.dataset import build_from_tracks
     from mpcmerge.data.events import EventConfig
@@ -92,24 +109,36 @@ def _cmd_data_read(args: argparse.Namespace) -> int:
     elif fmt == "highd":
         from mpcmerge.data.readers import read_highd
 
-        tracks = read_highd(
-            path, accel_lane_ids=tuple(args.accel_lanes), ramp_lane_ids=tuple(args.ramp_lanes)
-        )
+        accel = None if args.accel_lanes is None else tuple(args.accel_lanes)
+        tracks = read_highd(path, accel_lane_ids=accel, ramp_lane_ids=tuple(args.ramp_lanes))
     elif fmt == "commonroad":
-        from mpcmerge.data.readers import read_commonroad
+        from mpcmerge.data.readers.commonroad import read_commonroad_with_layout
 
-        tracks = read_commonroad(path)
+        tracks, layouts = read_commonroad_with_layout(
+            path, lanelet_roles=_lanelet_roles(args.lanelet_roles), reference_lanelets=args.reference_lanelets
+        )
+        for file, layout in layouts.items():
+            print(f"{file}: lanelet roles and reference line\n{layout.describe()}")
     elif fmt == "sumo-fcd":
         from mpcmerge.data.sumo.fcd import read_sumo_fcd
 
         tracks = read_sumo_fcd(path)
     else:  # pragma: no cover - argparse restricts the choices
         raise AssertionError(fmt)
+    roles = tracks.groupby("lane")["lane_role"].agg(lambda r: ", ".join(sorted(set(r))))
+    print("lanes of the tracks and their roles: " + "; ".join(f"{k}: {v}" for k, v in roles.items()))
     digest = hashlib.sha256()
     for p in sorted(path.rglob("*")) if path.is_dir() else [path]:
         if p.is_file():
             digest.update(p.read_bytes())
-    key = f"{fmt}:{digest.hexdigest()}:{vars(args).get('site')}:{args.accel_lanes}:{args.ramp_lanes}"
+    options = (
+        vars(args).get("site"),
+        args.accel_lanes,
+        args.ramp_lanes,
+        args.lanelet_roles,
+        args.reference_lanelets,
+    )
+    key = f"{fmt}:{digest.hexdigest()}:" + ":".join(map(str, options))
     event_cfg = EventConfig(boundary_d_m=0.0) if fmt == "sumo-fcd" else EventConfig()
     summary = build_from_tracks(
         tracks, args.out, source=f"{fmt}:{path}", source_key=key, event_cfg=event_cfg, force=args.force
@@ -239,11 +268,40 @@ def build_parser() -> argparse.ArgumentParser:
         "--site", default=None, choices=["us101", "i80"], help="NGSIM site (default: from the file)"
     )
     read.add_argument(
-        "--accel-lanes", type=int, nargs="*", default=[], help="highD lane ids of acceleration lanes"
+        "--accel-lanes",
+        type=int,
+        nargs="*",
+        default=None,
+        metavar="ID",
+        help="highD lane ids of acceleration lanes (default: found from the lane markings and the "
+        "vehicles' moves; give the option without ids for none)",
     )
-    read.add_argument("--ramp-lanes", type=int, nargs="*", default=[], help="highD lane ids of ramp lanes")
+    read.add_argument(
+        "--ramp-lanes", type=int, nargs="*", default=[], metavar="ID", help="highD lane ids of ramp lanes"
+    )
+    read.add_argument(
+        "--lanelet-roles",
+        nargs="*",
+        default=[],
+        metavar="ID=ROLE",
+        help="CommonRoad: lanelet roles over the ones found in the lanelet network "
+        "(ROLE: mainline, acceleration or ramp), e.g. 26=acceleration 41=ramp",
+    )
+    read.add_argument(
+        "--reference-lanelets",
+        type=int,
+        nargs="*",
+        default=None,
+        metavar="ID",
+        help="CommonRoad: lanelets, in driving order, whose centre lines form the reference of s and d "
+        "(default: the rightmost through lanelets found; the option without ids: the x-axis)",
+    )
     read.add_argument("--force", action="store_true", help="rebuild even if the folder is up to date")
-    read.add_argument("path", help="input file or recording folder")
+    read.add_argument(
+        "path",
+        help="input file, recording folder, or (CommonRoad) a folder of scenarios; after a list option "
+        "(--accel-lanes, --lanelet-roles, ...) write -- before it",
+    )
     read.set_defaults(func=_cmd_data_read)
 
     fig = data_cmds.add_parser("figure", help="plot one merge event (lateral position with A, LCP, B)")

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from mpcmerge.exceptions import DataFormatError
+from mpcmerge.types import LaneRole
 
 
 def _read_csv(path: Any, source: str, **kwargs: Any) -> pd.DataFrame:
@@ -94,3 +95,90 @@ def _time_derivative(x: np.ndarray, t: np.ndarray, run_start: np.ndarray) -> np.
     ok = dt > 0
     out[ok] = (x[hi][ok] - x[lo][ok]) / dt[ok]
     return out
+
+
+MIN_SHARE = 0.5
+"""Share of a lane's vehicles that must leave it by a change to the left (and at most that may
+enter it by a lane change) for the lane to be an acceleration lane (:func:`infer_merge_lanes`)."""
+
+
+def infer_merge_lanes(
+    vehicle: np.ndarray,
+    lane: np.ndarray,
+    change: np.ndarray,
+    *,
+    candidates: Iterable[int] | None = None,
+) -> tuple[dict[int, str], dict[int, str]]:
+    """Acceleration and ramp lanes found from where vehicles come from and where they go.
+
+    Parameters
+    ----------
+    vehicle, lane
+        Per row, sorted by (vehicle, time): the vehicle and its lane.
+    change
+        Per row: how the vehicle came into this row's lane from the previous row's: ``1`` a lane
+        change to the left, ``-1`` to the right, ``0`` along the road (a successor lanelet) or no
+        change of lane. Ignored where the vehicle or the lane does not change.
+    candidates
+        Only these lanes may be acceleration lanes (``None``: any).
+
+    Returns
+    -------
+    (roles, why)
+        Lane → role value (``"acceleration"`` or ``"ramp"``) for the lanes found, and lane → reason.
+
+    Notes
+    -----
+    A lane is an **acceleration lane** when at least :data:`MIN_SHARE` of the vehicles seen in it leave
+    it by a change to the left, and fewer than that share came into it by a lane change (vehicles
+    come into it along the road, from a ramp or from outside the recording). A lane is a **ramp** when
+    it is not one and at least that share of its vehicles go from it along the road, without a lane
+    change, into an acceleration lane or another ramp (repeated until nothing changes).
+    """
+    vid = np.asarray(vehicle)
+    ln = np.asarray(lane, dtype="int64")
+    kind = np.asarray(change, dtype="int64")
+    same_vehicle = np.r_[False, vid[1:] == vid[:-1]]
+    moved = same_vehicle & np.r_[False, ln[1:] != ln[:-1]]
+    idx = np.flatnonzero(moved)
+    frm, to, how = ln[idx - 1], ln[idx], kind[idx]
+    seen: dict[int, set[int]] = {}
+    for v, lane_id in set(zip(vid.tolist(), ln.tolist(), strict=True)):
+        seen.setdefault(lane_id, set()).add(v)
+    exits_left: dict[int, set[int]] = {}
+    entries_changed: dict[int, set[int]] = {}
+    along: dict[int, dict[int, set[int]]] = {}  # from lane -> to lane -> vehicles
+    for v, a, b, h in zip(vid[idx].tolist(), frm.tolist(), to.tolist(), how.tolist(), strict=True):
+        if h == 1:
+            exits_left.setdefault(a, set()).add(v)
+        if h != 0:
+            entries_changed.setdefault(b, set()).add(v)
+        else:
+            along.setdefault(a, {}).setdefault(b, set()).add(v)
+    allowed = set(seen) if candidates is None else {int(c) for c in candidates} & set(seen)
+    roles: dict[int, str] = {}
+    why: dict[int, str] = {}
+    for lane_id in sorted(allowed):
+        n = len(seen[lane_id])
+        left = len(exits_left.get(lane_id, ())) / n
+        changed_in = len(entries_changed.get(lane_id, ())) / n
+        if left >= MIN_SHARE and changed_in < MIN_SHARE:
+            roles[lane_id] = LaneRole.ACCELERATION.value
+            why[lane_id] = (
+                f"{left:.0%} of its {n} vehicles leave it to the left, "
+                f"{changed_in:.0%} came in by a lane change"
+            )
+    grown = True
+    while grown:  # ramps: they lead along the road into an acceleration lane or a ramp
+        grown = False
+        for lane_id in sorted(set(seen) - set(roles)):
+            n = len(seen[lane_id])
+            into = set().union(*(vs for b, vs in along.get(lane_id, {}).items() if b in roles))
+            changed_in = len(entries_changed.get(lane_id, ())) / n
+            if len(into) / n >= MIN_SHARE and changed_in < MIN_SHARE:
+                roles[lane_id] = LaneRole.RAMP.value
+                why[lane_id] = (
+                    f"{len(into) / n:.0%} of its {n} vehicles go on into an acceleration lane or a ramp"
+                )
+                grown = True
+    return roles, why

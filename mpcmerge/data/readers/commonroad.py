@@ -15,15 +15,20 @@ import numpy as np
 import pandas as pd
 
 from mpcmerge.data.readers._common import _map_roles, _run_starts, _time_derivative
+from mpcmerge.data.readers.lanelets import LaneletInfo, LaneletLayout, infer_layout
 from mpcmerge.data.schema import validate_tracks
 from mpcmerge.exceptions import DataFormatError
 from mpcmerge.types import LaneRole
 
-__all__ = ["read_commonroad"]
+__all__ = ["FOLDER_GAP_S", "FOLDER_ID_STRIDE", "read_commonroad", "read_commonroad_with_layout"]
 
 _INSTALL_HINT = "pip install 'mpcmerge[commonroad]'"
-_RAMP_TYPES = frozenset({"accessRamp", "exitRamp"})
 _CHUNK = 1024
+FOLDER_ID_STRIDE = 1_000_000
+"""Scenarios of a folder: the obstacle ids of the i-th file (sorted by name) get ``i`` times this."""
+FOLDER_GAP_S = 60.0
+"""Scenarios of a folder are laid end to end in time, this far apart [s] (no vehicle of one is a
+neighbour of a vehicle of another)."""
 
 
 def _import_reader() -> Any:
@@ -34,6 +39,26 @@ def _import_reader() -> Any:
             f"read_commonroad needs the optional dependency commonroad-io: {_INSTALL_HINT}"
         ) from exc
     return CommonRoadFileReader
+
+
+def _lanelet_infos(network: Any) -> dict[int, LaneletInfo]:
+    """The lanelet graph of a CommonRoad lanelet network (:class:`LaneletInfo` per lanelet)."""
+    out: dict[int, LaneletInfo] = {}
+    for ln in network.lanelets:
+        centre = np.asarray(ln.center_vertices, dtype="float64")
+        types = frozenset(getattr(x, "value", str(x)) for x in (getattr(ln, "lanelet_type", None) or ()))
+        out[int(ln.lanelet_id)] = LaneletInfo(
+            lanelet_id=int(ln.lanelet_id),
+            predecessors=tuple(int(k) for k in (ln.predecessor or ())),
+            successors=tuple(int(k) for k in (ln.successor or ())),
+            left=int(ln.adj_left) if ln.adj_left is not None and ln.adj_left_same_direction else None,
+            right=int(ln.adj_right) if ln.adj_right is not None and ln.adj_right_same_direction else None,
+            types=types,
+            start_xy=(float(centre[0, 0]), float(centre[0, 1])),
+            end_xy=(float(centre[-1, 0]), float(centre[-1, 1])),
+            length_m=float(np.linalg.norm(np.diff(centre, axis=0), axis=1).sum()),
+        )
+    return out
 
 
 def _reference_polyline(network: Any, lanelet_ids: Sequence[int], source: str) -> np.ndarray:
@@ -115,21 +140,29 @@ def read_commonroad(
     lanelet_roles: Mapping[int, LaneRole] | None = None,
     reference_lanelets: Sequence[int] | None = None,
 ) -> pd.DataFrame:
-    """Read the dynamic obstacles of a CommonRoad XML scenario into the canonical track table.
+    """Read the dynamic obstacles of CommonRoad XML scenarios into the canonical track table.
+
+    The lanelet roles and the reference line are found in the lanelet network
+    (:func:`~mpcmerge.data.readers.lanelets.infer_layout`); the arguments override them.
+    :func:`read_commonroad_with_layout` also returns what was found.
 
     Parameters
     ----------
     path
-        A CommonRoad scenario file in the XML format, version 2020a.
+        A CommonRoad scenario file in the XML format, version 2020a, or a folder of them (every
+        ``*.xml``, in name order: the obstacle ids of the i-th file get ``i`` ×
+        :data:`FOLDER_ID_STRIDE`, and the scenarios are laid end to end in time,
+        :data:`FOLDER_GAP_S` apart).
     lanelet_roles
-        Role of each lanelet id. Lanelets not listed get ``ramp`` if their CommonRoad
-        ``laneletType`` is ``accessRamp`` or ``exitRamp``, else ``mainline`` (CommonRoad has no
-        acceleration-lane type: list acceleration lanes here).
+        Role of lanelet ids, over the inferred ones (``ramp`` where the ``laneletType`` is
+        ``accessRamp`` or ``exitRamp``; otherwise from the topology: through lanes are mainline, the
+        lane beside the rightmost through lane that begins or ends within the section is the
+        acceleration lane, lanelets without neighbours that feed or leave the road are ramps).
     reference_lanelets
         Ids of lanelets, in driving order, whose centre lines joined form the reference line of
-        ``s_m`` and ``d_m`` (typically the chain of the rightmost mainline lanelets through the merge).
-        ``None`` uses the scenario's x-axis: ``s_m = x``, ``d_m = y``, right for straight scenarios
-        laid along x, such as those converted from highD.
+        ``s_m`` and ``d_m``. ``None``: the inferred chain of the rightmost through lanelets. An empty
+        sequence: the scenario's x-axis (``s_m = x``, ``d_m = y``, right for straight scenarios laid
+        along x, such as those converted from highD).
 
     Returns
     -------
@@ -168,16 +201,72 @@ def read_commonroad(
     * **Not handled:** static obstacles, leader and follower ids (CommonRoad has none; ``-1``),
       obstacles of polygon shape.
     """
+    tracks, _ = read_commonroad_with_layout(
+        path, lanelet_roles=lanelet_roles, reference_lanelets=reference_lanelets
+    )
+    return tracks
+
+
+def read_commonroad_with_layout(
+    path: str | os.PathLike[str],
+    *,
+    lanelet_roles: Mapping[int, LaneRole] | None = None,
+    reference_lanelets: Sequence[int] | None = None,
+) -> tuple[pd.DataFrame, dict[str, LaneletLayout]]:
+    """:func:`read_commonroad`, and the layout used for each file (roles and reference chain).
+
+    Raises
+    ------
+    ImportError, FileNotFoundError, DataFormatError
+        As :func:`read_commonroad`; a folder without ``*.xml`` files is a ``FileNotFoundError``.
+    """
     reader_cls = _import_reader()
+    root = Path(path)
+    if root.is_dir():
+        files = sorted(root.glob("*.xml"))
+        if not files:
+            raise FileNotFoundError(f"{root}: no CommonRoad scenario (*.xml) in this folder")
+    elif root.is_file():
+        files = [root]
+    else:
+        raise FileNotFoundError(f"{root}: no such file or folder")
+    tables, layouts = [], {}
+    t_offset = 0.0
+    for i, file in enumerate(files):
+        table, layout = _read_scenario(reader_cls, file, lanelet_roles, reference_lanelets)
+        if len(files) > 1:
+            table = table.assign(
+                vehicle_id=table["vehicle_id"] + i * FOLDER_ID_STRIDE, t_s=table["t_s"] + t_offset
+            )
+            t_offset = float(table["t_s"].max()) + FOLDER_GAP_S
+        tables.append(table)
+        layouts[str(file)] = layout
+    tracks = tables[0] if len(tables) == 1 else pd.concat(tables, ignore_index=True)
+    return validate_tracks(tracks, source=str(root)), layouts
+
+
+def _read_scenario(
+    reader_cls: Any,
+    path: Path,
+    lanelet_roles: Mapping[int, LaneRole] | None,
+    reference_lanelets: Sequence[int] | None,
+) -> tuple[pd.DataFrame, LaneletLayout]:
+    """One scenario file: its table (not yet validated as a whole) and its layout."""
     source = str(path)
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"{source}: no such file")
     try:
         scenario, _ = reader_cls(str(path)).open()
     except Exception as exc:  # lxml and commonroad-io raise a variety of errors on bad files
         raise DataFormatError(f"{source}: not a readable CommonRoad XML scenario ({exc})") from exc
     dt = float(scenario.dt)
     network = scenario.lanelet_network
+    layout = infer_layout(_lanelet_infos(network)) if network.lanelets else LaneletLayout({}, ())
+    reference = layout.reference if reference_lanelets is None else tuple(int(k) for k in reference_lanelets)
+    overrides = {int(k): LaneRole(v) for k, v in (lanelet_roles or {}).items()}
+    layout = LaneletLayout(
+        roles={**layout.roles, **overrides},
+        reference=reference,
+        why={**layout.why, **dict.fromkeys(overrides, "given")},
+    )
 
     vids: list[int] = []
     steps: list[float] = []
@@ -235,10 +324,10 @@ def read_commonroad(
         v_xy[missing_v, 1] = _time_derivative(xy_all[:, 1], t, starts)[missing_v]
         v_xy[np.isnan(v_xy)] = 0.0
 
-    if reference_lanelets is None:
+    if not layout.reference:
         s, d, phi = xy_all[:, 0].copy(), xy_all[:, 1].copy(), np.zeros(len(t))
     else:
-        s, d, phi = _project(xy_all, _reference_polyline(network, reference_lanelets, source))
+        s, d, phi = _project(xy_all, _reference_polyline(network, layout.reference, source))
     cos_p, sin_p = np.cos(phi), np.sin(phi)
     vs = v_xy[:, 0] * cos_p + v_xy[:, 1] * sin_p
     vd = -v_xy[:, 0] * sin_p + v_xy[:, 1] * cos_p
@@ -257,13 +346,7 @@ def read_commonroad(
         if ids:
             lanes[i] = previous if previous in ids else min(int(k) for k in ids)
         previous = int(lanes[i])
-    roles = {int(k): LaneRole(v).value for k, v in (lanelet_roles or {}).items()}
-    type_role: dict[int, str] = {}
-    for lid in np.unique(lanes):
-        lanelet = network.find_lanelet_by_id(int(lid)) if lid >= 0 else None
-        types = {getattr(x, "value", str(x)) for x in (getattr(lanelet, "lanelet_type", None) or ())}
-        type_role[int(lid)] = LaneRole.RAMP.value if types & _RAMP_TYPES else LaneRole.MAINLINE.value
-
+    roles = {k: r.value for k, r in layout.roles.items()}
     out = pd.DataFrame(
         {
             "vehicle_id": vid,
@@ -275,9 +358,9 @@ def read_commonroad(
             "vd_mps": vd,
             "a_mps2": a_all,
             "lane": lanes,
-            "lane_role": _map_roles(lanes, {**type_role, **roles}, LaneRole.MAINLINE.value),
+            "lane_role": _map_roles(lanes, roles, LaneRole.MAINLINE.value),
             "length_m": size[:, 0],
             "width_m": size[:, 1],
         }
     )
-    return validate_tracks(out, source=source)
+    return validate_tracks(out, source=source), layout

@@ -21,6 +21,7 @@ from mpcmerge.data.readers._common import (
     _require_columns,
     _run_starts,
     _time_derivative,
+    infer_merge_lanes,
 )
 from mpcmerge.data.schema import validate_tracks
 from mpcmerge.exceptions import ConfigError, DataFormatError
@@ -297,11 +298,31 @@ def _roles_from_ids(
     return _map_roles(lane, roles, LaneRole.MAINLINE.value)
 
 
+def _infer_highd_accel_lanes(
+    vid: np.ndarray, frame: np.ndarray, lane: np.ndarray, yc: np.ndarray, markings: np.ndarray, direction: int
+) -> set[int]:
+    """The acceleration lane of one carriageway (read_highd's Notes, "Lanes"), or none."""
+    order = np.lexsort((frame, vid))
+    v, ln, y = vid[order], lane[order].astype("int64"), yc[order]
+    # the outermost lane: right of travel is +y (image, down) for direction 2, -y for direction 1
+    lo, hi = (markings[-2], markings[-1]) if direction == 2 else (markings[0], markings[1])
+    median_y = pd.Series(y).groupby(ln).median()
+    outer = [
+        int(k) for k, m in zip(median_y.index.to_numpy(), median_y.to_numpy(), strict=True) if lo <= m <= hi
+    ]
+    # a move to the left: to the next smaller laneId for direction 2, the next larger for direction 1
+    step = np.r_[0, np.diff(ln)]
+    left = -1 if direction == 2 else 1
+    change = np.where(step == left, 1, np.where(step == -left, -1, 0))
+    roles, _ = infer_merge_lanes(v, ln, change, candidates=outer)
+    return {k for k, r in roles.items() if r == LaneRole.ACCELERATION.value}
+
+
 def read_highd(
     recording_dir_or_prefix: str | os.PathLike[str],
     *,
     recording_id: int | None = None,
-    accel_lane_ids: Collection[int] = (),
+    accel_lane_ids: Collection[int] | None = None,
     ramp_lane_ids: Collection[int] = (),
     driving_direction: int = 2,
 ) -> pd.DataFrame:
@@ -316,7 +337,8 @@ def read_highd(
         Recording number, used with a directory: reads ``{recording_id:02d}_tracks.csv`` and its two
         meta files.
     accel_lane_ids
-        highD ``laneId`` values of acceleration lanes (role ``acceleration``).
+        highD ``laneId`` values of acceleration lanes (role ``acceleration``). ``None`` (the
+        default) finds them (Notes, "Lanes"); an empty collection: none.
     ramp_lane_ids
         highD ``laneId`` values of ramp lanes (role ``ramp``). All other lanes are ``mainline``.
     driving_direction
@@ -355,8 +377,13 @@ def read_highd(
     * **Speeds.** ``vs_mps`` and ``vd_mps`` are ``xVelocity`` and ``yVelocity`` turned into the
       (s, d) axes; ``v_mps = hypot(xVelocity, yVelocity)``; ``a_mps2`` is ``xAcceleration`` along s.
     * **Lanes.** ``lane = laneId`` as highD numbers it: ids increase from the top of the image, and the
-      first and last ids lie outside the road. Roles come from the two lane-id arguments only;
-      highD has no on-ramps at most locations, so the default is all ``mainline``.
+      first and last ids lie outside the road. Without ``accel_lane_ids`` the acceleration lane is
+      found from the lane markings and from where vehicles come from: the outermost lane of the
+      carriageway (the lane whose vehicles' median centre lies between its two outermost markings)
+      is an acceleration lane when at least half of its vehicles leave it by a change into the lane
+      to its left and fewer than half came into it by a lane change
+      (:func:`~mpcmerge.data.readers._common.infer_merge_lanes`). highD has no on-ramp at most
+      locations: there the outermost lane is driven through, and every lane is ``mainline``.
     * **Neighbours.** ``leader_id = precedingId``, ``follower_id = followingId`` (highD ``0`` means
       none and becomes ``-1``).
     * **Not handled:** both directions in one table (call twice), the image and lane geometry beyond
@@ -420,6 +447,11 @@ def read_highd(
     xc = c["x"] + 0.5 * c["box_w"]
     yc = c["y"] + 0.5 * c["box_h"]
     sign = 1.0 if driving_direction == 2 else -1.0  # +1: driving to +x; left of travel is -y (image)
+    if accel_lane_ids is None:
+        column = "lowerLaneMarkings" if driving_direction == 2 else "upperLaneMarkings"
+        accel_lane_ids = _infer_highd_accel_lanes(
+            c["vid"], c["frame"], c["lane"], yc, _lane_markings(rmeta, column, src_rm), driving_direction
+        ) - {int(k) for k in ramp_lane_ids}
     out = pd.DataFrame(
         {
             "vehicle_id": c["vid"],
@@ -496,8 +528,9 @@ def read_exid(
         Recording number, used with a directory: reads ``{recording_id:02d}_tracks.csv`` and its two
         meta files.
     lanelet_roles
-        Role of each Lanelet2 id (``laneletId``) of the location's map, e.g. the on-ramp and
-        acceleration-lane lanelets of the merge under study. Lanelets not listed are ``mainline``.
+        Role of Lanelet2 ids (``laneletId``) of the location's map, over the roles found from where
+        vehicles come from and go to (Notes, "Lanes"); lanelets neither found nor listed are
+        ``mainline``.
 
     Returns
     -------
@@ -534,7 +567,13 @@ def read_exid(
     * ``vs_mps = lonVelocity``, ``a_mps2 = lonAcceleration``, ``v_mps = hypot(lonVelocity,
       latVelocity)``; ``vd_mps`` is the centred difference of ``d_m`` over ``t_s``.
     * ``lane = laneletId`` (first value where lanelets overlap), a Lanelet2 id of the location map;
-      ``lane_role`` from ``lanelet_roles``. ``odrLaneId`` is not used.
+      ``odrLaneId`` is not used. **Roles** are found from the vehicles' moves between lanelets (a
+      change of lanelet with a jump of ``latLaneCenterOffset`` by about a lane width is a lane change;
+      a drop of the offset is a change to the left; without a jump the vehicle drove on along the
+      road): a lanelet that at least half of its vehicles leave by a change to the left, and fewer
+      than half entered by a lane change, is an acceleration lane; a lanelet from which at least half
+      go on along the road into an acceleration lane or a ramp is a ramp
+      (:func:`~mpcmerge.data.readers._common.infer_merge_lanes`); ``lanelet_roles`` overrides.
     * ``leader_id = leadId``, ``follower_id = rearId`` (exiD track ids start at 0 and ``-1`` means none).
     * **Not handled:** a site-wide (s, d) frame (it needs the map), vulnerable road users without a
       length (they fail validation), the ``;``-lists beyond their first value.
@@ -572,7 +611,12 @@ def read_exid(
     d = _unwrap_lane_offset(c["offset"], c["lane_width"], starts)
     vd = _time_derivative(d, t, starts)
     vd[np.isnan(vd)] = 0.0
-    roles = {int(k): LaneRole(v).value for k, v in (lanelet_roles or {}).items()}
+    jump = np.r_[0.0, np.diff(c["offset"])]
+    half_sum = 0.5 * (c["lane_width"] + np.r_[c["lane_width"][:1], c["lane_width"][:-1]])
+    lane_change = (np.abs(jump) > 0.5 * half_sum) & ~starts
+    change = np.where(lane_change, np.where(jump < 0, 1, -1), 0)  # a drop of the offset: to the left
+    found, _ = infer_merge_lanes(vid, lanelet.astype("int64"), change)
+    roles = {**found, **{int(k): LaneRole(v).value for k, v in (lanelet_roles or {}).items()}}
     out = pd.DataFrame(
         {
             "vehicle_id": vid,

@@ -177,3 +177,185 @@ def test_importing_the_readers_does_not_import_commonroad(monkeypatch: pytest.Mo
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
         assert "read_commonroad" in dir(module)
+
+
+# -- a merge found with no option: the US-101 topology ------------------------------------------------
+
+SEG = 200.0  # length of each of the three road sections [m]
+
+
+def _write_us101_like(path: Path, dt: float = 0.1) -> Path:
+    """A five-lane mainline in three sections (lanelets 11-15, 21-25, 31-35; 11 rightmost), an
+    on-ramp (41, no neighbour) feeding an auxiliary lane (26, right of 21) that leaves by an off-ramp
+    (42). Every lanelet's type is `unknown`. Obstacle 110 comes down the ramp, settles in the
+    auxiliary lane and changes left into lanelet 21; 111 drives in the middle lane; 112 follows in
+    the rightmost lane."""
+    from commonroad.common.file_writer import CommonRoadFileWriter, OverwriteExistingFile
+    from commonroad.common.util import FileFormat
+    from commonroad.planning.planning_problem import PlanningProblemSet
+    from commonroad.prediction.prediction import TrajectoryPrediction
+    from commonroad.scenario.lanelet import Lanelet, LaneletType
+    from commonroad.scenario.obstacle import DynamicObstacle, ObstacleType
+    from commonroad.scenario.scenario import Scenario, Tag
+    from commonroad.scenario.state import InitialState, KSState
+    from commonroad.scenario.trajectory import Trajectory
+
+    w = LANE_W
+
+    def strip(lid: int, x0: float, y_right0: float, y_right1: float, **links: Any) -> Any:
+        x = np.array([x0, x0 + SEG / 2, x0 + SEG])
+        yr = np.linspace(y_right0, y_right1, 3)
+        return Lanelet(
+            np.column_stack([x, yr + w]),
+            np.column_stack([x, yr + w / 2]),
+            np.column_stack([x, yr]),
+            lid,
+            lanelet_type={LaneletType.UNKNOWN},
+            **links,
+        )
+
+    lanelets = []
+    for sec in range(3):
+        for k in range(1, 6):
+            lid = 10 * (sec + 1) + k
+            links: dict[str, Any] = {}
+            if sec > 0:
+                links["predecessor"] = [lid - 10]
+            if sec < 2:
+                links["successor"] = [lid + 10]
+            if k < 5:
+                links.update(adjacent_left=lid + 1, adjacent_left_same_direction=True)
+            if k > 1:
+                links.update(adjacent_right=lid - 1, adjacent_right_same_direction=True)
+            elif sec == 1:
+                links.update(adjacent_right=26, adjacent_right_same_direction=True)
+            lanelets.append(strip(lid, SEG * sec, (k - 1) * w, (k - 1) * w, **links))
+    lanelets.append(
+        strip(
+            26,
+            SEG,
+            -w,
+            -w,
+            predecessor=[41],
+            successor=[42],
+            adjacent_left=21,
+            adjacent_left_same_direction=True,
+        )
+    )
+    lanelets.append(strip(41, 0.0, -4 * w, -w, successor=[26]))
+    lanelets.append(strip(42, 2 * SEG, -w, -4 * w, predecessor=[26]))
+    scenario = Scenario(dt=dt)
+    scenario.add_objects(lanelets)
+    shape = _rect(4.5, 1.8)
+    n = 150
+    t = dt * np.arange(n)
+
+    def path_of(oid: int) -> tuple[np.ndarray, np.ndarray]:
+        if oid == 110:  # down the ramp's centre, 3 s in the auxiliary lane, a 3 s change into 21
+            x = 50.0 + 20.0 * t
+            y = np.where(x < SEG, -3.5 * w + 3.0 * w * x / SEG, -0.5 * w)
+            u = np.clip((x - 260.0) / 60.0, 0.0, 1.0)
+            return x, y + w * (10 * u**3 - 15 * u**4 + 6 * u**5)
+        if oid == 111:
+            return 25.0 * t, np.full(n, 2.5 * w)
+        return 10.0 + 20.0 * t, np.full(n, 0.5 * w)
+
+    obstacles = []
+    for oid in (110, 111, 112):
+        x, y = path_of(oid)
+        vx, vy = np.gradient(x, t), np.gradient(y, t)
+        theta, v = np.arctan2(vy, vx), np.hypot(vx, vy)
+        init = InitialState(
+            time_step=0, position=np.array([x[0], y[0]]), orientation=float(theta[0]), velocity=float(v[0]),
+            acceleration=0.0, yaw_rate=0.0, slip_angle=0.0,
+        )  # fmt: skip
+        states = [
+            KSState(
+                time_step=k,
+                position=np.array([x[k], y[k]]),
+                steering_angle=0.0,
+                velocity=float(v[k]),
+                orientation=float(theta[k]),
+            )
+            for k in range(1, n)
+        ]
+        obstacles.append(
+            DynamicObstacle(
+                oid, ObstacleType.CAR, shape, init, TrajectoryPrediction(Trajectory(1, states), shape)
+            )
+        )
+    scenario.add_objects(obstacles)
+    CommonRoadFileWriter(
+        scenario, PlanningProblemSet(), author="mpcmerge tests", affiliation="mpcmerge", source="handcrafted",
+        tags={Tag.HIGHWAY}, file_format=FileFormat.XML,
+    ).write_to_file(str(path), OverwriteExistingFile.ALWAYS)  # fmt: skip
+    return path
+
+
+def test_roles_and_reference_are_found_in_the_lanelet_network(tmp_path: Path) -> None:
+    pytest.importorskip("commonroad")
+    from mpcmerge.data.events import extract_events
+    from mpcmerge.data.readers.commonroad import read_commonroad_with_layout
+
+    path = _write_us101_like(tmp_path / "USA_US101-1_1_T-1.xml")
+    tracks, layouts = read_commonroad_with_layout(path)
+    layout = layouts[str(path)]
+    assert layout.reference == (11, 21, 31)
+    roles = {k: r.value for k, r in layout.roles.items()}
+    assert roles[26] == "acceleration" and roles[41] == "ramp" and roles[42] == "ramp"
+    assert {roles[10 * s + k] for s in (1, 2, 3) for k in range(1, 6)} == {"mainline"}
+    assert "acceleration" in layout.describe() and "11 -> 21 -> 31" in layout.describe()
+    v10 = tracks.query("vehicle_id == 110")
+    assert set(v10["lane_role"]) == {"ramp", "acceleration", "mainline"}
+    assert v10["d_m"].iloc[-1] == pytest.approx(0.0, abs=0.05)  # ends on the reference: lanelet 21's centre
+    events = extract_events(tracks)  # no option at all
+    assert list(events["vehicle_id"]) == [110]
+    (ev,) = events.to_dict(orient="records")
+    # the boundary is estimated between the two samples of the lane change (0.1 s, ~0.2 m apart)
+    assert ev["target_lane"] == 21 and ev["boundary_d_m"] == pytest.approx(-LANE_W / 2, abs=0.15)
+    assert ev["t_LCP_s"] == pytest.approx((290.0 - 50.0) / 20.0, abs=0.1)  # halfway through the change
+
+
+def test_overrides_and_a_folder_of_scenarios(tmp_path: Path) -> None:
+    pytest.importorskip("commonroad")
+    from mpcmerge.data.readers.commonroad import FOLDER_ID_STRIDE, read_commonroad_with_layout
+
+    folder = tmp_path / "scenarios"
+    folder.mkdir()
+    _write_us101_like(folder / "a.xml")
+    _write_us101_like(folder / "b.xml")
+    tracks, layouts = read_commonroad_with_layout(folder, lanelet_roles={26: LaneRole.MAINLINE})
+    assert len(layouts) == 2 and all(lay.roles[26] is LaneRole.MAINLINE for lay in layouts.values())
+    ids = [110, 111, 112]
+    assert sorted(tracks["vehicle_id"].unique()) == ids + [FOLDER_ID_STRIDE + k for k in ids]
+    first = tracks.query("vehicle_id == 110")["t_s"]
+    second = tracks.query(f"vehicle_id == {FOLDER_ID_STRIDE + 110}")["t_s"]
+    assert second.min() > first.max() + 59.0  # end to end in time: no vehicle neighbours another file's
+    x_axis, _ = read_commonroad_with_layout(folder / "a.xml", reference_lanelets=[])
+    assert x_axis.query("vehicle_id == 111")["d_m"].iloc[0] == pytest.approx(2.5 * LANE_W)
+    with pytest.raises(FileNotFoundError, match="no CommonRoad scenario"):
+        read_commonroad_with_layout(tmp_path)
+
+
+def test_data_read_finds_the_merge_with_no_option(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("commonroad")
+    from mpcmerge.cli import main
+
+    path = _write_us101_like(tmp_path / "USA_US101-1_1_T-1.xml")
+    out = tmp_path / "data"
+    assert main(["data", "read", "--format", "commonroad", "--out", str(out), str(path)]) == 0
+    printed = capsys.readouterr().out
+    assert "acceleration lanelets 26" in printed and "11 -> 21 -> 31" in printed
+    assert "merge events       1" in printed
+    bad = ["data", "read", "--format", "commonroad", "--out", str(out), "--lanelet-roles", "26=lane", "--"]
+    bad.append(str(path))
+    assert main(bad) == 2
+    assert "expected ID=ROLE" in capsys.readouterr().err
+    given = ["--lanelet-roles", "26=mainline", "--reference-lanelets", "21"]
+    assert (
+        main(
+            ["data", "read", "--format", "commonroad", "--out", str(tmp_path / "d2"), *given, "--", str(path)]
+        )
+        == 0
+    )
+    assert "merge events       0" in capsys.readouterr().out  # the override: no acceleration lane, no merge

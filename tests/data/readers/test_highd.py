@@ -405,3 +405,50 @@ def test_exid_several_recordings_need_an_id(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="recording_id"):
         read_exid(tmp_path)
     assert len(read_exid(tmp_path, recording_id=1)) == 3 * N
+
+
+# -- roles found without options --------------------------------------------------------------------
+
+
+def test_highd_acceleration_lane_found_from_the_markings_and_the_moves(tmp_path: Path) -> None:
+    df = read_highd(_write_highd(tmp_path))  # no lane-id option
+    roles = dict(zip(df["lane"], df["lane_role"], strict=True))
+    assert roles == {7: "acceleration", 6: "mainline"}  # 3 came in lane 7 and left it to the left
+    assert set(read_highd(tmp_path, accel_lane_ids=())["lane_role"]) == {"mainline"}  # the override
+    assert set(read_highd(tmp_path, ramp_lane_ids=[7]).query("lane == 7")["lane_role"]) == {"ramp"}
+
+
+def test_highd_outer_lane_driven_through_is_mainline(tmp_path: Path) -> None:
+    dt = 1 / 25.0
+    rows = []
+    for k in range(N):
+        yc = 29.75 - 3.5 * k / (N - 1)  # 3 leaves the outer lane 7 for lane 6 ...
+        rows.append(
+            _highd_track(3, k, xc=60 + 25 * dt * k, yc=yc, xv=25.0, yv=-4.6, lane=7 if yc > 28.0 else 6)
+        )
+        for vid in (5, 6):  # ... but 5 and 6 drive through in it: the outer lane is a through lane
+            rows.append(_highd_track(vid, k, xc=40 * vid + 25 * dt * k, yc=29.75, xv=25.0, yv=0.0, lane=7))
+    df = read_highd(_write_highd(tmp_path, rows=rows, meta_dir={3: 2, 5: 2, 6: 2}))
+    assert set(df["lane_role"]) == {"mainline"}
+
+
+def test_exid_acceleration_lanelet_found_from_the_moves(tmp_path: Path) -> None:
+    df = read_exid(_write_exid(tmp_path))  # no lanelet roles
+    roles = dict(zip(df["lane"], df["lane_role"], strict=True))
+    assert roles == {1001: "acceleration", 1002: "mainline"}
+    over = read_exid(tmp_path, lanelet_roles={1001: LaneRole.MAINLINE})
+    assert set(over["lane_role"]) == {"mainline"}
+
+
+def test_ramps_lead_along_the_road_into_the_acceleration_lane() -> None:
+    from mpcmerge.data.readers._common import infer_merge_lanes
+
+    # vehicles 1-3: ramp 900 -> 901 -> acceleration 1001 (along), then left into 1002; 4 stays in 1002
+    vehicle = np.array([1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 4, 4])
+    lane = np.array([900, 901, 1001, 1002, 900, 901, 1001, 1002, 901, 1001, 1002, 1002, 1003])
+    change = np.array([0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 1, 0, 0])
+    roles, why = infer_merge_lanes(vehicle, lane, change)
+    assert roles == {1001: "acceleration", 901: "ramp", 900: "ramp"}
+    assert "leave it to the left" in why[1001]
+    only_outer, _ = infer_merge_lanes(vehicle, lane, change, candidates=[1003])
+    assert only_outer == {}
