@@ -255,10 +255,11 @@ def bench_cycle(args, events, tracks) -> dict:
 
 def bench_throughput(args, events, tracks) -> dict:
     from mpcmerge.prediction.kinematic import OraclePredictor
-    from mpcmerge.sim.evaluate import _cached_model
+    from mpcmerge.prediction.registry import cached_model
+    from mpcmerge.sim.evaluate import _cached_style
 
-    transformer = _cached_model("transformer", str(args.models))  # loaded before timing
-    style = _cached_model("style", str(args.style)) if args.style else None
+    transformer = cached_model(str(args.models))  # loaded before timing
+    style = _cached_style(str(args.style)) if args.style else None
     out = {}
     n = min(args.throughput_events, len(events))
     settings = {

@@ -36,6 +36,7 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.core import WindowPredictor
 from mpcmerge.prediction.metrics import (
     DEFAULT_HORIZONS_S,
+    REPORT_ORDER,
     Bootstrap,
     first_crossing_s,
     hkey,
@@ -553,22 +554,6 @@ def _horizon_claim(errs: dict[str, np.ndarray], windows: WindowSet, step: float)
                 }
         out["ratio_transformer_over_lstm"] = ratios
     return out
-
-
-REPORT_ORDER = (
-    "transformer",
-    "transformer_direct",
-    "transformer_rollout",
-    "transformer_per_style",
-    "transformer_p_unknown",
-    "lstm",
-    "cv",
-    "cv_hold_d",
-    "ca",
-    "no_motion",
-    "oracle",
-)
-"""The order in which reports list the predictors (others follow, sorted)."""
 
 
 def _report_order(rows: dict[str, Any]) -> list[str]:

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from mpcmerge.prediction.metrics import REPORT_ORDER
 from mpcmerge.prediction.pipeline import ModelBundle
 from mpcmerge.prediction.windows import WindowSet
 
@@ -139,8 +140,6 @@ def plot_rmse_by_horizon(metrics: dict[str, Any], path: str | Path) -> Path:
             panels.append((f"{style} ({block['n_vehicles']} vehicles)", block["rmse_m"], block["ci95_m"]))
     default = str(metrics.get("default_transformer", ""))
     skip = {"oracle", "transformer_p_unknown", default}
-    from mpcmerge.prediction.evaluate import REPORT_ORDER
-
     names = [n for n in REPORT_ORDER if n in metrics["rmse_m"] and n not in skip]
     colors = {n: f"C{i % 10}" for i, n in enumerate(names)}
     h_model = max(float(h) for h in metrics["rmse_m"]["transformer"])

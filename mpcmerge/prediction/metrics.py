@@ -31,6 +31,7 @@ import numpy as np
 
 __all__ = [
     "DEFAULT_HORIZONS_S",
+    "REPORT_ORDER",
     "Bootstrap",
     "first_crossing_s",
     "hkey",
@@ -42,6 +43,21 @@ __all__ = [
 
 DEFAULT_HORIZONS_S: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0, 8.0, 10.0, 15.0, 20.0, 25.0, 30.0)
 """Horizons reported [s] (those beyond a predictor's horizon or the data are left out)."""
+
+REPORT_ORDER = (
+    "transformer",
+    "transformer_direct",
+    "transformer_rollout",
+    "transformer_per_style",
+    "transformer_p_unknown",
+    "lstm",
+    "cv",
+    "cv_hold_d",
+    "ca",
+    "no_motion",
+    "oracle",
+)
+"""The order in which reports list the predictors (others follow, sorted)."""
 
 _CI = (2.5, 97.5)
 

@@ -29,12 +29,13 @@ from mpcmerge.data.dataset import Dataset
 from mpcmerge.data.events import MergeEvent
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState
-from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
-from mpcmerge.planning.params import StrategyParams
-from mpcmerge.planning.rule import RuleBasedPlanner
+from mpcmerge.planning.mpc import SolverFallbackWarning
+from mpcmerge.planning.registry import DEFAULT_HORIZON_S, PLANNERS, make_planner
 from mpcmerge.prediction.base import Predictor
+from mpcmerge.prediction.registry import PREDICTORS, cached_model, make_predictor
 from mpcmerge.sim.closed_loop import Episode, ScenarioConfig, make_scenario, run_episode
 from mpcmerge.sim.traffic import TRAFFIC_MODES, TrafficConfig, TrafficIndex, recorded_traffic
+from mpcmerge.style.classifier import StyleClassifier
 
 __all__ = [
     "DEFAULT_HORIZON_S",
@@ -53,12 +54,6 @@ __all__ = [
     "table3_markdown",
 ]
 
-PLANNERS = ("rule", "mpc")
-"""Planner names."""
-PREDICTORS = ("none", "oracle", "cv", "transformer")
-"""Predictor names (``"none"``: the planner gets no prediction)."""
-DEFAULT_HORIZON_S = 10.0
-"""The t_p of the ``runs`` list (the paper's best, :class:`StrategyParams`' default) [s]."""
 TABLE3_HORIZONS_S = (10 / 3, 20 / 3, 10.0, 40 / 3, 50 / 3, 20.0, 70 / 3, 80 / 3, 30.0)
 """The prediction horizons of the paper's Table 3 [s]."""
 PAPER_TABLE3: dict[str, dict[str, float]] = {
@@ -154,77 +149,6 @@ class EpisodeTask:
             raise ConfigError("traffic='recorded' needs data_folder: the data folder whose tracks it replays")
 
 
-def make_planner(
-    name: str, horizon_s: float = DEFAULT_HORIZON_S, dt_s: float = 0.1, *, rear_guard: bool = True
-) -> Any:
-    """A fresh planner with ``StrategyParams(prediction_horizon_s=horizon_s)``.
-
-    For the MPC, t_p is when AIA can trigger; its QP horizon stays at :class:`MPCConfig`'s default;
-    ``rear_guard`` is :attr:`MPCConfig.rear_guard` (the rule planner has none).
-    """
-    params = StrategyParams(prediction_horizon_s=float(horizon_s))
-    if name == "rule":
-        return RuleBasedPlanner(params, dt_s=dt_s)
-    if name == "mpc":
-        return MPCPlanner(MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard))
-    raise ConfigError(f"unknown planner {name!r}; expected one of {PLANNERS}")
-
-
-def _find_checkpoint(model: str | Path) -> Path:
-    path = Path(model)
-    if path.is_file():
-        return path
-    if path.is_dir():
-        found = sorted(p for ext in ("*.pt", "*.pth", "*.ckpt") for p in path.glob(ext))
-        if len(found) == 1:
-            return found[0]
-        names = [p.name for p in found]
-        raise ConfigError(
-            f"{path}: expected exactly one checkpoint (*.pt, *.pth, *.ckpt) for the transformer "
-            f"predictor, found {names}; pass the file itself with --model"
-        )
-    raise ConfigError(f"{path}: model folder or checkpoint does not exist")
-
-
-def make_predictor(
-    name: str, hdv_track: pd.DataFrame, model_path: str | Path | None = None
-) -> Predictor | None:
-    """A fresh predictor by name (``None`` for ``"none"``).
-
-    ``"oracle"`` replays the HDV's recorded future (an upper bound); ``"cv"`` extrapolates at
-    constant velocity; ``"transformer"`` loads ``model_path``: a model folder with ``index.json``
-    (:func:`mpcmerge.prediction.pipeline.load_default_predictor`, the variant chosen on validation),
-    else a checkpoint file or a folder holding exactly one ``*.pt``
-    (:func:`mpcmerge.prediction.neural.load_predictor`).
-    """
-    if name == "none":
-        return None
-    if name == "oracle":
-        from mpcmerge.prediction.kinematic import OraclePredictor
-
-        return OraclePredictor(hdv_track)
-    if name == "cv":
-        from mpcmerge.prediction.kinematic import ConstantVelocityPredictor
-
-        return ConstantVelocityPredictor()
-    if name == "transformer":
-        if model_path is None:
-            raise ConfigError("the transformer predictor needs a trained model: pass --model DIR")
-        predictor: Predictor
-        try:
-            if (Path(model_path) / "index.json").is_file():  # a model folder of `train_models`
-                from mpcmerge.prediction.pipeline import load_default_predictor
-
-                predictor = load_default_predictor(model_path)
-                return predictor
-            from mpcmerge.prediction.neural import load_predictor
-        except ImportError as exc:  # pragma: no cover - depends on the prediction stage's state
-            raise ConfigError(f"the transformer predictor is not available in this build ({exc})") from exc
-        predictor = load_predictor(_find_checkpoint(model_path))
-        return predictor
-    raise ConfigError(f"unknown predictor {name!r}; expected one of {PREDICTORS}")
-
-
 @functools.lru_cache(maxsize=2)
 def _cached_traffic_index(folder: str) -> TrafficIndex:
     """A data folder's tracks indexed for replay, once per process (tasks of a grid share it)."""
@@ -235,14 +159,11 @@ def _cached_traffic_index(folder: str) -> TrafficIndex:
 
 
 @functools.lru_cache(maxsize=4)
-def _cached_model(kind: str, path: str) -> Any:
-    """A trained model loaded once per process (tasks of a grid share it; it is only read)."""
-    if kind == "style":
-        from mpcmerge.style.classifier import StyleClassifier
-        from mpcmerge.style.persistence import load_model
+def _cached_style(path: str) -> StyleClassifier:
+    """A style classifier loaded once per process (tasks of a grid share it; it is only read)."""
+    from mpcmerge.style.persistence import load_model
 
-        return load_model(path, StyleClassifier)
-    return make_predictor("transformer", pd.DataFrame(), path)
+    return load_model(path, StyleClassifier)
 
 
 def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
@@ -263,15 +184,13 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
             ego_length_m=cfg.ego_length_m,
             config=task.traffic_config,
         )
+    predictor: Predictor | None
     if task.predictor == "transformer" and task.model_path is not None:
-        predictor = _cached_model("transformer", str(task.model_path))
-    elif task.predictor == "oracle" and traffic is not None:
-        from mpcmerge.prediction.kinematic import OraclePredictor
-
-        predictor = OraclePredictor.from_series(traffic.series)  # every replayed vehicle's future
-    else:
-        predictor = make_predictor(task.predictor, task.hdv_track, task.model_path)
-    style = None if task.style_model_path is None else _cached_model("style", str(task.style_model_path))
+        predictor = cached_model(str(task.model_path))
+    else:  # the oracle knows every replayed vehicle's future in recorded traffic
+        series = traffic.series if traffic is not None else None
+        predictor = make_predictor(task.predictor, task.hdv_track, task.model_path, series=series)
+    style = None if task.style_model_path is None else _cached_style(str(task.style_model_path))
     if predictor is not None and task.prediction_interval_s is not None:
         from mpcmerge.prediction.refresh import RefreshingPredictor
 

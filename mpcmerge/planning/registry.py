@@ -1,0 +1,50 @@
+"""Planners by name: the one place where a name and its options become a planner.
+
+The closed loops, the evaluation grid, the sweep, the demo and the co-simulation all build their
+planners here, so a planner added here is available to every one of them.
+"""
+
+from __future__ import annotations
+
+from mpcmerge.exceptions import ConfigError
+from mpcmerge.planning.base import Planner
+from mpcmerge.planning.mpc import MPCConfig, MPCPlanner
+from mpcmerge.planning.params import StrategyParams
+from mpcmerge.planning.rule import RuleBasedPlanner
+
+__all__ = ["DEFAULT_HORIZON_S", "PLANNERS", "make_planner"]
+
+PLANNERS = ("rule", "mpc")
+"""Planner names: the paper's rule planner and the MPC."""
+DEFAULT_HORIZON_S = 10.0
+"""The default t_p (the paper's best, :class:`StrategyParams`' default) [s]."""
+
+
+def make_planner(
+    name: str, horizon_s: float = DEFAULT_HORIZON_S, dt_s: float = 0.1, *, rear_guard: bool = True
+) -> Planner:
+    """A fresh planner with ``StrategyParams(prediction_horizon_s=horizon_s)``.
+
+    Parameters
+    ----------
+    name
+        ``"rule"`` or ``"mpc"`` (:data:`PLANNERS`).
+    horizon_s
+        t_p, how far ahead a predicted merge triggers AIA [s]. For the MPC its QP horizon stays at
+        :class:`MPCConfig`'s default.
+    dt_s
+        Control interval [s].
+    rear_guard
+        :attr:`MPCConfig.rear_guard` (the rule planner has none).
+
+    Raises
+    ------
+    ConfigError
+        For an unknown name (the message lists the known ones).
+    """
+    params = StrategyParams(prediction_horizon_s=float(horizon_s))
+    if name == "rule":
+        return RuleBasedPlanner(params, dt_s=dt_s)
+    if name == "mpc":
+        return MPCPlanner(MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard))
+    raise ConfigError(f"unknown planner {name!r}; expected one of {PLANNERS}")
