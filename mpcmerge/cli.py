@@ -174,14 +174,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_style_evaluate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from mpcmerge.data.dataset import load_dataset
-    from mpcmerge.style.evaluate import StyleEvalConfig, evaluate_style, write_report
+    from mpcmerge.style.evaluate import StyleEvalConfig, evaluate_style_folder
 
     cfg = StyleEvalConfig(
         n_repeats=args.repeats, max_time_s=args.max_time_s, random_state=args.seed, C=args.C
     )
-    ds = load_dataset(args.data)
-    events = ds.merge_events()
     bar = tqdm(desc="style splits", unit="split", file=sys.stderr, dynamic_ncols=True)
 
     def update(done: int, total: int) -> None:
@@ -189,10 +186,9 @@ def _cmd_style_evaluate(args: argparse.Namespace) -> int:
         bar.update(done - bar.n)
 
     try:
-        evaluation = evaluate_style(events, cfg, progress=update)
+        evaluation, written = evaluate_style_folder(args.data, args.out, cfg, progress=update)
     finally:
         bar.close()
-    written = write_report(evaluation, args.out)
     m = evaluation.metrics
     cl = m["clustering"]
 

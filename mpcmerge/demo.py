@@ -26,7 +26,6 @@ the stage commands themselves; see ``docs/planning.md`` and ``docs/prediction.md
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -141,13 +140,6 @@ def _progress(desc: str, unit: str) -> tuple[Callable[..., None], Callable[[], N
     return update, close
 
 
-def cli_args(*argv: str) -> argparse.Namespace:
-    """The arguments of a ``mpcmerge`` command as its parser makes them (every option, its default)."""
-    from mpcmerge.cli import build_parser
-
-    return build_parser().parse_args(list(argv))
-
-
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run (or reuse) every stage and write ``report.md`` and ``report.html``; return the summary."""
     from mpcmerge.data.dataset import simulate_dataset
@@ -182,13 +174,14 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     style_key = cache_key("style", data_key, {"repeats": cfg.style_repeats, "seed": cfg.seed})
 
     def style() -> None:
-        from mpcmerge.cli import _cmd_style_evaluate
+        from mpcmerge.style.evaluate import StyleEvalConfig, evaluate_style_folder
 
-        args = cli_args(
-            *("style", "evaluate", "--data", str(folders["data"]), "--out", str(folders["style"])),
-            *("--repeats", str(cfg.style_repeats), "--max-time-s", "2.0", "--seed", str(cfg.seed)),
-        )
-        _cmd_style_evaluate(args)
+        config = StyleEvalConfig(n_repeats=cfg.style_repeats, max_time_s=2.0, random_state=cfg.seed)
+        update, close = _progress("style splits", "split")
+        try:
+            evaluate_style_folder(folders["data"], folders["style"], config, progress=update)
+        finally:
+            close()
 
     _run_stage("style", folders["style"], style_key, cfg.force, style, walls)
 
@@ -229,44 +222,40 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 
     _run_stage("prediction", folders["prediction"], pred_key, cfg.force, prediction, walls)
 
-    # 5. closed loop
-    plan_args = cli_args(
-        *("plan", "evaluate", "--data", str(folders["data"]), "--out", str(folders["planning"])),
-        *("--events", str(cfg.plan_events), "--model", str(folders["models"])),
-        *("--style-model", str(folders["style"] / "classifier_clusters.json")),
-        *("--workers", str(cfg.workers), "--n-boot", "1000", "--seed", str(cfg.seed)),
-        *("--planners", "rule", "mpc", "--predictors", "none", "oracle", "transformer"),
-        *("--horizons", repr(float(cfg.plan_horizon_s))),
+    # 5. closed loop (the two-body replay), 6. the closed loop in recorded traffic
+    from mpcmerge.sim.outputs import GridSpec, evaluate_to_folder
+
+    common = GridSpec(
+        model=str(folders["models"]),
+        style_model=str(folders["style"] / "classifier_clusters.json"),
+        workers=cfg.workers,
+        seed=cfg.seed,
+        planners=("rule", "mpc"),
+        horizons_s=(float(cfg.plan_horizon_s),),
     )
-    skip = ("data", "out", "model", "style_model", "func", "group", "command")
-    plan_settings = {k: v for k, v in vars(plan_args).items() if k not in skip}
-    plan_key = cache_key("planning", data_key, models_key, style_key, plan_settings)
+    grids = {
+        "planning": dataclasses.replace(
+            common, events=cfg.plan_events, predictors=("none", "oracle", "transformer")
+        ),
+        "traffic": dataclasses.replace(
+            common,
+            events=cfg.traffic_events,
+            traffic="recorded",
+            predictors=("none", "cv", "oracle", "transformer"),
+        ),
+    }
+    for name, spec in grids.items():
+        settings = {k: v for k, v in spec.settings().items() if k not in ("model", "style_model")}
+        key = cache_key(name, data_key, models_key, style_key, settings)
 
-    def planning() -> None:
-        from mpcmerge.sim.commands import cmd_evaluate
+        def grid(name: str = name, spec: GridSpec = spec) -> None:
+            update, close = _progress(f"closed loop ({spec.traffic} traffic)", "episode")
+            try:
+                evaluate_to_folder(folders["data"], folders[name], spec, progress=update)
+            finally:
+                close()
 
-        cmd_evaluate(plan_args)
-
-    _run_stage("planning", folders["planning"], plan_key, cfg.force, planning, walls)
-
-    # 6. the closed loop in recorded traffic
-    traffic_args = cli_args(
-        *("plan", "evaluate", "--data", str(folders["data"]), "--out", str(folders["traffic"])),
-        *("--traffic", "recorded", "--events", str(cfg.traffic_events), "--model", str(folders["models"])),
-        *("--style-model", str(folders["style"] / "classifier_clusters.json")),
-        *("--workers", str(cfg.workers), "--n-boot", "1000", "--seed", str(cfg.seed)),
-        *("--planners", "rule", "mpc", "--predictors", "none", "cv", "oracle", "transformer"),
-        *("--horizons", repr(float(cfg.plan_horizon_s))),
-    )
-    traffic_settings = {k: v for k, v in vars(traffic_args).items() if k not in skip}
-    traffic_key = cache_key("traffic", data_key, models_key, style_key, traffic_settings)
-
-    def traffic() -> None:
-        from mpcmerge.sim.commands import cmd_evaluate
-
-        cmd_evaluate(traffic_args)
-
-    _run_stage("traffic", folders["traffic"], traffic_key, cfg.force, traffic, walls)
+        _run_stage(name, folders[name], key, cfg.force, grid, walls)
 
     # 7. the report
     walls["total"] = round(time.perf_counter() - t_start, 1)

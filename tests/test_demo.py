@@ -61,14 +61,33 @@ def test_the_demo_end_to_end_on_a_short_simulation(tmp_path):
     assert first["summary"] == again["summary"]
 
 
-def test_the_demo_calls_the_stages_with_every_argument_of_their_commands():
-    # the planning and style stages get their arguments from the CLI parser itself, so an option
-    # added to a command reaches the demo with its default
-    from mpcmerge.demo import cli_args
+def test_the_command_line_and_the_library_have_the_same_defaults():
+    # the demo calls the library (GridSpec, evaluate_to_folder) with the command line's defaults
+    from mpcmerge.cli import build_parser
+    from mpcmerge.sim.commands import _spec
+    from mpcmerge.sim.outputs import GridSpec
 
-    args = cli_args("plan", "evaluate", "--data", "d", "--out", "o", "--horizons", "10.0")
-    assert args.prediction_interval is None and args.horizons == [10.0] and callable(args.func)
-    traffic = cli_args("plan", "evaluate", "--data", "d", "--out", "o", "--traffic", "recorded")
-    assert traffic.traffic == "recorded" and traffic.sensor_range == 150.0 and not traffic.no_rear_guard
-    style = cli_args("style", "evaluate", "--data", "d", "--out", "o", "--repeats", "3")
-    assert style.repeats == 3 and style.C == 1.0
+    args = build_parser().parse_args(["plan", "evaluate", "--data", "d", "--out", "o"])
+    spec = _spec(
+        args,
+        planners=tuple(args.planners),
+        predictors=tuple(args.predictors),
+        horizons_s=tuple(args.horizons),
+        paper_horizons=args.paper_horizons,
+        figures=not args.no_figures,
+    )
+    assert spec == GridSpec()
+    recorded = build_parser().parse_args(
+        ["plan", "evaluate", "--data", "d", "--out", "o", "--traffic", "recorded"]
+    )
+    assert _spec(recorded).traffic == "recorded" and _spec(recorded).sensor_range_m == 150.0
+    from mpcmerge.style.evaluate import StyleEvalConfig
+
+    style = build_parser().parse_args(["style", "evaluate", "--data", "d", "--out", "o"])
+    default = StyleEvalConfig()
+    assert (style.repeats, style.max_time_s, style.seed, style.C) == (
+        default.n_repeats,
+        default.max_time_s,
+        default.random_state,
+        default.C,
+    )

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import os
 import tempfile
 from collections.abc import Iterator, Mapping
@@ -27,6 +28,7 @@ __all__ = [
     "cache_key",
     "file_sha256",
     "invalidate",
+    "jsonable",
     "read_manifest",
     "write_json",
     "write_manifest",
@@ -74,6 +76,19 @@ def write_parquet(df: pd.DataFrame, path: Path) -> None:
     table = table.replace_schema_metadata({})  # no pandas metadata: byte-identical across runs
     with atomic_open(Path(path), "wb") as fh:
         pq.write_table(table, fh, compression="zstd", write_statistics=True)
+
+
+def jsonable(value: Any) -> Any:
+    """Strict JSON values: ``inf`` / ``nan`` → ``None``, numpy scalars → Python, tuples → lists."""
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if hasattr(value, "item") and not isinstance(value, str | bytes):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
 
 
 def write_json(obj: Any, path: Path) -> None:

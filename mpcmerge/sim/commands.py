@@ -1,18 +1,16 @@
 """The ``plan`` command group: ``mpcmerge plan simulate`` and ``mpcmerge plan evaluate``.
 
-Wire it into the CLI with ``add_commands(groups)`` (``groups`` from ``parser.add_subparsers``).
-Handlers import the heavy modules when they run, print a short report on stdout and show progress
-on stderr.
+Wire it into the CLI with ``add_commands(groups)`` (``groups`` from ``parser.add_subparsers``). The
+handlers only parse: they build a :class:`~mpcmerge.sim.outputs.GridSpec`, call
+:func:`~mpcmerge.sim.outputs.simulate_to_folder` or :func:`~mpcmerge.sim.outputs.evaluate_to_folder`,
+print a short report on stdout and show progress on stderr.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import sys
-import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 __all__ = ["add_commands", "add_model_arguments", "cmd_evaluate", "cmd_simulate"]
@@ -35,75 +33,63 @@ def _progress(desc: str) -> tuple[Callable[[int, int], None], Callable[[], None]
     return update, close
 
 
-def _jsonable(value: Any) -> Any:
-    """``inf`` / ``nan`` → ``None``, numpy scalars → Python."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if hasattr(value, "item") and not isinstance(value, str):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+def _spec(args: argparse.Namespace, **kw: Any) -> Any:
+    """The :class:`~mpcmerge.sim.outputs.GridSpec` of the parsed options."""
+    from mpcmerge.sim.outputs import GridSpec
 
-
-def _rows_records(rows: Any) -> list[dict[str, Any]]:
-    return [_jsonable(r) for r in rows.to_dict(orient="records")]
+    return GridSpec(
+        events=args.events,
+        model=args.model,
+        style_model=args.style_model,
+        prediction_interval_s=args.prediction_interval,
+        traffic=args.traffic,
+        sensor_range_m=args.sensor_range,
+        rear_guard=not args.no_rear_guard,
+        workers=args.workers,
+        n_boot=args.n_boot,
+        seed=args.seed,
+        **kw,
+    )
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     """``plan simulate``: one planner × predictor over the events; series parquet + metrics json."""
-    import pandas as pd
+    from mpcmerge.sim.outputs import simulate_to_folder
 
-    from mpcmerge.data.dataset import load_dataset
-    from mpcmerge.data.io import write_json, write_parquet
-    from mpcmerge.sim.evaluate import build_tasks, run_tasks, summarise
-
-    t0 = time.perf_counter()
-    ds = load_dataset(args.data)
-    tasks = build_tasks(
-        ds,
-        [args.planner],
-        [args.predictor],
-        [args.horizon],
-        n_events=args.events,
-        model_path=args.model,
-        keep_series=True,
-        style_model_path=args.style_model,
-        prediction_interval_s=args.prediction_interval,
-        traffic=args.traffic,
-        traffic_config=_traffic_config(args),
-        rear_guard=not args.no_rear_guard,
-    )
+    spec = _spec(args, planners=(args.planner,), predictors=(args.predictor,), horizons_s=(args.horizon,))
     update, close = _progress(f"{args.traffic}: {args.planner}+{args.predictor}")
     try:
-        rows, episodes = run_tasks(tasks, workers=args.workers, progress=update)
+        result = simulate_to_folder(args.data, args.out, spec, progress=update)
     finally:
         close()
-    out = Path(args.out)
-    series = pd.concat(
-        [e.series.assign(event_id=e.event_id, population=e.population) for e in episodes], ignore_index=True
-    )
-    write_parquet(series, out / "series.parquet")
-    summary = summarise(rows, n_boot=args.n_boot, seed=args.seed)
-    write_json(
-        _jsonable(
-            {
-                "traffic": args.traffic,
-                "planner": args.planner,
-                "predictor": args.predictor,
-                "prediction_horizon_s": args.horizon,
-                "data": str(args.data),
-                "runs": summary["runs"],
-                "episodes": _rows_records(rows),
-            }
-        ),
-        out / "metrics.json",
-    )
-    for run in summary["runs"]:
+    for run in result["runs"]:
         print(_run_line(run))
-    print(f"wrote {out / 'series.parquet'}, {out / 'metrics.json'} in {time.perf_counter() - t0:.1f} s")
+    print(f"wrote {', '.join(result['written'])} to {args.out} in {result['wall_s']:.1f} s")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """``plan evaluate``: the grid, ``metrics.json``, Table 3 (JSON + Markdown) and scenario figures."""
+    from mpcmerge.sim.outputs import evaluate_to_folder
+
+    spec = _spec(
+        args,
+        planners=tuple(args.planners),
+        predictors=tuple(args.predictors),
+        horizons_s=tuple(args.horizons),
+        paper_horizons=args.paper_horizons,
+        figures=not args.no_figures,
+    )
+    update, close = _progress(f"closed loop ({args.traffic} traffic)")
+    try:
+        result = evaluate_to_folder(args.data, args.out, spec, progress=update)
+    finally:
+        close()
+    for run in result["runs"]:
+        print(_run_line(run))
+    if result["table3_markdown"]:
+        print(result["table3_markdown"])
+    print(f"wrote {', '.join(result['written'])} to {args.out} in {result['wall_s']:.1f} s")
     return 0
 
 
@@ -122,106 +108,6 @@ def _run_line(run: dict[str, Any]) -> str:
         f"rear TTC p10={_fmt_s(run['rear_ttc_s']['p10'])} s  TET mean={run['tet_s']['mean']:.2f} s  "
         f"max decel p95={run['max_decel_mps2']['p95']:.2f} m/s²"
     )
-
-
-def _traffic_config(args: argparse.Namespace) -> Any:
-    from mpcmerge.sim.traffic import TrafficConfig
-
-    return TrafficConfig(sensor_range_m=args.sensor_range)
-
-
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    """``plan evaluate``: the grid, ``metrics.json``, Table 3 (JSON + Markdown) and scenario figures."""
-    from mpcmerge.data.dataset import load_dataset
-    from mpcmerge.data.io import atomic_open, write_json, write_parquet
-    from mpcmerge.sim.evaluate import (
-        TABLE3_HORIZONS_S,
-        EpisodeTask,
-        build_tasks,
-        run_task,
-        run_tasks,
-        summarise,
-        table3_markdown,
-    )
-    from mpcmerge.sim.figures import choose_scenario_event, plot_scenario
-
-    t0 = time.perf_counter()
-    ds = load_dataset(args.data)
-    horizons = [round(h, 2) for h in TABLE3_HORIZONS_S] if args.paper_horizons else args.horizons
-    tasks = build_tasks(
-        ds,
-        args.planners,
-        args.predictors,
-        horizons,
-        n_events=args.events,
-        model_path=args.model,
-        style_model_path=args.style_model,
-        prediction_interval_s=args.prediction_interval,
-        traffic=args.traffic,
-        traffic_config=_traffic_config(args),
-        rear_guard=not args.no_rear_guard,
-    )
-    update, close = _progress(f"closed loop ({args.traffic} traffic)")
-    try:
-        rows, _ = run_tasks(tasks, workers=args.workers, progress=update)
-    finally:
-        close()
-    out = Path(args.out)
-    write_parquet(rows, out / "episodes.parquet")
-    summary = _jsonable(summarise(rows, n_boot=args.n_boot, seed=args.seed))
-    summary["config"] = {
-        "data": str(args.data),
-        "traffic": args.traffic,
-        "sensor_range_m": args.sensor_range if args.traffic == "recorded" else None,
-        "rear_guard": not args.no_rear_guard,
-        "events": args.events,
-        "n_events_run": int(rows["event_id"].nunique()),
-        "planners": list(args.planners),
-        "predictors": list(args.predictors),
-        "horizons_s": [float(h) for h in horizons],
-    }
-    two_body = args.traffic == "hdv"  # Table 3 and the Scenario figures are the paper's protocol
-    written = ["metrics.json", "episodes.parquet"]
-    markdown = ""
-    if two_body:
-        write_json(summary["table3"], out / "table3.json")
-        with_prediction = [q for q in args.predictors if q != "none"] or ["oracle"]
-        markdown = "\n".join(table3_markdown(summary, predictor=q) for q in with_prediction)
-        with atomic_open(out / "table3.md", "w") as fh:
-            fh.write(markdown)
-        written += ["table3.json", "table3.md"]
-    else:
-        summary.pop("table3")
-    write_json(summary, out / "metrics.json")
-    figures = []
-    if two_body and not args.no_figures and "rule" in args.planners and "none" in args.predictors:
-        by_id = {int(t.event.features["event_id"]): t for t in tasks}
-        for pop in ("aggressive", "normal"):
-            eid = choose_scenario_event(rows, pop)
-            if eid is None:
-                continue
-            base = by_id[eid]
-            _, rta = run_task(EpisodeTask(base.event, base.hdv_track, "rule", "none", 10.0, keep_series=True))
-            _, aia = run_task(
-                EpisodeTask(base.event, base.hdv_track, "mpc", "oracle", 10.0, keep_series=True)
-            )
-            assert rta is not None
-            assert aia is not None
-            path = out / f"planning_scenario_{pop}.png"
-            plot_scenario(
-                rta,
-                aia,
-                path,
-                title=f"{pop} HDV, event {eid}: RTA (rule, no prediction) vs AIA (MPC + oracle, t_p 10 s)",
-            )
-            figures.append(path)
-    for run in summary["runs"]:
-        print(_run_line(run))
-    if markdown:
-        print(markdown)
-    written += [p.name for p in figures]
-    print(f"wrote {', '.join(written)} to {out} in {time.perf_counter() - t0:.1f} s")
-    return 0
 
 
 def add_model_arguments(p: argparse.ArgumentParser) -> None:
@@ -250,7 +136,8 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_commands(groups: Any) -> None:
     """Add the ``plan`` group to the CLI's sub-parsers ``groups``."""
-    from mpcmerge.sim.evaluate import DEFAULT_HORIZON_S, PLANNERS, PREDICTORS
+    from mpcmerge.planning.registry import DEFAULT_HORIZON_S, PLANNERS
+    from mpcmerge.prediction.registry import PREDICTORS
     from mpcmerge.sim.traffic import TRAFFIC_MODES
 
     plan = groups.add_parser("plan", help="closed-loop planning: simulate and evaluate the planners")

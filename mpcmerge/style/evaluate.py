@@ -65,6 +65,7 @@ __all__ = [
     "cluster_report",
     "early_prediction_curve",
     "evaluate_style",
+    "evaluate_style_folder",
     "grouped_splits",
     "roc_auc",
     "step_nearest",
@@ -547,3 +548,25 @@ def write_report(evaluation: StyleEvaluation, out: str | Path) -> dict[str, Path
     write_json(evaluation.metrics, folder / "metrics.json")
     written["metrics"] = folder / "metrics.json"
     return written
+
+
+def evaluate_style_folder(
+    data: str | Path,
+    out: str | Path,
+    config: StyleEvalConfig | None = None,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[StyleEvaluation, dict[str, Path]]:
+    """The style stage on a data folder (what ``mpcmerge style evaluate`` and the demo run).
+
+    :func:`evaluate_style` on the folder's merge events, then :func:`write_report` into ``out``.
+
+    Returns
+    -------
+    (StyleEvaluation, dict of str to pathlib.Path)
+        The evaluation and the files written.
+    """
+    from mpcmerge.data.dataset import load_dataset
+
+    evaluation = evaluate_style(load_dataset(data).merge_events(), config, progress=progress)
+    return evaluation, write_report(evaluation, out)
