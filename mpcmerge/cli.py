@@ -6,7 +6,6 @@ Only this module prints. Long steps show a progress bar on stderr; results go to
 from __future__ import annotations
 
 import argparse
-import hashlib
 import logging
 import sys
 from collections.abc import Callable, Sequence
@@ -97,52 +96,20 @@ def _lanelet_roles(items: Sequence[str]) -> dict[int, Any]:
 
 
 def _cmd_data_read(args: argparse.Namespace) -> int:
-    from mpcmerge.data.dataset import build_from_tracks
-    from mpcmerge.data.events import EventConfig
+    from mpcmerge.data.dataset import read_to_folder
 
-    path = Path(args.path)
-    fmt = args.format
-    if fmt == "ngsim":
-        from mpcmerge.data.readers import read_ngsim
-
-        tracks = read_ngsim(path, site=args.site)
-    elif fmt == "highd":
-        from mpcmerge.data.readers import read_highd
-
-        accel = None if args.accel_lanes is None else tuple(args.accel_lanes)
-        tracks = read_highd(path, accel_lane_ids=accel, ramp_lane_ids=tuple(args.ramp_lanes))
-    elif fmt == "commonroad":
-        from mpcmerge.data.readers.commonroad import read_commonroad_with_layout
-
-        tracks, layouts = read_commonroad_with_layout(
-            path, lanelet_roles=_lanelet_roles(args.lanelet_roles), reference_lanelets=args.reference_lanelets
-        )
-        for file, layout in layouts.items():
-            print(f"{file}: lanelet roles and reference line\n{layout.describe()}")
-    elif fmt == "sumo-fcd":
-        from mpcmerge.data.sumo.fcd import read_sumo_fcd
-
-        tracks = read_sumo_fcd(path)
-    else:  # pragma: no cover - argparse restricts the choices
-        raise AssertionError(fmt)
-    roles = tracks.groupby("lane")["lane_role"].agg(lambda r: ", ".join(sorted(set(r))))
-    print("lanes of the tracks and their roles: " + "; ".join(f"{k}: {v}" for k, v in roles.items()))
-    digest = hashlib.sha256()
-    for p in sorted(path.rglob("*")) if path.is_dir() else [path]:
-        if p.is_file():
-            digest.update(p.read_bytes())
-    options = (
-        vars(args).get("site"),
-        args.accel_lanes,
-        args.ramp_lanes,
-        args.lanelet_roles,
-        args.reference_lanelets,
+    summary = read_to_folder(
+        args.format,
+        args.path,
+        args.out,
+        site=args.site,
+        accel_lane_ids=args.accel_lanes,
+        ramp_lane_ids=args.ramp_lanes,
+        lanelet_roles=_lanelet_roles(args.lanelet_roles) if args.lanelet_roles else None,
+        reference_lanelets=args.reference_lanelets,
+        force=args.force,
     )
-    key = f"{fmt}:{digest.hexdigest()}:" + ":".join(map(str, options))
-    event_cfg = EventConfig(boundary_d_m=0.0) if fmt == "sumo-fcd" else EventConfig()
-    summary = build_from_tracks(
-        tracks, args.out, source=f"{fmt}:{path}", source_key=key, event_cfg=event_cfg, force=args.force
-    )
+    print("\n".join(summary["found"]))
     _print_summary(summary)
     return 0
 
@@ -258,7 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=_cmd_data_simulate)
 
     read = data_cmds.add_parser("read", help="read a real data set (NGSIM, highD, CommonRoad, SUMO FCD)")
-    read.add_argument("--format", required=True, choices=["ngsim", "highd", "commonroad", "sumo-fcd"])
+    from mpcmerge.data.dataset import READ_FORMATS
+
+    read.add_argument("--format", required=True, choices=list(READ_FORMATS))
     read.add_argument("--out", required=True, help="data folder to write")
     read.add_argument(
         "--site", default=None, choices=["us101", "i80"], help="NGSIM site (default: from the file)"

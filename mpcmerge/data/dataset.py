@@ -15,13 +15,14 @@ changing only an event threshold re-extracts the events from the cached tracks.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
@@ -30,14 +31,16 @@ from mpcmerge import __version__
 from mpcmerge.data.events import EventConfig, MergeEvent, events_table, iter_events
 from mpcmerge.data.io import cache_key, invalidate, read_manifest, write_json, write_manifest, write_parquet
 from mpcmerge.data.schema import sampling_interval_s, validate_tracks
-from mpcmerge.exceptions import DataFormatError
-from mpcmerge.types import Population
+from mpcmerge.exceptions import ConfigError, DataFormatError
+from mpcmerge.types import LaneRole, Population
 
 __all__ = [
     "DATA_FORMAT_VERSION",
+    "READ_FORMATS",
     "Dataset",
     "build_from_tracks",
     "load_dataset",
+    "read_to_folder",
     "simulate_dataset",
 ]
 
@@ -249,6 +252,88 @@ def build_from_tracks(
     write_parquet(tracks, folder / "tracks.parquet")
     summary = _write_events(folder, tracks, tracks_key, event_cfg, {"sim_source": source}, t_start)
     return {**summary, "cached": False}
+
+
+READ_FORMATS = ("ngsim", "highd", "commonroad", "sumo-fcd")
+"""The formats :func:`read_to_folder` reads."""
+
+
+def read_to_folder(
+    fmt: str,
+    path: str | Path,
+    out: str | Path,
+    *,
+    site: Literal["us101", "i80"] | None = None,
+    accel_lane_ids: Sequence[int] | None = None,
+    ramp_lane_ids: Sequence[int] = (),
+    lanelet_roles: Mapping[int, LaneRole] | None = None,
+    reference_lanelets: Sequence[int] | None = None,
+    force: bool = False,
+) -> dict[str, Any]:
+    """Read a real data set with its reader and write a data folder (what ``mpcmerge data read`` runs).
+
+    Parameters
+    ----------
+    fmt
+        One of :data:`READ_FORMATS`.
+    path
+        The file or folder the reader takes.
+    out
+        The data folder.
+    site
+        NGSIM site (``None``: from the file).
+    accel_lane_ids, ramp_lane_ids
+        highD lane ids (``accel_lane_ids=None``: found; see :func:`~mpcmerge.data.readers.read_highd`).
+    lanelet_roles, reference_lanelets
+        CommonRoad overrides (see :func:`~mpcmerge.data.readers.read_commonroad`).
+    force
+        Rebuild even when the folder is complete for these inputs.
+
+    Returns
+    -------
+    dict
+        The data folder's summary, with ``"found"``: lines saying what the reader found (each lane's
+        role; for CommonRoad the lanelet roles and the reference chain of every file).
+    """
+    path = Path(path)
+    found: list[str] = []
+    if fmt == "ngsim":
+        from mpcmerge.data.readers import read_ngsim
+
+        tracks = read_ngsim(path, site=site)
+    elif fmt == "highd":
+        from mpcmerge.data.readers import read_highd
+
+        accel = None if accel_lane_ids is None else tuple(accel_lane_ids)
+        tracks = read_highd(path, accel_lane_ids=accel, ramp_lane_ids=tuple(ramp_lane_ids))
+    elif fmt == "commonroad":
+        from mpcmerge.data.readers.commonroad import read_commonroad_with_layout
+
+        tracks, layouts = read_commonroad_with_layout(
+            path, lanelet_roles=lanelet_roles, reference_lanelets=reference_lanelets
+        )
+        for file, layout in layouts.items():
+            found.append(f"{file}: lanelet roles and reference line\n{layout.describe()}")
+    elif fmt == "sumo-fcd":
+        from mpcmerge.data.sumo.fcd import read_sumo_fcd
+
+        tracks = read_sumo_fcd(path)
+    else:
+        raise ConfigError(f"unknown data format {fmt!r}; expected one of {READ_FORMATS}")
+    roles = tracks.groupby("lane")["lane_role"].agg(lambda r: ", ".join(sorted(set(r))))
+    found.append("lanes of the tracks and their roles: " + "; ".join(f"{k}: {v}" for k, v in roles.items()))
+    digest = hashlib.sha256()
+    for p in sorted(path.rglob("*")) if path.is_dir() else [path]:
+        if p.is_file():
+            digest.update(p.read_bytes())
+    roles_key = None if lanelet_roles is None else sorted((int(k), str(v)) for k, v in lanelet_roles.items())
+    options = (site, accel_lane_ids, list(ramp_lane_ids), roles_key, reference_lanelets)
+    key = f"{fmt}:{digest.hexdigest()}:" + ":".join(map(str, options))
+    event_cfg = EventConfig(boundary_d_m=0.0) if fmt == "sumo-fcd" else EventConfig()
+    summary = build_from_tracks(
+        tracks, out, source=f"{fmt}:{path}", source_key=key, event_cfg=event_cfg, force=force
+    )
+    return {**summary, "found": found}
 
 
 def load_dataset(folder: str | Path) -> Dataset:
