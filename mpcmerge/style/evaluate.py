@@ -40,7 +40,7 @@ from sklearn.model_selection import GroupShuffleSplit
 
 from mpcmerge import __version__
 from mpcmerge.data.events import MergeEvent, events_table
-from mpcmerge.data.io import write_json
+from mpcmerge.data.io import jsonable, write_json
 from mpcmerge.exceptions import ConfigError, DataFormatError
 from mpcmerge.style.classifier import StyleClassifier
 from mpcmerge.style.clustering import DrivingStyleClusterer
@@ -491,24 +491,11 @@ def evaluate_style(
         if name != "paper_clusters"
     }
     return StyleEvaluation(
-        metrics=_jsonable(metrics),
+        metrics=jsonable(metrics),
         events=table,
         clusterers={"paper": paper_clusterer, "better": better_clusterer},
         classifiers=classifiers,
     )
-
-
-def _jsonable(obj: Any) -> Any:
-    """Numpy scalars to Python, NaN to None (``metrics.json`` is strict JSON)."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def write_report(evaluation: StyleEvaluation, out: str | Path) -> dict[str, Path]:

@@ -1,0 +1,222 @@
+"""Where the cells of a sweep run: a local process pool or Ray, in chunks of cells of one event."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
+
+from mpcmerge.exceptions import ConfigError
+from mpcmerge.sweep.store import _plain
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from mpcmerge.data.events import MergeEvent
+    from mpcmerge.sim.closed_loop import ScenarioConfig
+    from mpcmerge.sweep.spec import Cell
+
+_DISTRIBUTED_HINT = 'the Ray backend needs Ray: pip install "mpcmerge[distributed]"'
+
+Backend = Literal["process", "ray"]
+"""Where the cells run: a local process pool or Ray."""
+
+_LightCell = tuple[
+    str,
+    str,
+    str,
+    float,
+    "ScenarioConfig | None",
+    str | None,
+    str | None,
+    float | None,
+    tuple[tuple[str, float], ...],
+]
+"""What a worker needs of a cell besides its event: key, planner, predictor, t_p, placement,
+model, style model, parameter values."""
+
+_WORKER_READY = False
+
+
+def _prepare_worker(neural: bool) -> None:
+    """Once per worker process: one torch thread (the workers already share the cores)."""
+    global _WORKER_READY  # noqa: PLW0603 - a per-process flag
+    if neural and not _WORKER_READY:
+        import torch
+
+        torch.set_num_threads(1)
+    _WORKER_READY = True
+
+
+def _run_chunk(
+    shared: tuple[MergeEvent, pd.DataFrame], cells: Sequence[_LightCell], worker: bool = True
+) -> list[dict[str, Any]]:
+    """Run cells of one event; one JSON-able record per cell (``cell``, parameters, row)."""
+    from mpcmerge.sim.evaluate import EpisodeTask, run_task
+
+    event, track = shared
+    if worker:
+        _prepare_worker(any(c[2] == "transformer" for c in cells))
+    out = []
+    for key, planner, predictor, horizon, cfg, model, style, interval, params in cells:
+        task = EpisodeTask(
+            event=event,
+            hdv_track=track,
+            planner=planner,
+            predictor=predictor,
+            horizon_s=horizon,
+            model_path=model,
+            scenario_config=cfg,
+            style_model_path=style,
+            prediction_interval_s=interval,
+        )
+        row, _ = run_task(task)
+        rec: dict[str, Any] = {"cell": key}
+        rec.update(params)
+        rec.update({k: _plain(v) for k, v in row.items()})
+        out.append(rec)
+    return out
+
+
+@dataclass
+class _Chunk:
+    event_id: int
+    shared: tuple[MergeEvent, pd.DataFrame]
+    cells: list[_LightCell]
+
+
+def _chunks(cells: Sequence[Cell], batch_size: int) -> list[_Chunk]:
+    """Cells grouped by event (in first-seen order), at most ``batch_size`` per chunk."""
+    by_event: dict[int, list[Cell]] = {}
+    for c in cells:
+        by_event.setdefault(c.event_id, []).append(c)
+    out = []
+    for eid, group in by_event.items():
+        t = group[0].task
+        for i in range(0, len(group), batch_size):
+            light: list[_LightCell] = [
+                (
+                    c.key,
+                    c.task.planner,
+                    c.task.predictor,
+                    float(c.task.horizon_s),
+                    c.task.scenario_config,
+                    c.task.model_path,
+                    c.task.style_model_path,
+                    c.task.prediction_interval_s,
+                    c.params,
+                )
+                for c in group[i : i + batch_size]
+            ]
+            out.append(_Chunk(eid, (t.event, t.hdv_track), light))
+    return out
+
+
+def _run_process(
+    chunks: Sequence[_Chunk], workers: int, on_done: Callable[[list[dict[str, Any]]], None]
+) -> None:
+    if workers <= 1 or len(chunks) <= 1:
+        for ch in chunks:
+            on_done(_run_chunk(ch.shared, ch.cells, worker=False))
+        return
+    from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+
+    todo = iter(chunks)
+    pending: set[Future[list[dict[str, Any]]]] = set()
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        try:
+
+            def submit() -> None:
+                ch = next(todo, None)
+                if ch is not None:
+                    pending.add(pool.submit(_run_chunk, ch.shared, ch.cells))
+
+            for _ in range(2 * workers):  # a queue of one chunk per worker keeps every worker busy
+                submit()
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    pending.discard(fut)
+                    on_done(fut.result())
+                    submit()
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError as exc:
+        raise ConfigError(f"{_DISTRIBUTED_HINT} ({exc})") from exc
+    return ray
+
+
+def _run_ray(
+    chunks: Sequence[_Chunk],
+    workers: int | None,
+    address: str | None,
+    on_done: Callable[[list[dict[str, Any]]], None],
+) -> None:
+    ray = _import_ray()
+    import threading
+
+    owned = not ray.is_initialized()
+    main_thread = threading.current_thread() is threading.main_thread()
+    before = signal.getsignal(signal.SIGTERM) if owned and main_thread else None
+    if owned:
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        options: dict[str, Any] = {"include_dashboard": False, "logging_level": logging.WARNING}
+        if address:
+            ray.init(address=address, **options)  # the cluster's own resources
+        else:
+            ray.init(num_cpus=workers or os.cpu_count() or 1, **options)
+        if callable(
+            before
+        ):  # keep the caller's SIGTERM handler (the CLI's stops like Ctrl-C), not Ray's abort
+            signal.signal(signal.SIGTERM, before)
+    try:
+        cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        window = 2 * (workers if workers is not None else cpus)
+        remote = ray.remote(num_cpus=1)(_run_chunk)
+        # chunks not yet submitted per event: its object is dropped after the last one
+        left: dict[int, int] = {}
+        for ch in chunks:
+            left[ch.event_id] = left.get(ch.event_id, 0) + 1
+        shared: dict[int, Any] = {}
+        todo = iter(chunks)
+        pending: list[Any] = []
+
+        def submit() -> None:
+            ch = next(todo, None)
+            if ch is None:
+                return
+            if ch.event_id not in shared:  # the event and its track go to the object store once
+                shared[ch.event_id] = ray.put(ch.shared)
+            pending.append(remote.remote(shared[ch.event_id], ch.cells))
+            left[ch.event_id] -= 1
+            if not left[ch.event_id]:
+                del shared[ch.event_id]
+
+        for _ in range(window):
+            submit()
+        try:
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                for ref in ready:
+                    on_done(ray.get(ref))
+                    submit()
+        except BaseException:
+            for ref in pending:
+                with contextlib.suppress(Exception):
+                    ray.cancel(ref)
+            raise
+    finally:
+        if owned:
+            ray.shutdown()
+        if before is not None:
+            signal.signal(signal.SIGTERM, before)
