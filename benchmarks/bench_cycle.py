@@ -18,7 +18,7 @@ Two settings (:data:`SETTINGS`):
 
 * ``every-step``: a new forecast of every HDV every step; ``MPCConfig()`` (OSQP budget 4000
   iterations, refinement 4000);
-* ``real-time``: :class:`~mpcmerge.prediction.refresh.RefreshingPredictor` (a vehicle's forecast
+* ``real-time``: :class:`~mpcmerge.prediction.models.refresh.RefreshingPredictor` (a vehicle's forecast
   is made again after 0.5 s, at once when it leaves its forecast; at most 2 period or style
   refreshes per step) and an OSQP budget of 300 iterations (refinement 1200).
 
@@ -49,7 +49,7 @@ from mpcmerge.data.io import atomic_open, write_json
 from mpcmerge.planning.base import Observation, SurroundingVehicle, VehicleState
 from mpcmerge.planning.model import actuator_lag_model
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
-from mpcmerge.prediction.refresh import RefreshingPredictor
+from mpcmerge.prediction.models.refresh import RefreshingPredictor
 from mpcmerge.prediction.windows import STATE_COLUMNS
 from mpcmerge.sim.closed_loop import make_scenario, run_episode
 from mpcmerge.sim.evaluate import select_events
@@ -210,7 +210,7 @@ def _stats_ms(values: list[float]) -> dict:
 
 
 def bench_cycle(args, events, tracks) -> dict:
-    from mpcmerge.prediction.pipeline import load_models
+    from mpcmerge.prediction.training.pipeline import load_models
 
     bundle = load_models(args.models)
     predictors = {"transformer": bundle.default, "cv": bundle.predictors["cv"]}
@@ -254,7 +254,7 @@ def bench_cycle(args, events, tracks) -> dict:
 
 
 def bench_throughput(args, events, tracks) -> dict:
-    from mpcmerge.prediction.kinematic import OraclePredictor
+    from mpcmerge.prediction.models.kinematic import OraclePredictor
     from mpcmerge.prediction.registry import cached_model
     from mpcmerge.sim.evaluate import _cached_style
 

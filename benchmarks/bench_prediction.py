@@ -23,7 +23,7 @@ import numpy as np
 from benchmarks._machine import machine_info
 from mpcmerge.data.dataset import load_dataset
 from mpcmerge.data.io import atomic_open, write_json
-from mpcmerge.prediction.pipeline import load_models
+from mpcmerge.prediction.training.pipeline import load_models
 
 
 def _histories(ds, test_ids, n: int, before_a_s: float) -> list:
@@ -75,7 +75,7 @@ def main() -> None:
         for w in (1.67, 3.33, 5.0):
             if w in default.window_config.window_choices_s and w != default.input_window_s:
                 preds[f"{default.name}@{w:g}s"] = default.with_window(w)
-    from mpcmerge.prediction.core import history_states
+    from mpcmerge.prediction.models.core import history_states
     from mpcmerge.prediction.windows import resample_states
 
     arrays = [history_states(h) for h in hist]  # what the closed loop holds: (t, states) arrays

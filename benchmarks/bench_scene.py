@@ -38,7 +38,7 @@ from mpcmerge.data.io import atomic_open, write_json
 from mpcmerge.planning.base import Observation, PlanResult
 from mpcmerge.planning.mpc import MPCPlanner, SolverFallbackWarning
 from mpcmerge.prediction.base import Prediction
-from mpcmerge.prediction.kinematic import OraclePredictor
+from mpcmerge.prediction.models.kinematic import OraclePredictor
 from mpcmerge.sim.closed_loop import make_scenario, run_episode
 from mpcmerge.sim.evaluate import _cached_traffic_index, select_events
 from mpcmerge.sim.traffic import recorded_traffic

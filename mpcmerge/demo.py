@@ -200,7 +200,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     models_key = cache_key("models", data_key, pipeline.to_dict())
 
     def models() -> None:
-        from mpcmerge.prediction.pipeline import train_models
+        from mpcmerge.prediction.training.pipeline import train_models
 
         update, close = _progress("transformer", "epoch")
         try:
@@ -216,7 +216,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     pred_key = cache_key("prediction", models_key, {"seed": cfg.seed})
 
     def prediction() -> None:
-        from mpcmerge.prediction.evaluate import evaluate_models
+        from mpcmerge.prediction.evaluation.evaluate import evaluate_models
 
         evaluate_models(folders["data"], folders["models"], folders["prediction"], seed=cfg.seed)
 

@@ -12,6 +12,13 @@ Importing this package does not import torch: the learned predictors (:class:`Tr
   :class:`StyleMixturePredictor`;
 * :func:`train_models` / :func:`load_models` / :func:`load_default_predictor` (model folders) and
   :func:`evaluate_models` (``mpcmerge predict train`` / ``evaluate``).
+
+Layout, along the flow: the protocol and the shared inputs here (:mod:`.base`, :mod:`.config`,
+:mod:`.windows`, :mod:`.features`, :mod:`.margins`, :mod:`.registry`, :mod:`.commands`); the
+predictors in :mod:`.models`; training into model folders in :mod:`.training`; the evaluation with
+its figures in :mod:`.evaluation`. The module paths from before these sub-packages
+(``mpcmerge.prediction.kinematic``, ``.neural``, ``.pipeline``, ``.evaluate`` …, :data:`MOVED`) keep
+importing: they are the same modules (:mod:`._moved`).
 """
 
 from __future__ import annotations
@@ -19,17 +26,18 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from mpcmerge.prediction._moved import MOVED
 from mpcmerge.prediction.base import HISTORY_COLUMNS, Prediction, Predictor
 from mpcmerge.prediction.config import LSTMConfig, PipelineConfig, TrainConfig, TransformerConfig
-from mpcmerge.prediction.core import StyleMixturePredictor, WindowPredictor
-from mpcmerge.prediction.kinematic import (
+from mpcmerge.prediction.margins import MarginTable
+from mpcmerge.prediction.models.core import StyleMixturePredictor, WindowPredictor
+from mpcmerge.prediction.models.kinematic import (
     ConstantAccelerationPredictor,
     ConstantVelocityPredictor,
     NoMotionPredictor,
     OraclePredictor,
 )
-from mpcmerge.prediction.margins import MarginTable
-from mpcmerge.prediction.refresh import RefreshingPredictor
+from mpcmerge.prediction.models.refresh import RefreshingPredictor
 from mpcmerge.prediction.windows import (
     PAPER_WINDOWS_S,
     STATE_COLUMNS,
@@ -40,29 +48,35 @@ from mpcmerge.prediction.windows import (
 )
 
 if TYPE_CHECKING:
-    from mpcmerge.prediction.evaluate import evaluate_models
-    from mpcmerge.prediction.neural import (
+    from mpcmerge.prediction.evaluation.evaluate import evaluate_models
+    from mpcmerge.prediction.models.neural import (
         LSTMPredictor,
         NeuralPredictor,
         TransformerPredictor,
         load_predictor,
     )
-    from mpcmerge.prediction.pipeline import ModelBundle, load_default_predictor, load_models, train_models
+    from mpcmerge.prediction.training.pipeline import (
+        ModelBundle,
+        load_default_predictor,
+        load_models,
+        train_models,
+    )
 
 _LAZY = {
-    "TransformerPredictor": "mpcmerge.prediction.neural",
-    "LSTMPredictor": "mpcmerge.prediction.neural",
-    "NeuralPredictor": "mpcmerge.prediction.neural",
-    "load_predictor": "mpcmerge.prediction.neural",
-    "train_models": "mpcmerge.prediction.pipeline",
-    "load_models": "mpcmerge.prediction.pipeline",
-    "load_default_predictor": "mpcmerge.prediction.pipeline",
-    "ModelBundle": "mpcmerge.prediction.pipeline",
-    "evaluate_models": "mpcmerge.prediction.evaluate",
+    "TransformerPredictor": "mpcmerge.prediction.models.neural",
+    "LSTMPredictor": "mpcmerge.prediction.models.neural",
+    "NeuralPredictor": "mpcmerge.prediction.models.neural",
+    "load_predictor": "mpcmerge.prediction.models.neural",
+    "train_models": "mpcmerge.prediction.training.pipeline",
+    "load_models": "mpcmerge.prediction.training.pipeline",
+    "load_default_predictor": "mpcmerge.prediction.training.pipeline",
+    "ModelBundle": "mpcmerge.prediction.training.pipeline",
+    "evaluate_models": "mpcmerge.prediction.evaluation.evaluate",
 }
 
 __all__ = [
     "HISTORY_COLUMNS",
+    "MOVED",
     "PAPER_WINDOWS_S",
     "STATE_COLUMNS",
     "ConstantAccelerationPredictor",

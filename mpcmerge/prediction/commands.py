@@ -44,7 +44,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     """Handler of ``mpcmerge predict train``."""
     from tqdm import tqdm
 
-    from mpcmerge.prediction.pipeline import train_models
+    from mpcmerge.prediction.training.pipeline import train_models
 
     cfg = _train_config(args)
     bars: dict[str, Any] = {}
@@ -83,7 +83,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     """Handler of ``mpcmerge predict evaluate``."""
     from tqdm import tqdm
 
-    from mpcmerge.prediction.evaluate import REPORT_ORDER, evaluate_models
+    from mpcmerge.prediction.evaluation.evaluate import REPORT_ORDER, evaluate_models
 
     bar: list[Any] = []
 

@@ -52,7 +52,7 @@ def _fraction(obj: object, name: str, *, upper_open: bool = True) -> None:
 
 @dataclass(frozen=True, kw_only=True)
 class TransformerConfig:
-    """Size and decoding of :class:`~mpcmerge.prediction.transformer.TrajectoryTransformer`.
+    """Size and decoding of :class:`~mpcmerge.prediction.models.transformer.TrajectoryTransformer`.
 
     The default is small enough to train in a few minutes on two CPU cores;
     :meth:`paper` gives the paper's size (12 heads, 4 + 4 layers, a 64-neuron feed-forward).
@@ -107,7 +107,7 @@ class TransformerConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class LSTMConfig:
-    """Size of :class:`~mpcmerge.prediction.lstm.LSTMEncoderDecoder` (the paper's LSTM baseline)."""
+    """Size of :class:`~mpcmerge.prediction.models.lstm.LSTMEncoderDecoder` (the paper's LSTM baseline)."""
 
     hidden_size: int = 64
     """Hidden state width of the encoder and the decoder."""

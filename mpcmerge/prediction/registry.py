@@ -61,9 +61,9 @@ def make_predictor(
         The records the ``"oracle"`` replays (a canonical track table), unless ``series`` is given.
     model_path
         The ``"transformer"``'s model: a model folder with ``index.json``
-        (:func:`mpcmerge.prediction.pipeline.load_default_predictor`, the variant chosen on
+        (:func:`mpcmerge.prediction.training.pipeline.load_default_predictor`, the variant chosen on
         validation), else a checkpoint file or a folder holding exactly one ``*.pt``
-        (:func:`mpcmerge.prediction.neural.load_predictor`).
+        (:func:`mpcmerge.prediction.models.neural.load_predictor`).
     series
         The oracle's records already split by vehicle (id → ``(t, states)``).
 
@@ -80,7 +80,7 @@ def make_predictor(
     if name == "none":
         return None
     if name == "oracle":
-        from mpcmerge.prediction.kinematic import OraclePredictor
+        from mpcmerge.prediction.models.kinematic import OraclePredictor
 
         if series is not None:
             return OraclePredictor.from_series(series)
@@ -88,7 +88,7 @@ def make_predictor(
             raise ConfigError("the oracle predictor needs the recorded tracks it replays")
         return OraclePredictor(tracks)
     if name == "cv":
-        from mpcmerge.prediction.kinematic import ConstantVelocityPredictor
+        from mpcmerge.prediction.models.kinematic import ConstantVelocityPredictor
 
         return ConstantVelocityPredictor()
     if name == "transformer":
@@ -97,11 +97,11 @@ def make_predictor(
         predictor: Predictor
         try:
             if (Path(model_path) / "index.json").is_file():  # a model folder of `train_models`
-                from mpcmerge.prediction.pipeline import load_default_predictor
+                from mpcmerge.prediction.training.pipeline import load_default_predictor
 
                 predictor = load_default_predictor(model_path)
                 return predictor
-            from mpcmerge.prediction.neural import load_predictor
+            from mpcmerge.prediction.models.neural import load_predictor
         except ImportError as exc:  # pragma: no cover - depends on the prediction stage's state
             raise ConfigError(f"the transformer predictor is not available in this build ({exc})") from exc
         predictor = load_predictor(find_checkpoint(model_path))

@@ -110,7 +110,7 @@ class EpisodeTask:
     """Style classifier (``classifier_*.json`` of ``mpcmerge style evaluate``) whose online estimate
     of P(aggressive) the predictor receives (``None``: no style estimate)."""
     prediction_interval_s: float | None = None
-    """Refresh period of the forecast (:class:`~mpcmerge.prediction.refresh.RefreshingPredictor`:
+    """Refresh period of the forecast (:class:`~mpcmerge.prediction.models.refresh.RefreshingPredictor`:
     the model runs again for the HDV after this long, or at once when it leaves its forecast or
     its style estimate moves); ``None``: a new forecast every control step."""
     traffic: str = "hdv"
@@ -177,7 +177,7 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
         predictor = make_predictor(task.predictor, task.hdv_track, task.model_path, series=series)
     style = None if task.style_model_path is None else _cached_style(str(task.style_model_path))
     if predictor is not None and task.prediction_interval_s is not None:
-        from mpcmerge.prediction.refresh import RefreshingPredictor
+        from mpcmerge.prediction.models.refresh import RefreshingPredictor
 
         predictor = RefreshingPredictor(predictor, interval_s=task.prediction_interval_s)
     with warnings.catch_warnings():

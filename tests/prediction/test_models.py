@@ -6,8 +6,12 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from mpcmerge.prediction.config import LSTMConfig, TransformerConfig  # noqa: E402
-from mpcmerge.prediction.lstm import LSTMEncoderDecoder  # noqa: E402
-from mpcmerge.prediction.transformer import MultiHeadAttention, TrajectoryTransformer, sinusoidal_encoding  # noqa: E402
+from mpcmerge.prediction.models.lstm import LSTMEncoderDecoder  # noqa: E402
+from mpcmerge.prediction.models.transformer import (  # noqa: E402
+    MultiHeadAttention,
+    TrajectoryTransformer,
+    sinusoidal_encoding,
+)
 from tests.prediction import TINY_TRANSFORMER  # noqa: E402
 
 

@@ -3,7 +3,7 @@ import pytest
 
 from mpcmerge.exceptions import ConfigError, DataFormatError
 from mpcmerge.prediction import ConstantVelocityPredictor, OraclePredictor, RefreshingPredictor
-from mpcmerge.prediction.refresh import rebase
+from mpcmerge.prediction.models.refresh import rebase
 from mpcmerge.prediction.windows import STATE_COLUMNS
 from tests.prediction.test_baselines import history
 

@@ -6,15 +6,15 @@ torch = pytest.importorskip("torch")
 from mpcmerge.exceptions import ModelFormatError  # noqa: E402
 from mpcmerge.prediction import LSTMConfig, TrainConfig, TransformerConfig, WindowConfig, build_windows  # noqa: E402
 from mpcmerge.prediction.features import Normalizer, encode_targets, input_features  # noqa: E402
-from mpcmerge.prediction.neural import (  # noqa: E402
+from mpcmerge.prediction.models.fit import fit_model  # noqa: E402
+from mpcmerge.prediction.models.neural import (  # noqa: E402
     LSTMPredictor,
     TransformerPredictor,
     load_predictor,
     position_rmse,
     window_p,
 )
-from mpcmerge.prediction.training import fit_model  # noqa: E402
-from mpcmerge.prediction.transformer import TrajectoryTransformer  # noqa: E402
+from mpcmerge.prediction.models.transformer import TrajectoryTransformer  # noqa: E402
 from tests.prediction import TINY_TRANSFORMER, TINY_WINDOWS, synthetic_tracks  # noqa: E402
 
 FEATS = ("ds", "dd", "vs", "v", "d", "p")

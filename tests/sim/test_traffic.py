@@ -10,7 +10,7 @@ import pytest
 from mpcmerge.data.dataset import build_from_tracks, load_dataset
 from mpcmerge.data.events import EventConfig
 from mpcmerge.exceptions import ConfigError
-from mpcmerge.prediction.kinematic import ConstantVelocityPredictor
+from mpcmerge.prediction.models.kinematic import ConstantVelocityPredictor
 from mpcmerge.sim.closed_loop import episode_metrics, make_scenario, run_episode
 from mpcmerge.sim.commands import add_commands
 from mpcmerge.sim.evaluate import EpisodeTask, build_tasks, run_grid, run_task, summarise
@@ -247,7 +247,7 @@ def test_plan_evaluate_defaults_to_t_p_10_and_the_paper_grid_is_an_option():
 def test_recorded_traffic_with_style_estimates_and_a_refreshed_forecast(data_dir):
     """The demo's path: online style per merging vehicle, forecasts refreshed every 0.5 s."""
     from mpcmerge.planning.mpc import MPCPlanner
-    from mpcmerge.prediction.refresh import RefreshingPredictor
+    from mpcmerge.prediction.models.refresh import RefreshingPredictor
     from tests.style.test_online import fitted
 
     _, _, classifier = fitted()

@@ -35,7 +35,7 @@ from mpcmerge.planning.base import Observation, SurroundingVehicle, VehicleState
 from mpcmerge.planning.mpc import MPCPlanner, SolverFallbackWarning
 from mpcmerge.planning.rule import RuleBasedPlanner
 from mpcmerge.prediction.base import Prediction
-from mpcmerge.prediction.kinematic import ConstantVelocityPredictor, OraclePredictor
+from mpcmerge.prediction.models.kinematic import ConstantVelocityPredictor, OraclePredictor
 from mpcmerge.sim.closed_loop import make_scenario, run_episode
 from mpcmerge.sim.evaluate import select_events
 

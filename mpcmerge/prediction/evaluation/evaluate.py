@@ -1,6 +1,6 @@
 """``mpcmerge predict evaluate``: every predictor on the held-out test vehicles, in metres.
 
-What is measured (``metrics.json``; definitions in :mod:`mpcmerge.prediction.metrics`):
+What is measured (``metrics.json``; definitions in :mod:`mpcmerge.prediction.evaluation.metrics`):
 
 * position RMSE (combined, longitudinal, lateral), ADE, FDE and speed RMSE at 1, 2, 3, 4, 5, 8,
   10 s and on to 30 s where the tracks reach (with the number of windows and vehicles at each
@@ -33,8 +33,7 @@ import numpy as np
 from mpcmerge import __version__
 from mpcmerge.data.io import atomic_open, write_json
 from mpcmerge.exceptions import ConfigError
-from mpcmerge.prediction.core import WindowPredictor
-from mpcmerge.prediction.metrics import (
+from mpcmerge.prediction.evaluation.metrics import (
     DEFAULT_HORIZONS_S,
     REPORT_ORDER,
     Bootstrap,
@@ -45,7 +44,8 @@ from mpcmerge.prediction.metrics import (
     normalised_mse_by_step,
     ratio_ci,
 )
-from mpcmerge.prediction.pipeline import ModelBundle, load_models
+from mpcmerge.prediction.models.core import WindowPredictor
+from mpcmerge.prediction.training.pipeline import ModelBundle, load_models
 from mpcmerge.prediction.windows import WindowSet, build_windows
 
 __all__ = ["PAPER_TABLE2", "evaluate_models"]
@@ -86,7 +86,7 @@ def _predict(pred: WindowPredictor, windows: WindowSet, p: np.ndarray | None) ->
 
 def _oracle_errors(tracks: Any, windows: WindowSet, n_steps: int) -> np.ndarray:
     """Errors of :class:`OraclePredictor` through its public ``predict`` on history slices."""
-    from mpcmerge.prediction.kinematic import OraclePredictor
+    from mpcmerge.prediction.models.kinematic import OraclePredictor
 
     sub = tracks[tracks["vehicle_id"].isin(np.unique(windows.vehicle_id))]
     oracle = OraclePredictor(sub)
@@ -158,7 +158,7 @@ def evaluate_models(
     data
         The data folder the models were trained on.
     models
-        The model folder (:func:`mpcmerge.prediction.pipeline.train_models`).
+        The model folder (:func:`mpcmerge.prediction.training.pipeline.train_models`).
     out
         Output folder.
     horizons_s
@@ -184,7 +184,7 @@ def evaluate_models(
     ConfigError
         If the data folder does not hold the model folder's test vehicles.
     """
-    from mpcmerge.prediction.training import thread_limit
+    from mpcmerge.prediction.models.fit import thread_limit
 
     with thread_limit(threads):
         return _evaluate(data, models, out, horizons_s, n_bootstrap, seed, figures, progress)
@@ -383,7 +383,7 @@ def _evaluate(
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     if figures:
-        from mpcmerge.prediction.figures import plot_fig8, plot_rmse_by_horizon
+        from mpcmerge.prediction.evaluation.figures import plot_fig8, plot_rmse_by_horizon
 
         metrics["figures"] = [
             str(plot_fig8(bundle, ds, windows, overall, folder / "prediction_fig8.png")),
@@ -428,7 +428,7 @@ def _table2(bundle: ModelBundle, windows: WindowSet, p_true: np.ndarray) -> dict
         candidates["rollout"] = bundle.predictors["transformer_rollout"]
     if "lstm" in bundle.predictors:
         candidates["lstm"] = bundle.predictors["lstm"]
-    from mpcmerge.prediction.neural import position_rmse
+    from mpcmerge.prediction.models.neural import position_rmse
 
     h = windows.targets.shape[1]
     step = windows.config.step_s
@@ -491,8 +491,8 @@ def _table2(bundle: ModelBundle, windows: WindowSet, p_true: np.ndarray) -> dict
 
 
 def _with_window(pred: WindowPredictor, window_s: float) -> WindowPredictor | None:
-    from mpcmerge.prediction.core import StyleMixturePredictor
-    from mpcmerge.prediction.neural import NeuralPredictor
+    from mpcmerge.prediction.models.core import StyleMixturePredictor
+    from mpcmerge.prediction.models.neural import NeuralPredictor
 
     if isinstance(pred, NeuralPredictor):
         return pred.with_window(window_s)
@@ -516,7 +516,7 @@ def _horizon_claim(errs: dict[str, np.ndarray], windows: WindowSet, step: float)
         "The same with position RMSE thresholds of 1, 2 and 5 m.",
         "paper_ratio": 3.5,
     }
-    from mpcmerge.prediction.neural import position_rmse
+    from mpcmerge.prediction.models.neural import position_rmse
 
     for name in ("transformer", "lstm", "cv", "ca"):
         if name not in errs:

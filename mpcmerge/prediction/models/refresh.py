@@ -31,7 +31,7 @@ import pandas as pd
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import Prediction, Predictor
-from mpcmerge.prediction.core import (
+from mpcmerge.prediction.models.core import (
     batch_lists,
     check_p_aggressive,
     check_states,

@@ -1,6 +1,6 @@
 """Baselines without learning: no motion, constant velocity, constant acceleration, and the oracle.
 
-All but the oracle are :class:`~mpcmerge.prediction.core.WindowPredictor` s on the same 10 Hz
+All but the oracle are :class:`~mpcmerge.prediction.models.core.WindowPredictor` s on the same 10 Hz
 windows as the learned models, so they see exactly the same history. Their margins are the
 validation-error quantiles (:class:`~mpcmerge.prediction.margins.MarginTable`), fitted by the
 training pipeline like those of the learned models.
@@ -15,7 +15,8 @@ import pandas as pd
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import Prediction
-from mpcmerge.prediction.core import (
+from mpcmerge.prediction.margins import MarginTable
+from mpcmerge.prediction.models.core import (
     WindowPredictor,
     batch_lists,
     check_p_aggressive,
@@ -23,7 +24,6 @@ from mpcmerge.prediction.core import (
     history_states,
     output_grid,
 )
-from mpcmerge.prediction.margins import MarginTable
 from mpcmerge.prediction.windows import resample_states, vehicle_series
 
 __all__ = [

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from mpcmerge.prediction.metrics import REPORT_ORDER
-from mpcmerge.prediction.pipeline import ModelBundle
+from mpcmerge.prediction.evaluation.metrics import REPORT_ORDER
+from mpcmerge.prediction.training.pipeline import ModelBundle
 from mpcmerge.prediction.windows import WindowSet
 
 __all__ = ["pick_vehicle", "plot_fig8", "plot_rmse_by_horizon"]

@@ -1,7 +1,7 @@
 """The trajectory transformer (paper §4.3.2): an encoder–decoder with sinusoidal positions.
 
 One :class:`~mpcmerge.prediction.config.TransformerConfig`, one ``nn.Module``
-(:class:`TrajectoryTransformer`); the training loop is in :mod:`mpcmerge.prediction.training`.
+(:class:`TrajectoryTransformer`); the training loop is in :mod:`mpcmerge.prediction.models.fit`.
 
 * **Positions** (eqs. 6–7) lie on one time line in steps of ``step_s``: the anchor (the last
   observed sample) is position ``P0 = max_input_steps - 1``, input sample ``i`` of a window of

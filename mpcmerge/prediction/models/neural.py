@@ -29,7 +29,6 @@ from mpcmerge import __version__
 from mpcmerge.data.io import atomic_open
 from mpcmerge.exceptions import ConfigError, ModelFormatError
 from mpcmerge.prediction.config import LSTMConfig, TrainConfig, TransformerConfig
-from mpcmerge.prediction.core import WindowPredictor
 from mpcmerge.prediction.features import (
     Normalizer,
     check_features,
@@ -37,10 +36,11 @@ from mpcmerge.prediction.features import (
     encode_targets,
     input_features,
 )
-from mpcmerge.prediction.lstm import LSTMEncoderDecoder
 from mpcmerge.prediction.margins import MarginTable
-from mpcmerge.prediction.training import TrainResult, fit_model
-from mpcmerge.prediction.transformer import TrajectoryTransformer
+from mpcmerge.prediction.models.core import WindowPredictor
+from mpcmerge.prediction.models.fit import TrainResult, fit_model
+from mpcmerge.prediction.models.lstm import LSTMEncoderDecoder
+from mpcmerge.prediction.models.transformer import TrajectoryTransformer
 from mpcmerge.prediction.windows import STYLE_CODES, WindowConfig, WindowSet
 
 __all__ = [
@@ -203,7 +203,7 @@ class NeuralPredictor(WindowPredictor):
         name
             Report name (default: the kind, decoding and style).
         progress
-            Per-epoch callback (see :func:`~mpcmerge.prediction.training.fit_model`).
+            Per-epoch callback (see :func:`~mpcmerge.prediction.models.fit.fit_model`).
 
         Returns
         -------
@@ -405,7 +405,7 @@ class NeuralPredictor(WindowPredictor):
 
 
 class TransformerPredictor(NeuralPredictor):
-    """The paper's transformer (:class:`~mpcmerge.prediction.transformer.TrajectoryTransformer`)."""
+    """The paper's transformer (:class:`~mpcmerge.prediction.models.transformer.TrajectoryTransformer`)."""
 
     kind = "transformer"
     model_config: TransformerConfig
@@ -443,7 +443,7 @@ class TransformerPredictor(NeuralPredictor):
 
 
 class LSTMPredictor(NeuralPredictor):
-    """The LSTM encoder–decoder baseline (:class:`~mpcmerge.prediction.lstm.LSTMEncoderDecoder`)."""
+    """The LSTM encoder–decoder baseline (:class:`~mpcmerge.prediction.models.lstm.LSTMEncoderDecoder`)."""
 
     kind = "lstm"
     model_config: LSTMConfig

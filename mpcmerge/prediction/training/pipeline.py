@@ -14,7 +14,7 @@ Protocol: vehicles are split 70/15/15 (seeded, stratified by style) into train /
 test. Every model is fitted on the training windows, early-stopped and given its input window and
 margins on the validation windows; the choices between decoding modes and between per-style and
 conditioned models are made on validation too. The test vehicles are only recorded here and are
-used by :func:`mpcmerge.prediction.evaluate.evaluate_models` alone.
+used by :func:`mpcmerge.prediction.evaluation.evaluate.evaluate_models` alone.
 """
 
 from __future__ import annotations
@@ -34,13 +34,13 @@ from mpcmerge import __version__
 from mpcmerge.data.io import invalidate, read_manifest, write_json, write_manifest
 from mpcmerge.exceptions import ConfigError, ModelFormatError
 from mpcmerge.prediction.config import PipelineConfig
-from mpcmerge.prediction.core import StyleMixturePredictor, WindowPredictor
-from mpcmerge.prediction.kinematic import (
+from mpcmerge.prediction.margins import MarginTable
+from mpcmerge.prediction.models.core import StyleMixturePredictor, WindowPredictor
+from mpcmerge.prediction.models.kinematic import (
     ConstantAccelerationPredictor,
     ConstantVelocityPredictor,
     NoMotionPredictor,
 )
-from mpcmerge.prediction.margins import MarginTable
 from mpcmerge.prediction.windows import WindowSet, build_windows, split_vehicles, style_code
 
 __all__ = [
@@ -92,7 +92,7 @@ def _fit_margins(pred: WindowPredictor, windows: WindowSet, quantile: float) -> 
 
 
 def _val_score(pred: WindowPredictor, val: WindowSet, cfg: PipelineConfig) -> float:
-    from mpcmerge.prediction.neural import _selection_score, position_rmse, window_p
+    from mpcmerge.prediction.models.neural import _selection_score, position_rmse, window_p
 
     fut = pred.predict_states(val.inputs, window_p(val), val.targets.shape[1])
     return _selection_score(
@@ -133,7 +133,7 @@ def train_models(
         If the data has too few events of a style to split, or no windows.
     """
     from mpcmerge.data.dataset import load_dataset
-    from mpcmerge.prediction.neural import LSTMPredictor, NeuralPredictor, TransformerPredictor
+    from mpcmerge.prediction.models.neural import LSTMPredictor, NeuralPredictor, TransformerPredictor
 
     cfg = cfg or PipelineConfig()
     t_start = time.perf_counter()
@@ -310,7 +310,7 @@ def load_models(folder: str | Path) -> ModelBundle:
         If ``index.json`` is missing (training did not finish), of another format, or a
         checkpoint is corrupt or does not match.
     """
-    from mpcmerge.prediction.neural import load_predictor
+    from mpcmerge.prediction.models.neural import load_predictor
 
     folder = Path(folder)
     path = folder / "index.json"

@@ -109,8 +109,8 @@ def fit_model(
     Parameters
     ----------
     model
-        A :class:`~mpcmerge.prediction.transformer.TrajectoryTransformer` or
-        :class:`~mpcmerge.prediction.lstm.LSTMEncoderDecoder` (freshly initialised).
+        A :class:`~mpcmerge.prediction.models.transformer.TrajectoryTransformer` or
+        :class:`~mpcmerge.prediction.models.lstm.LSTMEncoderDecoder` (freshly initialised).
     train, val
         ``(x, y, mask)``: normalised inputs ``(N, T, F)`` (the longest window), normalised
         targets ``(N, H, 4)`` and the valid-step mask ``(N, H)``.
