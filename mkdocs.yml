@@ -34,6 +34,7 @@ nav:
   - Home: index.md
   - Quickstart: quickstart.md
   - Concepts: concepts.md
+  - Architecture: architecture.md
   - Planner API: api.md
   - Pipeline:
       - Data: data.md
