@@ -48,7 +48,7 @@ STAGE_FILE = "demo_stage.json"
 
 @dataclass(frozen=True, kw_only=True)
 class DemoConfig:
-    """What the demo runs (the defaults fit in about ten minutes on two cores)."""
+    """What the demo runs (the defaults take about a quarter of an hour on two free cores)."""
 
     out: str = "runs/demo"
     """Output folder."""
@@ -62,7 +62,7 @@ class DemoConfig:
     """Events of the closed loop (evenly spaced by id; ``None``: all)."""
     plan_horizon_s: float = 10.0
     """t_p of the closed loop [s]."""
-    traffic_events: int | None = 30
+    traffic_events: int | None = 20
     """Events of the recorded-traffic closed loop (evenly spaced by id; ``None``: all)."""
     workers: int = 2
     """Processes of the closed loop."""
