@@ -40,8 +40,8 @@ import numpy as np
 import pandas as pd
 
 from benchmarks._machine import machine_info
-from mpcmerge.data.io import atomic_open, write_json
-from mpcmerge.sim.evaluate import bootstrap_ci
+from mpcmerge.data.io import atomic_open, jsonable, write_json
+from mpcmerge.sim.summary import bootstrap_ci
 
 
 def _quantile(q: float) -> Any:
@@ -116,16 +116,6 @@ def _fmt(v: list[float]) -> str:
     return f"{one(v[0])} [{one(v[1])}, {one(v[2])}]"
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="/tmp/dfinal")
@@ -181,7 +171,7 @@ def main() -> None:
         "planners": entries,
     }
     out = Path(args.out)
-    write_json(_jsonable(result), out / "bench_planners.json")
+    write_json(jsonable(result), out / "bench_planners.json")
     keys = list(METRICS)
     lines = [
         "# Planners compared (t_p = 10 s, 95 % bootstrap CIs over episodes)",

@@ -34,7 +34,7 @@ import numpy as np
 
 from benchmarks._machine import machine_info
 from mpcmerge.data.dataset import load_dataset
-from mpcmerge.data.io import atomic_open, write_json
+from mpcmerge.data.io import atomic_open, jsonable, write_json
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, QPData, SolverFallbackWarning
 from mpcmerge.planning.nmpc import NMPCConfig, NMPCReference, NMPCSolution
 from mpcmerge.planning.params import StrategyParams
@@ -373,19 +373,6 @@ def _stats(times: list[float], iters: list[int], failed: int) -> dict:
     }
 
 
-def _jsonable(obj):
-    """``inf``/``nan`` as ``None`` (strict JSON), recursively."""
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, float | np.floating) and not np.isfinite(obj):
-        return None
-    if isinstance(obj, np.integer | np.floating | np.bool_):
-        return obj.item()
-    return obj
-
-
 def _fmt(x: float | None, nd: int = 2) -> str:
     return "∞" if x is None or not np.isfinite(x) else f"{x:.{nd}f}"
 
@@ -458,7 +445,7 @@ def main() -> None:
     }
     if closed_loop is not None:
         out["closed_loop_vs_nmpc"] = closed_loop
-    write_json(_jsonable(out), Path(args.out) / "bench_solver.json")
+    write_json(jsonable(out), Path(args.out) / "bench_solver.json")
     lines = [
         "# QP solve time on the closed-loop sequence",
         "",
@@ -537,7 +524,7 @@ def main() -> None:
         ]
     with atomic_open(Path(args.out) / "bench_solver.md", "w") as fh:
         fh.write("\n".join(lines) + "\n")
-    print(json.dumps(_jsonable(results), indent=2))
+    print(json.dumps(jsonable(results), indent=2))
     print("\n".join(lines))
 
 

@@ -68,7 +68,7 @@ def _consolidate(cells: Sequence[Cell], records: Mapping[str, dict[str, Any]]) -
 
 
 def _summary(spec: Sweep, rows: pd.DataFrame) -> dict[str, Any]:
-    from mpcmerge.sim.evaluate import summarise
+    from mpcmerge.sim.summary import summarise
 
     names = list(spec.param_names)
     groups: list[dict[str, Any]] = []
