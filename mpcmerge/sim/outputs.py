@@ -96,10 +96,6 @@ class GridSpec:
         )
 
 
-def _records(rows: pd.DataFrame) -> list[dict[str, Any]]:
-    return [jsonable(r) for r in rows.to_dict(orient="records")]
-
-
 def simulate_to_folder(
     data: str | Path, out: str | Path, spec: GridSpec, *, progress: Callable[[int, int], None] | None = None
 ) -> dict[str, Any]:
@@ -135,7 +131,7 @@ def simulate_to_folder(
             "prediction_horizon_s": spec.horizons[0],
             "data": str(data),
             "runs": summary["runs"],
-            "episodes": _records(rows),
+            "episodes": rows.to_dict(orient="records"),
         }
     )
     write_json(metrics, out / "metrics.json")
