@@ -42,6 +42,7 @@ nav:
       - Driving style: style.md
       - Prediction: prediction.md
       - Planning: planning.md
+      - Co-simulation: cosim.md
       - Sweep: sweep.md
   - Benchmarks: benchmarks.md
   - Reproduction: reproduction.md

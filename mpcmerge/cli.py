@@ -278,10 +278,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_style_commands(groups)
     from mpcmerge.prediction.commands import add_commands as add_predict_commands
     from mpcmerge.sim.commands import add_commands as add_plan_commands
+    from mpcmerge.sim.commands import add_cosim_command
     from mpcmerge.sweep import add_commands as add_sweep_commands
 
     add_predict_commands(groups)
     add_plan_commands(groups)
+    add_cosim_command(groups)
     add_sweep_commands(groups)
 
     demo = groups.add_parser("demo", help="the main job on the embedded SUMO default")

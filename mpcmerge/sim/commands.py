@@ -13,17 +13,24 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["add_commands", "add_model_arguments", "cmd_evaluate", "cmd_simulate"]
+__all__ = [
+    "add_commands",
+    "add_cosim_command",
+    "add_model_arguments",
+    "cmd_cosim",
+    "cmd_evaluate",
+    "cmd_simulate",
+]
 
 
-def _progress(desc: str) -> tuple[Callable[[int, int], None], Callable[[], None]]:
+def _progress(desc: str, unit: str = "episode") -> tuple[Callable[[int, int], None], Callable[[], None]]:
     from tqdm import tqdm
 
     bar: list[Any] = []
 
     def update(done: int, total: int) -> None:
         if not bar:
-            bar.append(tqdm(total=total, desc=desc, unit="episode", file=sys.stderr, dynamic_ncols=True))
+            bar.append(tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True))
         bar[0].update(done - bar[0].n)
 
     def close() -> None:
@@ -201,3 +208,73 @@ def add_commands(groups: Any) -> None:
     )
     ev.add_argument("--no-figures", action="store_true", help="skip the scenario figures")
     ev.set_defaults(func=cmd_evaluate)
+
+
+def cmd_cosim(args: argparse.Namespace) -> int:
+    """``cosim``: the ADS inside SUMO among reactive drivers; metrics.json + encounters.parquet."""
+    from pathlib import Path
+
+    from mpcmerge.sim.cosim import CosimConfig
+    from mpcmerge.sim.cosim_outputs import cosim_to_folder
+
+    cfg = CosimConfig(seed=args.seed, minutes=args.minutes, ads_every_s=args.ads_every)
+    update, close = _progress("co-simulation (planner × predictor cells)", unit="cell")
+    try:
+        metrics, notes = cosim_to_folder(
+            Path(args.out),
+            cfg,
+            args.planners,
+            args.predictors,
+            model=args.model,
+            style_model=args.style_model,
+            workers=args.workers,
+            progress=update,
+        )
+    finally:
+        close()
+    for note in notes:
+        print(f"note: {note}")
+    print(
+        "| planner | predictor | encounters (with merge) | collisions (at fault) | min TTC p10 / median [s] "
+        "| TET mean [s] | max decel p95 [m/s²] | RMS jerk [m/s³] | merges ahead | step median / p99 [ms] |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in metrics["runs"]:
+        ttc, step = r["min_ttc_s"], r["step_ms"]
+        print(
+            f"| {r['planner']} | {r['predictor']} | {r['n_encounters']} ({r['n_encounters_with_merge']}) "
+            f"| {r['collisions']} ({r['collisions_at_fault']}) | {ttc['p10']} / {ttc['median']} "
+            f"| {r['tet_s']['mean']} | {r['max_decel_mps2']['p95']} | {r['rms_jerk_mps3']['mean']} "
+            f"| {r['merges_ahead_share']} | {step['median']} / {step['p99']} |"
+        )
+    print(f"wrote {args.out}/metrics.json and encounters.parquet ({metrics['wall_s']} s)")
+    return 0
+
+
+def add_cosim_command(groups: Any) -> None:
+    """Add ``cosim`` to the CLI's sub-parsers ``groups``."""
+    from mpcmerge.sim.cosim import COSIM_PLANNERS
+
+    p = groups.add_parser("cosim", help="the ADS drives inside SUMO among reactive drivers")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--seed", type=int, default=42, help="scenario seed (default 42, the data's)")
+    p.add_argument("--minutes", type=float, default=12.0, help="simulated minutes per cell (default 12)")
+    p.add_argument(
+        "--ads-every", type=float, default=4.0, help="one ADS departure every this many s (default 4)"
+    )
+    p.add_argument(
+        "--planners", nargs="+", default=list(COSIM_PLANNERS), choices=COSIM_PLANNERS, help="default: all"
+    )
+    p.add_argument(
+        "--predictors",
+        nargs="+",
+        default=["none", "cv", "transformer"],
+        choices=["none", "cv", "transformer"],
+        help="predictors of rule and mpc (default all; the transformer needs --model)",
+    )
+    p.add_argument("--model", default=None, help="model folder of `mpcmerge predict train`")
+    p.add_argument(
+        "--style-model", default=None, help="classifier_clusters.json of `mpcmerge style evaluate`"
+    )
+    p.add_argument("--workers", type=int, default=2, help="cells run in parallel processes (default 2)")
+    p.set_defaults(func=cmd_cosim)

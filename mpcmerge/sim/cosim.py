@@ -1,0 +1,471 @@
+"""The ADS drives inside SUMO: a closed loop with reactive traffic (DESIGN.md, "Three closed loops").
+
+The default scenario of ``mpcmerge data simulate`` (network, demand, driver populations, seed) runs
+through libsumo at the planner's step (0.1 s; the data set's 30 Hz step is for the recorded
+tracks). Every ``ads_every_s`` after the warm-up, the first mainline vehicle of the demand to depart
+becomes an ADS: it departs in the target lane (the rightmost through lane) and never changes lanes
+(its lane-change mode is 0 in every cell, SUMO's own driver included, so that every planner sits in
+the same seat). When its centre passes ``takeover_x_m`` it is taken over: each step the planner
+gets an :class:`~mpcmerge.planning.base.Observation` of every vehicle within ``sensor_range_m``
+(a context subscription), in the ``s_m``/``d_m`` frame of the data (``s`` = global x of the centre,
+``d`` = global y minus the boundary between the acceleration lane and the target lane), the
+predictor forecasts the vehicles in the ADS's lane or a lane next to it that are not wholly
+behind it (one batched call), and the command moves the vehicle through the replays' actuator-lag
+model; SUMO gets the resulting speed with its safety checks for that vehicle off (speed mode 32),
+so a bad plan really collides. SUMO's collision check is on (``--collision.mingap-factor 0``: an
+overlap, not a gap below ``minGap``) and collisions are read back with
+``simulation.getCollisions``; the vehicles involved are removed, which ends the encounter. The ADS
+hands back control (speed mode 31) when its centre passes the end of the acceleration lane plus
+``handback_margin_m``: one encounter.
+
+Point A of a merging vehicle, which the online style estimate starts from, is detected online: the
+first step on the acceleration lane with a lateral speed above 0.1 m/s (``EventConfig``'s
+threshold). A fault of SUMO's (the ADS teleports, vanishes, or a libsumo call for it fails) ends
+that encounter with the reason recorded; the run goes on.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpcmerge.data.sumo.runner import lane_table
+from mpcmerge.data.sumo.scenario import ScenarioConfig, build_network, write_routes
+from mpcmerge.exceptions import ConfigError, SimulationError
+from mpcmerge.planning.base import Observation, Planner, SurroundingVehicle, VehicleState
+from mpcmerge.planning.model import actuator_lag_model
+from mpcmerge.prediction.base import Prediction, Predictor
+from mpcmerge.sim.closed_loop import _prediction_horizon_s
+from mpcmerge.style.classifier import StyleClassifier
+from mpcmerge.style.online import OnlineStyleEstimator
+from mpcmerge.types import LaneRole
+
+__all__ = ["COSIM_PLANNERS", "CosimConfig", "Encounter", "choose_ads", "run_cosim"]
+
+COSIM_PLANNERS = ("sumo", "rule", "mpc")
+"""``sumo``: SUMO's own driver in the ADS's seat (the paired baseline); ``rule``, ``mpc``: ours."""
+
+_SPEED_MODE_OFF = 32  # every check off (SUMO's TraCI docs: speed mode 32)
+_SPEED_MODE_DEFAULT = 31
+_LANE_CHANGE_OFF = 0
+_LANE_CHANGE_DEFAULT = 1621
+_LAT_SPEED_A_MPS = 0.1  # EventConfig.lat_speed_threshold_mps
+_HISTORY_S = 15.0  # kept per vehicle: more than the longest input window (11.67 s)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CosimConfig:
+    """One co-simulation run."""
+
+    seed: int = 42
+    """Seed of the scenario (demand, populations, SUMO's own ``--seed``)."""
+    minutes: float = 12.0
+    """Simulated time [min], warm-up included."""
+    warmup_s: float = 120.0
+    """No ADS departs before this time [s] (the road fills first)."""
+    ads_every_s: float = 4.0
+    """Cadence of ADS departures [s]: the first mainline departure of each interval."""
+    step_s: float = 0.1
+    """SUMO step and control interval [s]."""
+    sensor_range_m: float = 150.0
+    """Radius of the ADS's perception (context subscription) [m]."""
+    takeover_before_m: float = 200.0
+    """The planner takes over this far before the acceleration lane begins [m]."""
+    handback_margin_m: float = 50.0
+    """It hands back this far after the acceleration lane ends [m]."""
+    merge_radius_m: float = 50.0
+    """An encounter has a merge when a ramp vehicle enters the target lane this close to the ADS [m]."""
+    actuator_lag_s: float = 0.0
+    """First-order lag of the ADS's acceleration [s] (the replays' default: none)."""
+
+    def __post_init__(self) -> None:
+        for name in ("minutes", "ads_every_s", "step_s", "sensor_range_m", "merge_radius_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"CosimConfig.{name} must be a positive finite number, got {v!r}")
+        for name in ("warmup_s", "takeover_before_m", "handback_margin_m", "actuator_lag_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"CosimConfig.{name} must be a finite number >= 0, got {v!r}")
+        if self.warmup_s >= self.minutes * 60.0:
+            raise ConfigError(
+                f"CosimConfig: the warm-up ({self.warmup_s} s) leaves no time of the {self.minutes} min "
+                "run for an ADS; raise --minutes"
+            )
+        if round(self.step_s * 1000) != self.step_s * 1000:
+            raise ConfigError(f"CosimConfig.step_s={self.step_s!r}: SUMO time is integer milliseconds")
+
+    def scenario(self) -> ScenarioConfig:
+        """The data set's scenario with this seed, length and step."""
+        return ScenarioConfig(seed=self.seed, minutes=self.minutes, step_length_s=self.step_s)
+
+
+@dataclass
+class Encounter:
+    """One ADS's passage, from take-over to hand-back (or the fault that ended it)."""
+
+    ads_id: str
+    t_start_s: float
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    seen: dict[int, list[tuple[int, float, float, float, float]]] = field(default_factory=dict)
+    """vehicle id -> (step, s, d, v, length) while perceived."""
+    collisions: list[dict[str, Any]] = field(default_factory=list)
+    end_reason: str = ""
+    merges: dict[int, str] = field(default_factory=dict)
+    """ramp vehicle id -> ``"ahead"`` / ``"behind"``: where it entered the target lane."""
+
+
+_VEH_LINE = re.compile(r'<vehicle id="(\d+)" [^>]*depart="([0-9.]+)" departLane="([^"]+)"')
+
+
+def choose_ads(routes: Path, cfg: CosimConfig) -> list[str]:
+    """Pick the ADS vehicles in the demand file and make them depart in the target lane.
+
+    The first mainline vehicle (route from ``main_in``) to depart in each interval of
+    ``ads_every_s`` after ``warmup_s`` (up to one interval before the end); the file is rewritten
+    with ``departLane="0"`` for them. The choice depends on the demand only, so every cell of one
+    seed drives the same vehicles.
+    """
+    text = routes.read_text()
+    chosen: list[str] = []
+    next_t = cfg.warmup_s
+    last_t = cfg.minutes * 60.0 - 60.0  # leave a minute for the last one to pass
+    for line in text.splitlines():
+        m = _VEH_LINE.search(line)
+        if m is None or "main_in" not in line:
+            continue
+        t_dep = float(m.group(2))
+        if t_dep >= next_t and t_dep < last_t:
+            chosen.append(m.group(1))
+            next_t = cfg.warmup_s + cfg.ads_every_s * (
+                math.floor((t_dep - cfg.warmup_s) / cfg.ads_every_s) + 1
+            )
+    keep = set(chosen)
+
+    def fix(m: re.Match[str]) -> str:
+        return (
+            m.group(0).replace(f'departLane="{m.group(3)}"', 'departLane="0"')
+            if m.group(1) in keep
+            else m.group(0)
+        )
+
+    routes.write_text(_VEH_LINE.sub(fix, text))
+    return chosen
+
+
+def _centre(pos: tuple[float, float], angle_deg: float, length: float) -> tuple[float, float]:
+    h = math.radians(90.0 - angle_deg)
+    return pos[0] - 0.5 * length * math.cos(h), pos[1] - 0.5 * length * math.sin(h)
+
+
+def run_cosim(
+    cfg: CosimConfig,
+    planner_name: str,
+    make_planner: Callable[[], Planner] | None,
+    predictor: Predictor | None,
+    workdir: Path,
+    *,
+    style: StyleClassifier | None = None,
+    progress: Callable[[float, float], None] | None = None,
+) -> tuple[list[Encounter], dict[str, Any]]:
+    """Run one planner cell of the co-simulation; returns its encounters and run facts.
+
+    ``make_planner`` builds one planner per encounter (``None`` for ``planner_name="sumo"``: SUMO's
+    driver keeps the seat). Raises :class:`SimulationError` if SUMO cannot start.
+    """
+    try:
+        import libsumo
+        import traci.constants as tc
+    except ImportError as exc:  # pragma: no cover - dependency of the package
+        raise SimulationError("libsumo is not installed: `pip install libsumo`") from exc
+    if planner_name not in COSIM_PLANNERS:
+        raise ConfigError(f"unknown co-simulation planner {planner_name!r}; expected one of {COSIM_PLANNERS}")
+    if (planner_name == "sumo") != (make_planner is None):
+        raise ConfigError("run_cosim: make_planner is None exactly for the 'sumo' planner")
+    scen = cfg.scenario()
+    workdir.mkdir(parents=True, exist_ok=True)
+    net = build_network(scen, workdir)
+    routes = workdir / "merge.rou.xml"
+    write_routes(scen, routes)
+    ads_ids = set(choose_ads(routes, cfg))
+    lanes = lane_table(scen)
+    boundary_y = scen.boundary_y_m
+    width = scen.lane_width_m
+    takeover_x = scen.merge_x_m - cfg.takeover_before_m
+    handback_x = scen.accel_end_x_m + cfg.handback_margin_m
+    horizon = cfg.minutes * 60.0
+    dt = cfg.step_s
+    ad, bd = actuator_lag_model(dt, cfg.actuator_lag_s)
+    cmd = [
+        "sumo",
+        "--net-file", str(net),
+        "--route-files", str(routes),
+        "--step-length", f"{dt:.3f}",
+        "--lateral-resolution", f"{scen.lateral_resolution_m}",
+        "--seed", str(int(cfg.seed) % 2**31),
+        "--begin", "0",
+        "--end", f"{horizon:.3f}",
+        "--time-to-teleport", f"{scen.time_to_teleport_s}",
+        "--collision.action", "remove",
+        "--collision.check-junctions", "true",
+        "--collision.mingap-factor", "0",
+        "--no-step-log", "true",
+        "--log", str(workdir / "sumo.log"),
+        "--no-warnings", "true",
+        "--duration-log.disable", "true",
+    ]  # fmt: skip
+    own_vars = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_SPEED_LAT, tc.VAR_LANE_ID)
+    hist: dict[int, list[tuple[float, float, float, float, float]]] = {}
+    lengths: dict[int, float] = {}
+    a_points: dict[int, tuple[float, float]] = {}  # vehicle -> (t_A, d_A)
+    from_ramp: set[int] = set()
+    estimators: dict[int, list[Any]] = {}
+    active: dict[str, dict[str, Any]] = {}  # ADS id -> its loop state
+    done: list[Encounter] = []
+    step_ms: list[float] = []
+    t_wall = time.perf_counter()
+    try:
+        libsumo.start(cmd)
+    except Exception as exc:  # libsumo raises its own TraCIException
+        raise SimulationError(f"SUMO failed to start: {exc}; see {workdir / 'sumo.log'}") from exc
+    try:
+        k = 0
+        while True:
+            libsumo.simulationStep()
+            t = round(libsumo.simulation.getTime(), 6)
+            for vid in libsumo.simulation.getDepartedIDList():
+                libsumo.vehicle.subscribe(vid, own_vars)
+                lengths[int(vid)] = libsumo.vehicle.getLength(vid)
+                if vid in ads_ids:
+                    libsumo.vehicle.setLaneChangeMode(vid, _LANE_CHANGE_OFF)
+            results = libsumo.vehicle.getAllSubscriptionResults()
+            lane_role: dict[int, LaneRole] = {}
+            for vid, res in results.items():
+                i = int(vid)
+                x, y = _centre(res[tc.VAR_POSITION], res[tc.VAR_ANGLE], lengths[i])
+                v = res[tc.VAR_SPEED]
+                vs = v * math.cos(math.radians(90.0 - res[tc.VAR_ANGLE]))
+                h = hist.setdefault(i, [])
+                h.append((t, x, y - boundary_y, vs, v))
+                if h[0][0] < t - _HISTORY_S:
+                    del h[: max(1, len(h) // 4)]
+                role = lanes.get(res[tc.VAR_LANE_ID], (0, LaneRole.MAINLINE))[1]
+                lane_role[i] = role
+                if role is not LaneRole.MAINLINE:
+                    from_ramp.add(i)
+                if (
+                    role is LaneRole.ACCELERATION
+                    and i not in a_points
+                    and res[tc.VAR_SPEED_LAT] > _LAT_SPEED_A_MPS
+                ):
+                    a_points[i] = (t, y - boundary_y)
+                    if style is not None and predictor is not None:
+                        est = OnlineStyleEstimator(style, t_a_s=t, d_a_m=y - boundary_y, boundary_d_m=0.0)
+                        estimators[i] = [est, None]
+            for i, entry in estimators.items():  # samples after A, as a sensor at the step rate sees them
+                seen = hist.get(i)
+                if seen and seen[-1][0] > entry[0].t_a_s:
+                    entry[0].push(seen[-1][0], seen[-1][2])
+                    entry[1] = None  # estimate on demand
+            collisions = libsumo.simulation.getCollisions()
+            teleports = set(libsumo.simulation.getStartingTeleportIDList())
+            # encounters: start, step, end
+            for vid in list(ads_ids):
+                if vid in active or vid not in results:
+                    continue
+                res = results[vid]
+                x, _ = _centre(res[tc.VAR_POSITION], res[tc.VAR_ANGLE], lengths[int(vid)])
+                if x >= takeover_x:
+                    ads_ids.discard(vid)
+                    planner = make_planner() if make_planner is not None else None
+                    if planner is not None:
+                        planner.reset()
+                        libsumo.vehicle.setSpeedMode(vid, _SPEED_MODE_OFF)
+                    v0 = res[tc.VAR_SPEED]
+                    active[vid] = {
+                        "enc": Encounter(ads_id=vid, t_start_s=t),
+                        "planner": planner,
+                        "x": np.array([x, v0, 0.0]),
+                        "k": 0,
+                    }
+                    libsumo.vehicle.subscribeContext(
+                        vid, tc.CMD_GET_VEHICLE_VARIABLE, cfg.sensor_range_m, [tc.VAR_POSITION]
+                    )
+            for c in collisions:
+                for vid in (c.collider, c.victim):
+                    if vid in active:
+                        st = active[vid]
+                        ads_first = c.collider == vid
+                        other = c.victim if ads_first else c.collider
+                        st["enc"].collisions.append(
+                            {"t_s": t, "other_id": int(other), "ads_collider": ads_first, "type": c.type}
+                        )
+            for vid in list(active):
+                st = active[vid]
+                enc: Encounter = st["enc"]
+                reason = ""
+                if enc.collisions:
+                    reason = "collision"
+                elif vid in teleports:
+                    reason = "teleport"
+                elif vid not in results:
+                    reason = "vanished"
+                if not reason:
+                    try:
+                        reason = _encounter_step(
+                            libsumo, vid, st, results, hist, lengths, lane_role, from_ramp, estimators,
+                            predictor, t, k, cfg, width, handback_x, ad, bd, step_ms,
+                        )  # fmt: skip
+                    except libsumo.TraCIException as exc:
+                        reason = f"libsumo: {exc}"
+                if reason:
+                    enc.end_reason = reason
+                    done.append(enc)
+                    del active[vid]
+                    try:
+                        if vid in results and reason != "collision":
+                            libsumo.vehicle.setSpeedMode(vid, _SPEED_MODE_DEFAULT)
+                            libsumo.vehicle.setLaneChangeMode(vid, _LANE_CHANGE_DEFAULT)
+                            libsumo.vehicle.unsubscribeContext(
+                                vid, tc.CMD_GET_VEHICLE_VARIABLE, cfg.sensor_range_m
+                            )
+                    except libsumo.TraCIException:
+                        pass  # the vehicle left in the same step
+            for i in [i for i in hist if str(i) not in results]:
+                del hist[i]  # arrived or removed
+                estimators.pop(i, None)
+            if progress is not None and k % 10 == 0:
+                progress(min(t, horizon), horizon)
+            k += 1
+            if t + dt >= horizon - 1e-9:
+                break
+    except SimulationError:
+        raise
+    except Exception as exc:
+        raise SimulationError(
+            f"SUMO failed during the co-simulation: {exc}; see {workdir / 'sumo.log'}"
+        ) from exc
+    finally:
+        libsumo.close()
+    for st in active.values():  # still driving when the run ended
+        st["enc"].end_reason = "run ended"
+        done.append(st["enc"])
+    done.sort(key=lambda e: (e.t_start_s, e.ads_id))
+    facts = {"wall_s": time.perf_counter() - t_wall, "step_ms": step_ms, "a_points": len(a_points)}
+    return done, facts
+
+
+def _encounter_step(
+    libsumo: Any,
+    vid: str,
+    st: dict[str, Any],
+    results: dict[str, Any],
+    hist: dict[int, list[tuple[float, float, float, float, float]]],
+    lengths: dict[int, float],
+    lane_role: dict[int, LaneRole],
+    from_ramp: set[int],
+    estimators: dict[int, list[Any]],
+    predictor: Predictor | None,
+    t: float,
+    k: int,
+    cfg: CosimConfig,
+    width: float,
+    handback_x: float,
+    ad: np.ndarray,
+    bd: np.ndarray,
+    step_ms: list[float],
+) -> str:
+    """One control step of one ADS; returns the reason it ends ("" while it goes on)."""
+    enc: Encounter = st["enc"]
+    me = int(vid)
+    h_me = hist[me][-1]
+    s_me, v_me = h_me[1], h_me[4]
+    if s_me >= handback_x:
+        return "handed back"
+    planner: Planner | None = st["planner"]
+    ego_len = lengths[me]
+    ctx = libsumo.vehicle.getContextSubscriptionResults(vid)
+    others: list[SurroundingVehicle] = []
+    for oid in ctx:
+        if oid == vid or oid not in results:
+            continue
+        i = int(oid)
+        h = hist[i][-1]
+        s, d, v = h[1], h[2], h[4]
+        in_lane = 0.0 <= d < width
+        others.append(
+            SurroundingVehicle(
+                vehicle_id=i,
+                state=VehicleState(s_m=s, v_mps=v),
+                d_m=d,
+                length_m=lengths[i],
+                in_ego_lane=in_lane,
+            )
+        )
+        enc.seen.setdefault(i, []).append((st["k"], s, d, v, lengths[i]))
+        # a ramp vehicle entering the target lane near the ADS: a merge, ahead of or behind it
+        if i not in enc.merges and lane_role.get(i) is LaneRole.MAINLINE and len(hist[i]) > 1:
+            prev_d = hist[i][-2][2]
+            if prev_d < 0.0 <= d and i in from_ramp and abs(s - s_me) <= cfg.merge_radius_m:
+                enc.merges[i] = "ahead" if s > s_me else "behind"
+    x = st["x"]
+    x[0], x[1] = s_me, v_me  # SUMO moved it; the lag state a is the model's own
+    a_cmd = float("nan")
+    state = ""
+    t0 = time.perf_counter()
+    if planner is not None:
+        obs = Observation(
+            t_s=t,
+            ego=VehicleState(s_m=s_me, v_mps=v_me, a_mps2=float(x[2])),
+            others=tuple(others),
+            ego_length_m=ego_len,
+            lane_boundary_d_m=0.0,
+            lane_left_boundary_d_m=width,
+        )
+        predictions: dict[int, Prediction] | None = None
+        if predictor is not None:
+            want = [
+                o.vehicle_id
+                for o in others
+                if -width <= o.d_m < 2 * width
+                and o.state.s_m - s_me > -(0.5 * o.length_m + 0.5 * ego_len) - o.length_m
+            ]
+            predictions = {}
+            if want:
+                histories = []
+                ps: list[float | None] = []
+                for i in want:
+                    arr = np.asarray(hist[i])
+                    histories.append((arr[:, 0], arr[:, 1:5]))
+                    entry = estimators.get(i)
+                    if entry is not None and entry[1] is None:
+                        entry[1] = entry[0].estimate().p_aggressive
+                    ps.append(None if entry is None else entry[1])
+                batch = getattr(predictor, "predict_arrays_batch", None)
+                if batch is None:
+                    raise ConfigError(
+                        f"the co-simulation needs a predictor with predict_arrays_batch, not {predictor!r}"
+                    )
+                horizon_s = _prediction_horizon_s(planner, cfg.step_s)
+                preds = batch(histories, horizon_s, dt_s=cfg.step_s, p_aggressive=ps, vehicle_ids=want)
+                predictions = dict(zip(want, preds, strict=True))
+        res = planner.plan(obs, predictions)
+        a_cmd = res.accel_mps2
+        state = res.state.value
+        x_next = ad @ x + bd[:, 0] * a_cmd
+        x_next[1] = max(x_next[1], 0.0)
+        libsumo.vehicle.setSpeed(vid, float(x_next[1]))
+        x[2] = x_next[2]
+        step_ms.append(1e3 * (time.perf_counter() - t0))
+    enc.rows.append(
+        {"t_s": t, "s_m": s_me, "v_mps": v_me, "a_cmd_mps2": a_cmd, "state": state, "length_m": ego_len}
+    )
+    st["k"] += 1
+    return ""

@@ -1,0 +1,269 @@
+"""Outputs of the co-simulation: per-encounter metrics, the run summary, cells and the output folder.
+
+:mod:`mpcmerge.sim.cosim` runs one cell (one planner × predictor) in SUMO; this module turns its
+encounters into rows (``encounters.parquet``) and ``runs[]`` entries (``metrics.json``) and runs
+the cells of ``mpcmerge cosim`` in parallel processes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from mpcmerge.exceptions import ConfigError
+from mpcmerge.planning.base import Planner
+from mpcmerge.prediction.base import Predictor
+from mpcmerge.sim.cosim import COSIM_PLANNERS, CosimConfig, Encounter, run_cosim
+from mpcmerge.sim.metrics import rms_jerk_mps3, scene_safety, tet_s, tit_s2
+from mpcmerge.style.classifier import StyleClassifier
+
+__all__ = ["CosimCell", "cosim_cells", "cosim_to_folder", "encounter_row", "run_cell", "run_entry"]
+
+
+def encounter_row(enc: Encounter, cfg: CosimConfig, planner: str, predictor: str) -> dict[str, Any]:
+    """The metrics of one encounter (a row of ``encounters.parquet``).
+
+    TTC, TET and TIT (3 s) are over every perceived vehicle ahead in the ADS's lane
+    (:func:`~mpcmerge.sim.metrics.scene_safety`); acceleration, deceleration and jerk are the ADS's
+    as SUMO moved it (speed differences). A collision is at fault when the ADS was SUMO's
+    *collider* (it ran into the other vehicle; SUMO names the follower of the pair so).
+    """
+    dt = cfg.step_s
+    n_t = len(enc.rows)
+    s_ego = np.array([r["s_m"] for r in enc.rows], dtype=float)
+    v_ego = np.array([r["v_mps"] for r in enc.rows], dtype=float)
+    ego_len = float(enc.rows[0]["length_m"]) if n_t else 0.0
+    ids = sorted(enc.seen)
+    gap = np.full((len(ids), n_t), np.nan)
+    v_o = np.full((len(ids), n_t), np.nan)
+    lane = np.zeros((len(ids), n_t), dtype=bool)
+    lengths = np.zeros(len(ids))
+    for j, i in enumerate(ids):
+        for k, s, d, v, length in enc.seen[i]:
+            if k < n_t:
+                gap[j, k] = s - s_ego[k] - 0.5 * (length + ego_len)
+                v_o[j, k] = v
+                lane[j, k] = 0.0 <= d < cfg.scenario().lane_width_m
+        lengths[j] = enc.seen[i][-1][4]
+    safety = scene_safety(gap, lane, v_ego, v_o, lengths + ego_len) if n_t else {"ttc_s": np.zeros(0)}
+    ttc = safety["ttc_s"]
+    accel = np.diff(v_ego) / dt if n_t > 1 else np.zeros(0)
+    states = [r["state"] for r in enc.rows if r["state"]]
+    state_s = {st: dt * states.count(st) for st in sorted(set(states))}
+    at_fault = [c for c in enc.collisions if c["ads_collider"]]
+    merges = list(enc.merges.values())
+    return {
+        "planner": planner,
+        "predictor": predictor,
+        "ads_id": int(enc.ads_id),
+        "t_start_s": enc.t_start_s,
+        "duration_s": n_t * dt,
+        "end_reason": enc.end_reason,
+        "collision": bool(enc.collisions),
+        "collision_at_fault": bool(at_fault),
+        "collision_with": ",".join(str(c["other_id"]) for c in enc.collisions),
+        # SUMO removes the pair in the step it overlaps: a collision ahead is TTC 0, as in the replays
+        "min_ttc_s": 0.0 if at_fault else (float(ttc.min()) if len(ttc) else float("inf")),
+        "tet_s": tet_s(ttc, dt),
+        "tit_s2": tit_s2(ttc, dt),
+        "max_decel_mps2": float(max(0.0, -accel.min())) if len(accel) else 0.0,
+        "rms_jerk_mps3": rms_jerk_mps3(accel, dt),
+        "mean_speed_mps": float(v_ego.mean()) if n_t else float("nan"),
+        "n_merges": len(merges),
+        "merges_ahead": merges.count("ahead"),
+        "n_vehicles_seen": len(ids),
+        **{f"time_{st.lower()}_s": v for st, v in state_s.items()},
+    }
+
+
+def _q(x: np.ndarray, q: float) -> float | None:
+    x = x[np.isfinite(x)]
+    return round(float(np.quantile(x, q)), 4) if len(x) else None
+
+
+def run_entry(rows: pd.DataFrame, step_ms: list[float]) -> dict[str, Any]:
+    """The ``runs[]`` entry of ``metrics.json`` for one planner cell."""
+    ttc = rows["min_ttc_s"].to_numpy(dtype=float)
+    steps = np.asarray(step_ms, dtype=float)
+    n_merge = rows["n_merges"].to_numpy()
+    return {
+        "planner": str(rows["planner"].iloc[0]),
+        "predictor": str(rows["predictor"].iloc[0]),
+        "n_encounters": len(rows),
+        "n_encounters_with_merge": int(np.count_nonzero(n_merge > 0)),
+        "collisions": int(rows["collision"].sum()),
+        "collisions_at_fault": int(rows["collision_at_fault"].sum()),
+        "min_ttc_s": {"p10": _q(ttc, 0.1), "median": _q(ttc, 0.5)},
+        "tet_s": {"mean": round(float(rows["tet_s"].mean()), 4)},
+        "max_decel_mps2": {"p95": round(float(np.percentile(rows["max_decel_mps2"], 95)), 4)},
+        "rms_jerk_mps3": {"mean": round(float(rows["rms_jerk_mps3"].mean()), 4)},
+        "mean_speed_mps": round(float(rows["mean_speed_mps"].mean()), 4),
+        "merges_ahead_share": (
+            round(float(rows["merges_ahead"].sum() / n_merge.sum()), 4) if n_merge.sum() else None
+        ),
+        "end_reasons": {str(k): int(v) for k, v in rows["end_reason"].value_counts().sort_index().items()},
+        "step_ms": {
+            "median": round(float(np.median(steps)), 4) if len(steps) else None,
+            "p99": round(float(np.percentile(steps, 99)), 4) if len(steps) else None,
+        },
+    }
+
+
+@dataclass(frozen=True)
+class CosimCell:
+    """One planner × predictor of a co-simulation run (picklable: it crosses process borders)."""
+
+    planner: str
+    predictor: str
+    config: CosimConfig
+    workdir: str
+    model: str | None = None
+    style_model: str | None = None
+
+
+def run_cell(cell: CosimCell) -> tuple[list[dict[str, Any]], list[float], float]:
+    """Run one cell in this process; its encounter rows, step times [ms] and wall time [s]."""
+    from mpcmerge.planning.registry import make_planner
+    from mpcmerge.prediction.registry import cached_model, make_predictor
+    from mpcmerge.style.persistence import load_model
+
+    predictor: Predictor | None = None
+    if cell.predictor == "transformer":
+        import torch
+
+        torch.set_num_threads(1)
+        assert cell.model is not None
+        predictor = cached_model(cell.model)
+    elif cell.predictor != "none":
+        predictor = make_predictor(cell.predictor)
+    style = (
+        load_model(cell.style_model, StyleClassifier) if cell.style_model and predictor is not None else None
+    )
+    factory = None
+    if cell.planner != "sumo":
+
+        def factory() -> Planner:
+            return make_planner(cell.planner, dt_s=cell.config.step_s)
+
+    encounters, facts = run_cosim(
+        cell.config, cell.planner, factory, predictor, Path(cell.workdir), style=style
+    )
+    rows = [encounter_row(e, cell.config, cell.planner, cell.predictor) for e in encounters if e.rows]
+    return rows, facts["step_ms"], float(facts["wall_s"])
+
+
+def cosim_cells(
+    cfg: CosimConfig,
+    planners: Sequence[str],
+    predictors: Sequence[str],
+    workdir: Path,
+    *,
+    model: str | None = None,
+    style_model: str | None = None,
+) -> tuple[list[CosimCell], list[str]]:
+    """The cells of a run and notes on what was left out (``sumo`` has no predictor)."""
+    from mpcmerge.prediction.registry import PREDICTORS
+
+    notes: list[str] = []
+    bad = [p for p in planners if p not in COSIM_PLANNERS]
+    if bad:
+        raise ConfigError(f"unknown co-simulation planner(s) {bad}; expected some of {list(COSIM_PLANNERS)}")
+    valid = [p for p in PREDICTORS if p != "oracle"]  # nothing to replay: the future is SUMO's
+    badp = [p for p in predictors if p not in valid]
+    if badp:
+        raise ConfigError(f"unknown co-simulation predictor(s) {badp}; expected some of {valid}")
+    preds = list(dict.fromkeys(predictors))
+    if "transformer" in preds and model is None:
+        preds.remove("transformer")
+        notes.append("no --model: the transformer rows are left out")
+    if model is not None:
+        from mpcmerge.prediction.registry import find_checkpoint
+
+        if not (Path(model) / "index.json").is_file():
+            find_checkpoint(model)  # a clear error before SUMO starts
+    if style_model is not None and not Path(style_model).is_file():
+        raise ConfigError(f"--style-model {style_model}: file does not exist")
+    cells: list[CosimCell] = []
+    for planner in dict.fromkeys(planners):
+        for pred in ["none"] if planner == "sumo" else preds:
+            name = f"{planner}_{pred}"
+            cells.append(CosimCell(planner, pred, cfg, str(workdir / name), model, style_model))
+    if not cells:
+        raise ConfigError("nothing to run: no planner, or only the transformer without --model")
+    return cells, notes
+
+
+def cosim_to_folder(
+    out: Path,
+    cfg: CosimConfig,
+    planners: Sequence[str] = COSIM_PLANNERS,
+    predictors: Sequence[str] = ("none", "cv", "transformer"),
+    *,
+    model: str | None = None,
+    style_model: str | None = None,
+    workers: int = 1,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[dict[str, Any], list[str]]:
+    """Run every cell and write ``metrics.json`` and ``encounters.parquet`` into ``out``.
+
+    Cells run in ``workers`` processes (libsumo holds one simulation per process). Outputs are
+    written to temporary files and renamed: a killed run leaves no file that looks complete.
+    Returns the metrics and the notes.
+    """
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    import shutil
+
+    from mpcmerge.data.io import write_json, write_parquet
+
+    if workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    out.mkdir(parents=True, exist_ok=True)
+    work = out / ".work"
+    cells, notes = cosim_cells(cfg, planners, predictors, work, model=model, style_model=style_model)
+    t0 = time.perf_counter()
+    results: dict[int, tuple[list[dict[str, Any]], list[float], float]] = {}
+    if workers == 1:
+        for j, cell in enumerate(cells):
+            results[j] = run_cell(cell)
+            if progress is not None:
+                progress(j + 1, len(cells))
+    else:
+        ctx = mp.get_context("spawn")  # libsumo and torch are not fork-safe
+        with cf.ProcessPoolExecutor(max_workers=min(workers, len(cells)), mp_context=ctx) as pool:
+            futures = {pool.submit(run_cell, cell): j for j, cell in enumerate(cells)}
+            for n_done, fut in enumerate(cf.as_completed(futures), start=1):
+                results[futures[fut]] = fut.result()
+                if progress is not None:
+                    progress(n_done, len(cells))
+    all_rows: list[dict[str, Any]] = []
+    runs = []
+    for j, cell in enumerate(cells):
+        rows, step_ms, wall = results[j]
+        if not rows:
+            notes.append(f"{cell.planner}+{cell.predictor}: no encounter (raise --minutes)")
+            continue
+        all_rows.extend(rows)
+        entry = run_entry(pd.DataFrame(rows), step_ms)
+        entry["wall_s"] = round(wall, 1)
+        runs.append(entry)
+    metrics = {
+        "seed": cfg.seed,
+        "minutes": cfg.minutes,
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "config": dataclasses.asdict(cfg),
+        "runs": runs,
+        "notes": notes,
+    }
+    table = pd.DataFrame(all_rows)
+    write_parquet(table, out / "encounters.parquet")
+    write_json(metrics, out / "metrics.json")
+    shutil.rmtree(work, ignore_errors=True)
+    return metrics, notes

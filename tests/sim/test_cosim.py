@@ -1,0 +1,106 @@
+"""The co-simulation: the ADS inside SUMO (short runs; the full one is measured in docs/cosim.md)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+pytest.importorskip("libsumo")
+
+from mpcmerge.exceptions import ConfigError
+from mpcmerge.planning.registry import make_planner
+from mpcmerge.sim.cosim import CosimConfig, choose_ads, run_cosim
+from mpcmerge.sim.cosim_outputs import cosim_cells, encounter_row
+
+TINY = {"minutes": 2.5, "warmup_s": 60.0, "ads_every_s": 4.0}
+
+
+def test_the_ads_are_chosen_from_the_demand_and_depart_in_the_target_lane(tmp_path):
+    from mpcmerge.data.sumo.scenario import write_routes
+
+    cfg = CosimConfig(**TINY)
+    routes = tmp_path / "r.xml"
+    write_routes(cfg.scenario(), routes)
+    ids = choose_ads(routes, cfg)
+    again = tmp_path / "r2.xml"
+    write_routes(cfg.scenario(), again)
+    assert choose_ads(again, cfg) == ids and len(ids) >= 5  # the demand alone decides
+    text = routes.read_text()
+    for vid in ids:
+        line = next(ln for ln in text.splitlines() if f'<vehicle id="{vid}" ' in ln)
+        assert 'departLane="0"' in line and "main_in" in line
+        assert 60.0 <= float(line.split('depart="')[1].split('"')[0]) < 90.0
+
+
+class _Reckless:
+    """A planner that always accelerates: with SUMO's checks off it must run into someone."""
+
+    name = "reckless"
+
+    def __init__(self) -> None:
+        self.inner = make_planner("rule")
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def plan(self, observation, predictions=None):
+        res = self.inner.plan(observation, predictions)
+        return dataclasses.replace(res, accel_mps2=2.0)
+
+
+def test_a_bad_plan_really_collides_and_is_at_fault(tmp_path):
+    cfg = CosimConfig(**TINY)
+    encounters, _ = run_cosim(cfg, "mpc", _Reckless, None, tmp_path)
+    hit = [e for e in encounters if e.collisions]
+    assert hit, "an ADS that never brakes met no vehicle ahead"
+    e = hit[0]
+    assert e.end_reason == "collision" and e.collisions[0]["ads_collider"]
+    row = encounter_row(e, cfg, "mpc", "none")
+    assert row["collision"] and row["collision_at_fault"] and row["min_ttc_s"] == 0.0
+
+
+def test_mpc_in_sumo_is_deterministic_and_complete(tmp_path):
+    from mpcmerge.sim.cosim_outputs import cosim_to_folder
+
+    cfg = CosimConfig(**TINY)
+    m1, notes = cosim_to_folder(tmp_path / "a", cfg, ["sumo", "mpc"], ["cv", "transformer"])
+    assert notes == ["no --model: the transformer rows are left out"]
+    m2, _ = cosim_to_folder(tmp_path / "b", cfg, ["mpc"], ["cv"])
+    a = pd.read_parquet(tmp_path / "a" / "encounters.parquet")
+    b = pd.read_parquet(tmp_path / "b" / "encounters.parquet")
+    mpc = a[a["planner"] == "mpc"].reset_index(drop=True)
+    pd.testing.assert_frame_equal(mpc, b)  # same seed, same rows (the other cell changes nothing)
+    runs = {(r["planner"], r["predictor"]): r for r in m1["runs"]}
+    assert set(runs) == {("sumo", "none"), ("mpc", "cv")}
+    r = runs[("mpc", "cv")]
+    assert r["n_encounters"] == runs[("sumo", "none")]["n_encounters"] >= 5  # the same seats
+    assert r["collisions_at_fault"] == 0 and r["step_ms"]["median"] > 0
+    for key in ("n_encounters_with_merge", "min_ttc_s", "tet_s", "max_decel_mps2", "rms_jerk_mps3",
+                "mean_speed_mps", "merges_ahead_share"):  # fmt: skip
+        assert key in r
+    assert runs[("sumo", "none")]["step_ms"]["median"] is None  # SUMO's driver plans nothing of ours
+    assert np.all(np.isfinite(a["mean_speed_mps"])) and set(a["end_reason"]) <= {"handed back", "run ended"}
+    assert json.loads((tmp_path / "a" / "metrics.json").read_text())["seed"] == 42
+    assert not (tmp_path / "a" / ".work").exists()
+    other = cosim_to_folder(tmp_path / "c", dataclasses.replace(cfg, seed=7), ["mpc"], ["cv"])[0]
+    assert other["runs"][0] != m2["runs"][0]  # another seed, other traffic
+
+
+def test_bad_options_are_clear_errors_before_sumo_starts(tmp_path):
+    cfg = CosimConfig(**TINY)
+    with pytest.raises(ConfigError, match="unknown co-simulation planner"):
+        cosim_cells(cfg, ["sumo", "pid"], ["cv"], tmp_path)
+    with pytest.raises(ConfigError, match="predictor"):
+        cosim_cells(cfg, ["mpc"], ["oracle"], tmp_path)
+    with pytest.raises(ConfigError, match="style-model"):
+        cosim_cells(cfg, ["mpc"], ["cv"], tmp_path, style_model=str(tmp_path / "missing.json"))
+    with pytest.raises(ConfigError, match="model"):
+        cosim_cells(cfg, ["mpc"], ["transformer"], tmp_path, model=str(tmp_path / "nothing"))
+    with pytest.raises(ConfigError, match="warm-up"):
+        CosimConfig(minutes=1.0, warmup_s=120.0)
+    with pytest.raises(ConfigError, match="step_s"):
+        CosimConfig(step_s=0.1234)
