@@ -26,6 +26,7 @@ that encounter with the reason recorded; the run goes on.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 import time
@@ -238,13 +239,22 @@ def run_cosim(
     try:
         k = 0
         while True:
-            libsumo.simulationStep()
+            gone = _step(libsumo, tc, cfg.sensor_range_m)
             t = round(libsumo.simulation.getTime(), 6)
             for vid in libsumo.simulation.getDepartedIDList():
                 libsumo.vehicle.subscribe(vid, own_vars)
                 lengths[int(vid)] = libsumo.vehicle.getLength(vid)
                 if vid in ads_ids:
                     libsumo.vehicle.setLaneChangeMode(vid, _LANE_CHANGE_OFF)
+            if gone is not None:  # this step's subscription results are lost: only end its encounter
+                hist.pop(int(gone), None)
+                if gone in active:
+                    active[gone]["enc"].end_reason = "vanished"
+                    done.append(active.pop(gone)["enc"])
+                k += 1
+                if t + dt >= horizon - 1e-9:
+                    break
+                continue
             results = libsumo.vehicle.getAllSubscriptionResults()
             lane_role: dict[int, LaneRole] = {}
             for vid, res in results.items():
@@ -329,15 +339,7 @@ def run_cosim(
                     enc.end_reason = reason
                     done.append(enc)
                     del active[vid]
-                    try:
-                        if vid in results and reason != "collision":
-                            libsumo.vehicle.setSpeedMode(vid, _SPEED_MODE_DEFAULT)
-                            libsumo.vehicle.setLaneChangeMode(vid, _LANE_CHANGE_DEFAULT)
-                            libsumo.vehicle.unsubscribeContext(
-                                vid, tc.CMD_GET_VEHICLE_VARIABLE, cfg.sensor_range_m
-                            )
-                    except libsumo.TraCIException:
-                        pass  # the vehicle left in the same step
+                    _release(libsumo, tc, vid, cfg.sensor_range_m)
             for i in [i for i in hist if str(i) not in results]:
                 del hist[i]  # arrived or removed
                 estimators.pop(i, None)
@@ -360,6 +362,43 @@ def run_cosim(
     done.sort(key=lambda e: (e.t_start_s, e.ads_id))
     facts = {"wall_s": time.perf_counter() - t_wall, "step_ms": step_ms, "a_points": len(a_points)}
     return done, facts
+
+
+_NOT_KNOWN = re.compile(r"Vehicle '([^']+)' is not known")
+
+
+def _step(libsumo: Any, tc: Any, sensor_range_m: float) -> str | None:
+    """One SUMO step; the id of a subscribed vehicle that vanished in it (else ``None``).
+
+    A vehicle removed from outside the simulation (not by arrival, teleport or collision, which
+    SUMO handles) keeps its subscriptions, and the next step fails on them after it has been
+    made; its subscriptions are then dropped and the run goes on.
+    """
+    try:
+        libsumo.simulationStep()
+    except libsumo.TraCIException as exc:
+        m = _NOT_KNOWN.search(str(exc))
+        if m is None:
+            raise
+        vid = m.group(1)
+        with contextlib.suppress(libsumo.TraCIException):
+            libsumo.vehicle.unsubscribe(vid)
+        with contextlib.suppress(libsumo.TraCIException):
+            libsumo.vehicle.unsubscribeContext(vid, tc.CMD_GET_VEHICLE_VARIABLE, sensor_range_m)
+        return vid
+    return None
+
+
+def _release(libsumo: Any, tc: Any, vid: str, sensor_range_m: float) -> None:
+    """Give the vehicle back to SUMO's driver; each call on its own (the vehicle may be gone)."""
+    calls = (
+        lambda: libsumo.vehicle.unsubscribeContext(vid, tc.CMD_GET_VEHICLE_VARIABLE, sensor_range_m),
+        lambda: libsumo.vehicle.setSpeedMode(vid, _SPEED_MODE_DEFAULT),
+        lambda: libsumo.vehicle.setLaneChangeMode(vid, _LANE_CHANGE_DEFAULT),
+    )
+    for call in calls:
+        with contextlib.suppress(libsumo.TraCIException):  # removed, arrived or collided in this step
+            call()
 
 
 def _encounter_step(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from typing import ClassVar
 
 import numpy as np
 import pandas as pd
@@ -104,3 +105,35 @@ def test_bad_options_are_clear_errors_before_sumo_starts(tmp_path):
         CosimConfig(minutes=1.0, warmup_s=120.0)
     with pytest.raises(ConfigError, match="step_s"):
         CosimConfig(step_s=0.1234)
+
+
+class _Vanishing(_Reckless):
+    """Removes its own vehicle from SUMO in the middle of the first encounter (a SUMO fault)."""
+
+    removed: ClassVar[list[str]] = []
+
+    def plan(self, observation, predictions=None):
+        import libsumo
+
+        res = self.inner.plan(observation, predictions)
+        if not _Vanishing.removed:
+            ego = min(
+                libsumo.vehicle.getIDList(),
+                key=lambda v: (
+                    abs(libsumo.vehicle.getPosition(v)[0] - observation.ego.s_m - 2.3)
+                    + 100 * abs(libsumo.vehicle.getSpeed(v) - observation.ego.v_mps)
+                ),
+            )
+            libsumo.vehicle.remove(ego)
+            _Vanishing.removed.append(ego)
+        return res
+
+
+def test_a_vehicle_that_vanishes_ends_its_encounter_and_the_run_goes_on(tmp_path):
+    cfg = CosimConfig(**TINY)
+    _Vanishing.removed.clear()
+    encounters, _ = run_cosim(cfg, "rule", _Vanishing, None, tmp_path)
+    gone = [e for e in encounters if e.end_reason not in ("handed back", "run ended")]
+    assert [e.ads_id for e in gone] == _Vanishing.removed
+    assert "not known" in gone[0].end_reason  # the command for it failed: that encounter ends
+    assert sum(e.end_reason == "handed back" for e in encounters) >= 3  # the others went on
