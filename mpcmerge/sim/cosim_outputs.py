@@ -24,7 +24,16 @@ from mpcmerge.sim.cosim import COSIM_PLANNERS, CosimConfig, Encounter, run_cosim
 from mpcmerge.sim.metrics import rms_jerk_mps3, scene_safety, tet_s, tit_s2
 from mpcmerge.style.classifier import StyleClassifier
 
-__all__ = ["CosimCell", "cosim_cells", "cosim_to_folder", "encounter_row", "run_cell", "run_entry"]
+__all__ = [
+    "CosimCell",
+    "cosim_cells",
+    "cosim_to_folder",
+    "encounter_row",
+    "plot_min_ttc",
+    "plot_speed_profiles",
+    "run_cell",
+    "run_entry",
+]
 
 
 def encounter_row(enc: Encounter, cfg: CosimConfig, planner: str, predictor: str) -> dict[str, Any]:
@@ -128,8 +137,8 @@ class CosimCell:
     style_model: str | None = None
 
 
-def run_cell(cell: CosimCell) -> tuple[list[dict[str, Any]], list[float], float]:
-    """Run one cell in this process; its encounter rows, step times [ms] and wall time [s]."""
+def run_cell(cell: CosimCell) -> tuple[list[dict[str, Any]], list[float], float, pd.DataFrame]:
+    """Run one cell in this process; its encounter rows, step times [ms], wall time [s] and series."""
     from mpcmerge.planning.registry import make_planner
     from mpcmerge.prediction.registry import cached_model, make_predictor
     from mpcmerge.style.persistence import load_model
@@ -156,7 +165,13 @@ def run_cell(cell: CosimCell) -> tuple[list[dict[str, Any]], list[float], float]
         cell.config, cell.planner, factory, predictor, Path(cell.workdir), style=style
     )
     rows = [encounter_row(e, cell.config, cell.planner, cell.predictor) for e in encounters if e.rows]
-    return rows, facts["step_ms"], float(facts["wall_s"])
+    series = pd.DataFrame(
+        [{"ads_id": int(e.ads_id), **r} for e in encounters for r in e.rows],
+        columns=["ads_id", "t_s", "s_m", "v_mps", "a_cmd_mps2", "state", "length_m"],
+    ).drop(columns="length_m")
+    series.insert(0, "predictor", cell.predictor)
+    series.insert(0, "planner", cell.planner)
+    return rows, facts["step_ms"], float(facts["wall_s"]), series
 
 
 def cosim_cells(
@@ -209,9 +224,13 @@ def cosim_to_folder(
     model: str | None = None,
     style_model: str | None = None,
     workers: int = 1,
+    figures: bool = True,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
-    """Run every cell and write ``metrics.json`` and ``encounters.parquet`` into ``out``.
+    """Run every cell and write its outputs into ``out``.
+
+    ``metrics.json``, ``encounters.parquet``, ``series.parquet`` (every step of every encounter)
+    and the figures (``figures/min_ttc.png``, ``figures/speed_profiles.png``).
 
     Cells run in ``workers`` processes (libsumo holds one simulation per process). Outputs are
     written to temporary files and renamed: a killed run leaves no file that looks complete.
@@ -229,7 +248,7 @@ def cosim_to_folder(
     work = out / ".work"
     cells, notes = cosim_cells(cfg, planners, predictors, work, model=model, style_model=style_model)
     t0 = time.perf_counter()
-    results: dict[int, tuple[list[dict[str, Any]], list[float], float]] = {}
+    results: dict[int, tuple[list[dict[str, Any]], list[float], float, pd.DataFrame]] = {}
     if workers == 1:
         for j, cell in enumerate(cells):
             results[j] = run_cell(cell)
@@ -245,8 +264,9 @@ def cosim_to_folder(
                     progress(n_done, len(cells))
     all_rows: list[dict[str, Any]] = []
     runs = []
+    series = pd.concat([results[j][3] for j in range(len(cells))], ignore_index=True)
     for j, cell in enumerate(cells):
-        rows, step_ms, wall = results[j]
+        rows, step_ms, wall, _ = results[j]
         if not rows:
             notes.append(f"{cell.planner}+{cell.predictor}: no encounter (raise --minutes)")
             continue
@@ -263,7 +283,76 @@ def cosim_to_folder(
         "notes": notes,
     }
     table = pd.DataFrame(all_rows)
+    write_parquet(series, out / "series.parquet")
     write_parquet(table, out / "encounters.parquet")
-    write_json(metrics, out / "metrics.json")
+    if figures and len(table):
+        plot_min_ttc(table, out / "figures" / "min_ttc.png")
+        plot_speed_profiles(table, series, out / "figures" / "speed_profiles.png")
+    write_json(metrics, out / "metrics.json")  # last: its presence means the run is complete
     shutil.rmtree(work, ignore_errors=True)
     return metrics, notes
+
+
+def _cell_label(planner: object, predictor: object) -> str:
+    return str(planner) if planner == "sumo" else f"{planner} + {predictor}"
+
+
+def plot_min_ttc(table: pd.DataFrame, path: Path, cap_s: float = 10.0) -> Path:
+    """Empirical distribution of the encounters' min TTC per cell (capped at ``cap_s``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mpcmerge.data.io import atomic_open
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for (planner, predictor), g in table.groupby(["planner", "predictor"], sort=False):
+        x = np.sort(np.minimum(g["min_ttc_s"].to_numpy(dtype=float), cap_s))
+        ax.step(x, np.arange(1, len(x) + 1) / len(x), where="post", label=_cell_label(planner, predictor))
+    ax.axvline(3.0, color="grey", lw=0.8, ls="--")
+    ax.set_xlabel(f"min TTC to vehicles ahead in the lane [s] (capped at {cap_s:g})")
+    ax.set_ylabel("share of encounters")
+    ax.set_title("Co-simulation: min TTC per encounter")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_speed_profiles(table: pd.DataFrame, series: pd.DataFrame, path: Path, n: int = 4) -> Path:
+    """The ADS's speed over its station in ``n`` encounters with a merge, one line per cell.
+
+    The encounters are those of SUMO's driver (else the first cell) with a merge, evenly spaced.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mpcmerge.data.io import atomic_open
+
+    base = table[table["planner"] == "sumo"] if (table["planner"] == "sumo").any() else table
+    base = base[base["n_merges"] > 0] if (base["n_merges"] > 0).any() else base
+    ids = base["ads_id"].to_numpy()
+    pick = ids[np.linspace(0, len(ids) - 1, min(n, len(ids))).round().astype(int)] if len(ids) else []
+    fig, axes = plt.subplots(1, max(len(pick), 1), figsize=(3.2 * max(len(pick), 1), 3.2), sharey=True)
+    axes = np.atleast_1d(axes)
+    for ax, ads in zip(axes, pick, strict=False):
+        for (planner, predictor), g in series[series["ads_id"] == ads].groupby(
+            ["planner", "predictor"], sort=False
+        ):
+            ax.plot(g["s_m"], g["v_mps"], lw=1.0, label=_cell_label(planner, predictor))
+        ax.set_title(f"ADS {ads}", fontsize=9)
+        ax.set_xlabel("s [m]")
+    axes[0].set_ylabel("speed [m/s]")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=110)
+    plt.close(fig)
+    return path

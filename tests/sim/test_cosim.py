@@ -87,6 +87,10 @@ def test_mpc_in_sumo_is_deterministic_and_complete(tmp_path):
     assert np.all(np.isfinite(a["mean_speed_mps"])) and set(a["end_reason"]) <= {"handed back", "run ended"}
     assert json.loads((tmp_path / "a" / "metrics.json").read_text())["seed"] == 42
     assert not (tmp_path / "a" / ".work").exists()
+    for name in ("series.parquet", "figures/min_ttc.png", "figures/speed_profiles.png"):
+        assert (tmp_path / "a" / name).stat().st_size > 0
+    series = pd.read_parquet(tmp_path / "a" / "series.parquet")
+    assert len(series) == int(round(a["duration_s"].sum() / cfg.step_s))
     other = cosim_to_folder(tmp_path / "c", dataclasses.replace(cfg, seed=7), ["mpc"], ["cv"])[0]
     assert other["runs"][0] != m2["runs"][0]  # another seed, other traffic
 
