@@ -90,7 +90,7 @@ def test_mpc_in_sumo_is_deterministic_and_complete(tmp_path):
     for name in ("series.parquet", "figures/min_ttc.png", "figures/speed_profiles.png"):
         assert (tmp_path / "a" / name).stat().st_size > 0
     series = pd.read_parquet(tmp_path / "a" / "series.parquet")
-    assert len(series) == int(round(a["duration_s"].sum() / cfg.step_s))
+    assert len(series) == round(a["duration_s"].sum() / cfg.step_s)
     other = cosim_to_folder(tmp_path / "c", dataclasses.replace(cfg, seed=7), ["mpc"], ["cv"])[0]
     assert other["runs"][0] != m2["runs"][0]  # another seed, other traffic
 
