@@ -130,46 +130,6 @@ def test_predict_from_a_history_equals_the_window_path(windows):
         pred.predict(hist, 4.0)
 
 
-def test_vehicles_outside_the_trained_lateral_range_get_constant_velocity(windows, tmp_path):
-    from mpcmerge.prediction import ConstantVelocityPredictor
-
-    train, val = windows
-    pred = tiny_fit(train, val, epochs=1)
-    anchors = train.inputs[:, -1, 1]
-    assert pred.lateral_domain_m == tuple(np.quantile(anchors, [0.025, 0.975]))
-    lo, hi = pred.lateral_domain_m
-    # a vehicle one lane left of everything the model saw, drifting right at 1 m/s
-    t = np.arange(0.0, 12.0, 1 / 30)
-    x = np.column_stack([20.0 * t, hi + 3.5 - 1.0 * t, np.full_like(t, 20.0), np.full_like(t, 20.0)])
-    inside = x.copy()
-    inside[:, 1] = 0.5 * (lo + hi)
-    out, ok = pred.predict_arrays_batch([(t, x), (t, inside)], 3.0)
-    cv = ConstantVelocityPredictor().predict_arrays(t, x, 3.0)
-    assert np.allclose(out.s_m, cv.s_m) and np.allclose(out.d_m, cv.d_m) and np.allclose(out.v_mps, cv.v_mps)
-    assert out.d_m[-1] < x[-1, 1] - 2.5  # it keeps moving right, as the history says
-    assert np.all(out.s_margin_m == 0) and out.quantile is None and out.extra["cv_fallback"].all()
-    assert "cv_fallback" not in ok.extra and ok.quantile == 0.95
-    single = pred.predict_arrays(t, x, 3.0)
-    assert np.array_equal(single.d_m, out.d_m)
-    from mpcmerge.prediction.models.core import StyleMixturePredictor
-
-    shifted = pred.with_window(pred.input_window_s)
-    shifted.lateral_domain_m = (lo + 1.0, hi + 1.0)
-    assert StyleMixturePredictor(pred, shifted).lateral_domain_m == (lo + 1.0, hi)  # both have seen
-    back = load_predictor(pred.save(tmp_path / "m.pt"))
-    assert back.lateral_domain_m == pred.lateral_domain_m
-    # a checkpoint written before the domain existed loads with none
-    ck = torch.load(tmp_path / "m.pt", weights_only=True)
-    del ck["lateral_domain_m"]
-    torch.save(ck, tmp_path / "old.pt")
-    old = load_predictor(tmp_path / "old.pt")
-    assert old.lateral_domain_m is None and "cv_fallback" not in old.predict_arrays(t, x, 3.0).extra
-    ck["lateral_domain_m"] = [1.0, float("nan")]
-    torch.save(ck, tmp_path / "bad.pt")
-    with pytest.raises(ModelFormatError, match="lateral_domain_m"):
-        load_predictor(tmp_path / "bad.pt")
-
-
 def test_checkpoint_round_trip(windows, tmp_path):
     train, val = windows
     for pred in (

@@ -171,15 +171,6 @@ class WindowPredictor(abc.ABC):
     """Whether :meth:`predict_states` reads the style probability."""
     default_p_aggressive: float | None = None
     """Style probability used when the caller gives none and the predictor needs one."""
-    lateral_domain_m: tuple[float, float] | None = None
-    """Range of the lateral offset ``d`` at the anchors of the windows it was trained on [m]
-    (``None``: any). A history whose current ``d`` lies outside it is forecast at constant velocity
-    instead, with zero margins and ``extra["cv_fallback"]`` (all true): a model trained on ramp merges has
-    never seen a vehicle in the lane left of the target lane and would extrapolate blindly there
-    (:meth:`predict_arrays` and the batch forms; :meth:`predict_states` is the bare model)."""
-    domain_fallback: WindowPredictor | None = None
-    """The predictor used outside :attr:`lateral_domain_m` (a learned model's: constant velocity);
-    without one the domain is not checked."""
 
     @abc.abstractmethod
     def predict_states(self, states: np.ndarray, p_aggressive: np.ndarray | None, n_steps: int) -> np.ndarray:
@@ -340,22 +331,13 @@ class WindowPredictor(abc.ABC):
         p_arr = None
         if self.uses_style:
             p_arr = np.array([0.5 if p is None else p for p in p_used], dtype=float)
-        outside = self.outside_domain(states[:, -1, 1])
-        future = np.empty((len(states), n_steps, 4))
-        if np.any(~outside):
-            inside = ~outside
-            future[inside] = self.predict_states(
-                states[inside], None if p_arr is None else p_arr[inside], n_steps
-            )
-        if np.any(outside):
-            assert self.domain_fallback is not None  # outside_domain is all False without one
-            future[outside] = self.domain_fallback.predict_states(states[outside], None, n_steps)
+        future = self.predict_states(states, p_arr, n_steps)  # (N, n_steps, 4)
         grid = self.step_s * np.arange(0, n_steps + 1)
         out = []
         for i in range(len(arrays)):
             path = np.concatenate([states[i, -1:], future[i]], axis=0)  # (n_steps + 1, 4)
             s, d, vs = (np.interp(tau, grid, path[:, j]) for j in range(3))
-            if self.margins is not None and not outside[i]:
+            if self.margins is not None:
                 sm, dm = self.margins.margins(tau, ps[i])  # style tables mixed by the caller's p
                 quant: float | None = self.margins.quantile
             else:
@@ -371,18 +353,9 @@ class WindowPredictor(abc.ABC):
                     predictor=self.name,
                     p_aggressive=p_used[i] if self.uses_style else ps[i],
                     quantile=quant,
-                    extra={"cv_fallback": np.ones(tau.shape, dtype=bool)} if outside[i] else {},
                 )
             )
         return out
-
-    def outside_domain(self, d_m: np.ndarray) -> np.ndarray:
-        """Which current lateral offsets lie outside :attr:`lateral_domain_m` (all ``False`` if none)."""
-        d = np.asarray(d_m, dtype=float)
-        if self.lateral_domain_m is None or self.domain_fallback is None:
-            return np.zeros(d.shape, dtype=bool)
-        lo, hi = self.lateral_domain_m
-        return (d < lo) | (d > hi)
 
 
 class StyleMixturePredictor(WindowPredictor):
@@ -420,11 +393,6 @@ class StyleMixturePredictor(WindowPredictor):
         self.max_horizon_s = min(horizons) if horizons else None
         self.uses_style = True
         self.default_p_aggressive = check_p_aggressive(prior_p_aggressive)
-        self.domain_fallback = normal.domain_fallback or aggressive.domain_fallback
-        domains = [m.lateral_domain_m for m in (normal, aggressive) if m.lateral_domain_m is not None]
-        self.lateral_domain_m = (
-            (max(lo for lo, _ in domains), min(hi for _, hi in domains)) if domains else None
-        )  # where both models have seen vehicles
         self.margins = None
         if normal.margins is not None and aggressive.margins is not None:
             mn, ma = normal.margins, aggressive.margins

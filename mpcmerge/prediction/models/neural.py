@@ -10,11 +10,7 @@ Checkpoint layout (a ``torch.save`` dict of plain values and tensors)::
 
     format = "mpcmerge-prediction-checkpoint", format_version = 1, kind = "transformer" | "lstm",
     mpcmerge_version, torch_version, name, model_config, dims, window_config, normalizer,
-    input_window_s, margins, style, default_p_aggressive, train_summary, lateral_domain_m,
-    state_dict
-
-``lateral_domain_m`` (``[lo, hi]``, the lateral offsets at the training windows' anchors) is absent
-in checkpoints written before it; they load with no domain (every vehicle forecast by the network).
+    input_window_s, margins, style, default_p_aggressive, train_summary, state_dict
 """
 
 from __future__ import annotations
@@ -43,7 +39,6 @@ from mpcmerge.prediction.features import (
 from mpcmerge.prediction.margins import MarginTable
 from mpcmerge.prediction.models.core import WindowPredictor
 from mpcmerge.prediction.models.fit import TrainResult, fit_model
-from mpcmerge.prediction.models.kinematic import ConstantVelocityPredictor
 from mpcmerge.prediction.models.lstm import LSTMEncoderDecoder
 from mpcmerge.prediction.models.transformer import TrajectoryTransformer
 from mpcmerge.prediction.windows import STYLE_CODES, WindowConfig, WindowSet
@@ -65,38 +60,6 @@ CHECKPOINT_FORMAT_VERSION = 1
 """Bumped whenever the checkpoint layout changes; other versions are refused."""
 
 _INFER_CHUNK = 1024
-
-
-DOMAIN_COVERAGE = 0.95
-"""Share of the training windows' anchors whose lateral offsets a learned model's domain spans."""
-
-
-def anchor_domain(windows: WindowSet, coverage: float = DOMAIN_COVERAGE) -> tuple[float, float]:
-    """The central ``coverage`` of the lateral offsets at the windows' anchors [m].
-
-    A learned model's :attr:`~mpcmerge.prediction.models.core.WindowPredictor.lateral_domain_m`:
-    where it has seen enough vehicles. Trained on ramp merges, it spans the ramp near the merge up
-    to the target lane (the tails are the upstream ramp and the few merges that go on into the
-    next lane within the window).
-    """
-    if not 0.0 < coverage <= 1.0:
-        raise ConfigError(f"the domain's coverage must lie in (0, 1], got {coverage!r}")
-    d = windows.inputs[:, -1, 1]
-    d = d[np.isfinite(d)]
-    if not len(d):
-        raise ConfigError("fit: no finite lateral offsets at the windows' anchors")
-    lo, hi = np.quantile(d, [0.5 * (1.0 - coverage), 0.5 * (1.0 + coverage)])
-    return float(lo), float(hi)
-
-
-def check_domain(domain: Sequence[float] | None) -> tuple[float, float] | None:
-    """``(lo, hi)`` with finite ``lo <= hi``, or ``None``."""
-    if domain is None:
-        return None
-    lo, hi = (float(v) for v in domain)
-    if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
-        raise ConfigError(f"lateral_domain_m must be finite (lo, hi) with lo <= hi, got {domain!r}")
-    return lo, hi
 
 
 def window_p(windows: WindowSet) -> np.ndarray:
@@ -160,7 +123,6 @@ class NeuralPredictor(WindowPredictor):
         style: str | None = None,
         default_p_aggressive: float | None = None,
         train_summary: Mapping[str, Any] | None = None,
-        lateral_domain_m: tuple[float, float] | None = None,
     ) -> None:
         if input_window_s not in window_config.window_choices_s:
             raise ConfigError(
@@ -182,8 +144,6 @@ class NeuralPredictor(WindowPredictor):
         self.window_steps = window_config.window_steps(input_window_s)
         self.max_horizon_s = window_config.horizon_s
         self.uses_style = "p" in normalizer.features
-        self.lateral_domain_m = check_domain(lateral_domain_m)
-        self.domain_fallback = ConstantVelocityPredictor(step_s=self.step_s, input_step_s=self.input_step_s)
 
     # -- construction -------------------------------------------------------------------------
 
@@ -214,7 +174,6 @@ class NeuralPredictor(WindowPredictor):
         margin_quantile: float = 0.95,
         selection_horizons_s: Sequence[float] = (1.0, 2.0, 3.0, 4.0, 5.0, 8.0, 10.0),
         name: str | None = None,
-        domain_coverage: float = DOMAIN_COVERAGE,
         progress: Callable[[int, int, dict[str, float]], None] | None = None,
     ) -> NeuralPredictor:
         """Train a predictor on ``train`` with early stopping on ``val``.
@@ -243,10 +202,6 @@ class NeuralPredictor(WindowPredictor):
             position RMSE at these horizons.
         name
             Report name (default: the kind, decoding and style).
-        domain_coverage
-            The model's :attr:`lateral_domain_m` spans this central share of the training
-            windows' anchor offsets (:func:`anchor_domain`); outside it, forecasts fall back to
-            constant velocity.
         progress
             Per-epoch callback (see :func:`~mpcmerge.prediction.models.fit.fit_model`).
 
@@ -320,7 +275,6 @@ class NeuralPredictor(WindowPredictor):
             name=name or cls.default_name(model_config, style, "p" in feats),
             style=style,
             default_p_aggressive=share if "p" in feats else None,
-            lateral_domain_m=anchor_domain(train, domain_coverage),
         )
         # choose the input window on validation, then fit the margins there
         scores: dict[str, float] = {}
@@ -352,7 +306,6 @@ class NeuralPredictor(WindowPredictor):
             "train_config": dataclasses.asdict(tcfg),
             "val_selection_score_by_window_m": scores,
             "val_selection_score_m": round(best_score, 6),
-            "lateral_domain_coverage": domain_coverage,
         }
         return pred
 
@@ -440,7 +393,6 @@ class NeuralPredictor(WindowPredictor):
             "style": self.style,
             "default_p_aggressive": self.default_p_aggressive,
             "train_summary": self.train_summary,
-            "lateral_domain_m": None if self.lateral_domain_m is None else list(self.lateral_domain_m),
             "state_dict": self.model.state_dict(),
         }
 
@@ -584,7 +536,6 @@ def load_predictor(path: str | Path) -> NeuralPredictor:
             style=ckpt["style"],
             default_p_aggressive=ckpt["default_p_aggressive"],
             train_summary=ckpt["train_summary"],
-            lateral_domain_m=ckpt.get("lateral_domain_m"),  # absent in checkpoints before it: none
         )
     except ModelFormatError as exc:
         raise ModelFormatError(f"{path}: {exc}") from exc
