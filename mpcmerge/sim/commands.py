@@ -218,7 +218,7 @@ def cmd_cosim(args: argparse.Namespace) -> int:
     from mpcmerge.sim.cosim_outputs import cosim_to_folder
 
     cfg = CosimConfig(seed=args.seed, minutes=args.minutes, ads_every_s=args.ads_every)
-    update, close = _progress("co-simulation (planner × predictor cells)", unit="cell")
+    update, close = _progress("co-simulation (simulated seconds, all cells)", unit="s")
     try:
         metrics, notes = cosim_to_folder(
             Path(args.out),

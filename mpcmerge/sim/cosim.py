@@ -95,10 +95,10 @@ class CosimConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"CosimConfig.{name} must be a finite number >= 0, got {v!r}")
-        if self.warmup_s >= self.minutes * 60.0:
+        if self.warmup_s + 60.0 >= self.minutes * 60.0:  # the last ADS departs a minute before the end
             raise ConfigError(
-                f"CosimConfig: the warm-up ({self.warmup_s} s) leaves no time of the {self.minutes} min "
-                "run for an ADS; raise --minutes"
+                f"CosimConfig: the warm-up ({self.warmup_s} s) and the last minute leave no time of the "
+                f"{self.minutes} min run for an ADS to depart; raise --minutes"
             )
         if round(self.step_s * 1000) != self.step_s * 1000:
             raise ConfigError(f"CosimConfig.step_s={self.step_s!r}: SUMO time is integer milliseconds")

@@ -137,8 +137,14 @@ class CosimCell:
     style_model: str | None = None
 
 
-def run_cell(cell: CosimCell) -> tuple[list[dict[str, Any]], list[float], float, pd.DataFrame]:
-    """Run one cell in this process; its encounter rows, step times [ms], wall time [s] and series."""
+def run_cell(
+    cell: CosimCell, progress: Any = None, index: int = 0
+) -> tuple[list[dict[str, Any]], list[float], float, pd.DataFrame]:
+    """Run one cell in this process; its encounter rows, step times [ms], wall time [s] and series.
+
+    ``progress``: a callable or a queue (it crosses process borders) that gets ``(index,
+    simulated_s)`` about once per simulated second.
+    """
     from mpcmerge.planning.registry import make_planner
     from mpcmerge.prediction.registry import cached_model, make_predictor
     from mpcmerge.style.persistence import load_model
@@ -161,8 +167,15 @@ def run_cell(cell: CosimCell) -> tuple[list[dict[str, Any]], list[float], float,
         def factory() -> Planner:
             return make_planner(cell.planner, dt_s=cell.config.step_s)
 
+    report = None
+    if progress is not None:
+        put = progress if callable(progress) else progress.put
+
+        def report(done_s: float, _total_s: float) -> None:
+            put((index, done_s))
+
     encounters, facts = run_cosim(
-        cell.config, cell.planner, factory, predictor, Path(cell.workdir), style=style
+        cell.config, cell.planner, factory, predictor, Path(cell.workdir), style=style, progress=report
     )
     rows = [encounter_row(e, cell.config, cell.planner, cell.predictor) for e in encounters if e.rows]
     series = pd.DataFrame(
@@ -232,7 +245,8 @@ def cosim_to_folder(
     ``metrics.json``, ``encounters.parquet``, ``series.parquet`` (every step of every encounter)
     and the figures (``figures/min_ttc.png``, ``figures/speed_profiles.png``).
 
-    Cells run in ``workers`` processes (libsumo holds one simulation per process). Outputs are
+    Cells run in ``workers`` processes (libsumo holds one simulation per process); ``progress`` gets
+    the simulated seconds done over all cells and their total. Outputs are
     written to temporary files and renamed: a killed run leaves no file that looks complete.
     Returns the metrics and the notes.
     """
@@ -249,19 +263,32 @@ def cosim_to_folder(
     cells, notes = cosim_cells(cfg, planners, predictors, work, model=model, style_model=style_model)
     t0 = time.perf_counter()
     results: dict[int, tuple[list[dict[str, Any]], list[float], float, pd.DataFrame]] = {}
+    total = round(len(cells) * cfg.minutes * 60.0)
+    done_s = [0.0] * len(cells)
+
+    def tick(item: tuple[int, float]) -> None:
+        done_s[item[0]] = item[1]
+        if progress is not None:
+            progress(int(sum(done_s)), total)
+
     if workers == 1:
         for j, cell in enumerate(cells):
-            results[j] = run_cell(cell)
-            if progress is not None:
-                progress(j + 1, len(cells))
+            results[j] = run_cell(cell, tick, j)
     else:
         ctx = mp.get_context("spawn")  # libsumo and torch are not fork-safe
-        with cf.ProcessPoolExecutor(max_workers=min(workers, len(cells)), mp_context=ctx) as pool:
-            futures = {pool.submit(run_cell, cell): j for j, cell in enumerate(cells)}
-            for n_done, fut in enumerate(cf.as_completed(futures), start=1):
-                results[futures[fut]] = fut.result()
-                if progress is not None:
-                    progress(n_done, len(cells))
+        with (
+            ctx.Manager() as manager,
+            cf.ProcessPoolExecutor(max_workers=min(workers, len(cells)), mp_context=ctx) as pool,
+        ):
+            queue = manager.Queue()
+            futures = {pool.submit(run_cell, cell, queue, j): j for j, cell in enumerate(cells)}
+            pending = set(futures)
+            while pending:
+                finished, pending = cf.wait(pending, timeout=1.0)
+                while not queue.empty():
+                    tick(queue.get())
+                for fut in finished:
+                    results[futures[fut]] = fut.result()
     all_rows: list[dict[str, Any]] = []
     runs = []
     series = pd.concat([results[j][3] for j in range(len(cells))], ignore_index=True)
