@@ -54,12 +54,13 @@ def encounter_row(enc: Encounter, cfg: CosimConfig, planner: str, predictor: str
     v_o = np.full((len(ids), n_t), np.nan)
     lane = np.zeros((len(ids), n_t), dtype=bool)
     lengths = np.zeros(len(ids))
+    width = cfg.scenario().lane_width_m
     for j, i in enumerate(ids):
         for k, s, d, v, length in enc.seen[i]:
             if k < n_t:
                 gap[j, k] = s - s_ego[k] - 0.5 * (length + ego_len)
                 v_o[j, k] = v
-                lane[j, k] = 0.0 <= d < cfg.scenario().lane_width_m
+                lane[j, k] = 0.0 <= d < width
         lengths[j] = enc.seen[i][-1][4]
     safety = scene_safety(gap, lane, v_ego, v_o, lengths + ego_len) if n_t else {"ttc_s": np.zeros(0)}
     ttc = safety["ttc_s"]
