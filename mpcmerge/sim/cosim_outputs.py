@@ -325,14 +325,26 @@ def _cell_label(planner: object, predictor: object) -> str:
     return str(planner) if planner == "sumo" else f"{planner} + {predictor}"
 
 
+def _save(fig: Any, path: Path) -> Path:
+    """Write a figure atomically as PNG and close it."""
+    import matplotlib.pyplot as plt
+
+    from mpcmerge.data.io import atomic_open
+
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_min_ttc(table: pd.DataFrame, path: Path, cap_s: float = 10.0) -> Path:
     """Empirical distribution of the encounters' min TTC per cell (capped at ``cap_s``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from mpcmerge.data.io import atomic_open
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for (planner, predictor), g in table.groupby(["planner", "predictor"], sort=False):
@@ -343,12 +355,7 @@ def plot_min_ttc(table: pd.DataFrame, path: Path, cap_s: float = 10.0) -> Path:
     ax.set_ylabel("share of encounters")
     ax.set_title("Co-simulation: min TTC per encounter")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_open(path, "wb") as fh:
-        fig.savefig(fh, format="png", dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_speed_profiles(table: pd.DataFrame, series: pd.DataFrame, path: Path, n: int = 4) -> Path:
@@ -360,8 +367,6 @@ def plot_speed_profiles(table: pd.DataFrame, series: pd.DataFrame, path: Path, n
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from mpcmerge.data.io import atomic_open
 
     base = table[table["planner"] == "sumo"] if (table["planner"] == "sumo").any() else table
     base = base[base["n_merges"] > 0] if (base["n_merges"] > 0).any() else base
@@ -378,9 +383,4 @@ def plot_speed_profiles(table: pd.DataFrame, series: pd.DataFrame, path: Path, n
         ax.set_xlabel("s [m]")
     axes[0].set_ylabel("speed [m/s]")
     axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_open(path, "wb") as fh:
-        fig.savefig(fh, format="png", dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
