@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from mpcmerge.data.sumo.runner import lane_table
+from mpcmerge.data.sumo.runner import lane_table, sumo_command
 from mpcmerge.data.sumo.scenario import ScenarioConfig, build_network, write_routes
 from mpcmerge.exceptions import ConfigError, SimulationError
 from mpcmerge.planning.base import Observation, Planner, SurroundingVehicle, VehicleState
@@ -204,24 +204,8 @@ def run_cosim(
     horizon = cfg.minutes * 60.0
     dt = cfg.step_s
     ad, bd = actuator_lag_model(dt, cfg.actuator_lag_s)
-    cmd = [
-        "sumo",
-        "--net-file", str(net),
-        "--route-files", str(routes),
-        "--step-length", f"{dt:.3f}",
-        "--lateral-resolution", f"{scen.lateral_resolution_m}",
-        "--seed", str(int(cfg.seed) % 2**31),
-        "--begin", "0",
-        "--end", f"{horizon:.3f}",
-        "--time-to-teleport", f"{scen.time_to_teleport_s}",
-        "--collision.action", "remove",
-        "--collision.check-junctions", "true",
-        "--collision.mingap-factor", "0",
-        "--no-step-log", "true",
-        "--log", str(workdir / "sumo.log"),
-        "--no-warnings", "true",
-        "--duration-log.disable", "true",
-    ]  # fmt: skip
+    # an overlap is a collision, not a gap below minGap: the ADS's commands bypass SUMO's checks
+    cmd = sumo_command(scen, net, routes, workdir, "--collision.mingap-factor", "0")
     own_vars = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_SPEED_LAT, tc.VAR_LANE_ID)
     hist: dict[int, list[tuple[float, float, float, float, float]]] = {}
     lengths: dict[int, float] = {}

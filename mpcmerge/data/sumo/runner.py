@@ -17,7 +17,7 @@ from mpcmerge.data.sumo.scenario import ScenarioConfig, build_network, write_rou
 from mpcmerge.exceptions import DataFormatError, SimulationError
 from mpcmerge.types import LaneRole, Population
 
-__all__ = ["SimulationResult", "lane_table", "simulate", "sumo_to_tracks"]
+__all__ = ["SimulationResult", "lane_table", "simulate", "sumo_command", "sumo_to_tracks"]
 
 logger = logging.getLogger(__name__)
 
@@ -139,6 +139,33 @@ def sumo_to_tracks(
     return validate_tracks(df, source=source), len(glitchy)
 
 
+def sumo_command(cfg: ScenarioConfig, net: Path, routes: Path, workdir: Path, *extra: str) -> list[str]:
+    """The libsumo command line of the scenario, ``extra`` options appended.
+
+    Its step, seed, length, teleport time and collision handling (colliding vehicles are removed),
+    the log and the statistics in ``workdir``.
+    """
+    return [
+        "sumo",
+        "--net-file", str(net),
+        "--route-files", str(routes),
+        "--step-length", f"{cfg.step_length_s:.3f}",
+        "--lateral-resolution", f"{cfg.lateral_resolution_m}",
+        "--seed", str(int(cfg.seed) % 2**31),
+        "--begin", "0",
+        "--end", f"{cfg.minutes * 60.0:.3f}",
+        "--time-to-teleport", f"{cfg.time_to_teleport_s}",
+        "--collision.action", "remove",
+        "--collision.check-junctions", "true",
+        "--no-step-log", "true",
+        "--log", str(workdir / "sumo.log"),
+        "--no-warnings", "true",
+        "--statistic-output", str(workdir / "statistics.xml"),
+        "--duration-log.disable", "true",
+        *extra,
+    ]  # fmt: skip
+
+
 def simulate(
     cfg: ScenarioConfig,
     workdir: Path,
@@ -182,24 +209,7 @@ def simulate(
     routes = workdir / "merge.rou.xml"
     populations = write_routes(cfg, routes)
     horizon = cfg.minutes * 60.0
-    cmd = [
-        "sumo",
-        "--net-file", str(net),
-        "--route-files", str(routes),
-        "--step-length", f"{cfg.step_length_s:.3f}",
-        "--lateral-resolution", f"{cfg.lateral_resolution_m}",
-        "--seed", str(int(cfg.seed) % 2**31),
-        "--begin", "0",
-        "--end", f"{horizon:.3f}",
-        "--time-to-teleport", f"{cfg.time_to_teleport_s}",
-        "--collision.action", "remove",
-        "--collision.check-junctions", "true",
-        "--no-step-log", "true",
-        "--log", str(workdir / "sumo.log"),
-        "--no-warnings", "true",
-        "--statistic-output", str(workdir / "statistics.xml"),
-        "--duration-log.disable", "true",
-    ]  # fmt: skip
+    cmd = sumo_command(cfg, net, routes, workdir)
     var_ids = (
         tc.VAR_POSITION,
         tc.VAR_ANGLE,
