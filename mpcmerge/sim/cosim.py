@@ -274,15 +274,13 @@ def run_cosim(
             for vid in list(ads_ids):
                 if vid in active or vid not in results:
                     continue
-                res = results[vid]
-                x, _ = _centre(res[tc.VAR_POSITION], res[tc.VAR_ANGLE], lengths[int(vid)])
+                _, x, _, _, v0 = hist[int(vid)][-1]  # this step's centre and speed
                 if x >= takeover_x:
                     ads_ids.discard(vid)
                     planner = make_planner() if make_planner is not None else None
                     if planner is not None:
                         planner.reset()
                         libsumo.vehicle.setSpeedMode(vid, _SPEED_MODE_OFF)
-                    v0 = res[tc.VAR_SPEED]
                     active[vid] = {
                         "enc": Encounter(ads_id=vid, t_start_s=t),
                         "planner": planner,
