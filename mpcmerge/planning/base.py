@@ -15,6 +15,7 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import Prediction
 
 __all__ = [
+    "DEFAULT_WIDTH_M",
     "DrivingState",
     "Observation",
     "PlanResult",
@@ -66,6 +67,10 @@ class VehicleState:
                 raise ConfigError(f"VehicleState.{name} must be finite, got {value!r}")
 
 
+DEFAULT_WIDTH_M = 1.8
+"""Width of a perceived vehicle whose width is not known [m] (a passenger car)."""
+
+
 @dataclass(frozen=True)
 class SurroundingVehicle:
     """A vehicle the ADS perceives: a merging HDV, a leader, a follower or any other vehicle."""
@@ -80,6 +85,15 @@ class SurroundingVehicle:
     """Its length [m]."""
     in_ego_lane: bool
     """Whether its centre is in the ADS's lane (for a merging vehicle: the merge happened)."""
+    width_m: float = 1.8  # DEFAULT_WIDTH_M
+    """Its width [m]. A vehicle whose centre lies left of the ADS's lane but whose body reaches
+    into it counts as in the lane (docs/planning.md, "Scenes"); :data:`DEFAULT_WIDTH_M` (a
+    passenger car) unless the sensor or the data tell."""
+
+    def __post_init__(self) -> None:
+        w = self.width_m
+        if not (math.isfinite(w) and w >= 0.0):
+            raise ConfigError(f"SurroundingVehicle.width_m must be finite and >= 0, got {w!r}")
 
 
 @dataclass(frozen=True)

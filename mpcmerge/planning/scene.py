@@ -4,10 +4,14 @@ Both planners plan against a *scene* (docs/planning.md, "Scenes"):
 
 * **Roles.** A vehicle whose centre is in the ADS's lane is a **leader** unless it is wholly
   behind the ADS (gap below −(L + L_ADS)); the nearest such vehicle behind is the **follower**
-  (rear-end risk, no headway row). A vehicle outside the lane with a forecast that enters the lane
-  band within t_p, not wholly behind the ADS at that time, is a **merger**. Every other vehicle
-  (other lanes, further followers, vehicles without a forecast that are not in the lane) is
-  **other**: perceived, kept for the metrics, not planned against.
+  (rear-end risk, no headway row). So is a vehicle whose centre lies left of the lane but whose
+  body reaches into it (centre below the left boundary plus half its width): a vehicle on the
+  lane line, changing lanes into or out of the ADS's lane, is in the way now, whatever its
+  forecast (:func:`occupies_lane`). The merge boundary on the right keeps the paper's rule: a
+  ramp vehicle counts from its centre's crossing. A vehicle outside the lane with a forecast that
+  enters the lane band within t_p, not wholly behind the ADS at that time, is a **merger**. Every
+  other vehicle (other lanes, further followers, vehicles without a forecast that are not in the
+  lane) is **other**: perceived, kept for the metrics, not planned against.
 * **States.** The four-state decision (:func:`~mpcmerge.planning.situation.assess_vehicle`) runs
   for each leader and merger with that vehicle's own previous state (AIA's hysteresis). The
   scene's state is the most severe, RTA > AIA > FOLLOW > CRUISE; the vehicle that has it is the
@@ -24,7 +28,7 @@ Both planners plan against a *scene* (docs/planning.md, "Scenes"):
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
@@ -43,6 +47,7 @@ __all__ = [
     "SceneVehicle",
     "assess_scene",
     "future_on",
+    "occupies_lane",
     "predictions_by_id",
 ]
 
@@ -134,6 +139,21 @@ class Scene:
     def active(self) -> tuple[SceneVehicle, ...]:
         """The relevant vehicles the plan reacts to: those whose own state is not CRUISE."""
         return tuple(sv for sv in self.relevant if sv.situation.state is not DrivingState.CRUISE)
+
+
+def occupies_lane(observation: Observation, vehicle: SurroundingVehicle) -> bool:
+    """Whether a perceived vehicle is in the ADS's lane for the planner.
+
+    Its centre is in the lane (``in_ego_lane``), or its centre lies left of the lane
+    (``d ≥ lane_left_boundary_d_m``) and its body reaches into it (``d − width/2 <`` the left
+    boundary). The right boundary is the merge boundary: there a vehicle counts from its centre's
+    crossing, the paper's lane-change point, and before it through its forecast (a merger).
+    """
+    if vehicle.in_ego_lane:
+        return True
+    left = observation.lane_left_boundary_d_m
+    d = vehicle.d_m
+    return left <= d < left + 0.5 * vehicle.width_m
 
 
 def predictions_by_id(observation: Observation, predictions: Predictions) -> dict[int, Prediction]:
@@ -275,9 +295,12 @@ def assess_scene(
     follower: SurroundingVehicle | None = None
     follower_gap = -float("inf")
     outside: list[tuple[int, SurroundingVehicle, Prediction]] = []  # (position, vehicle, forecast)
-    for pos, vehicle in enumerate(observation.others):
+    for pos, perceived in enumerate(observation.others):
+        vehicle = perceived
         vid = vehicle.vehicle_id
         pred = predictions.get(vid)
+        if not vehicle.in_ego_lane and occupies_lane(observation, vehicle):
+            vehicle = replace(vehicle, in_ego_lane=True)  # on the lane line: in the way now
         if vehicle.in_ego_lane:
             gap = gap_m(vehicle.state.s_m, ego.s_m, vehicle.length_m, observation.ego_length_m)
             if gap <= -(vehicle.length_m + observation.ego_length_m):  # wholly behind in the lane

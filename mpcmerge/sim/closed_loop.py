@@ -11,7 +11,14 @@ import pandas as pd
 
 from mpcmerge.data.events import MergeEvent
 from mpcmerge.exceptions import ConfigError
-from mpcmerge.planning.base import Observation, Planner, PlanStatus, SurroundingVehicle, VehicleState
+from mpcmerge.planning.base import (
+    DEFAULT_WIDTH_M,
+    Observation,
+    Planner,
+    PlanStatus,
+    SurroundingVehicle,
+    VehicleState,
+)
 from mpcmerge.planning.model import actuator_lag_model
 from mpcmerge.prediction.base import Prediction, Predictor
 from mpcmerge.sim.metrics import rms_jerk_mps3, scene_safety, tet_s, tit_s2
@@ -325,6 +332,9 @@ def run_episode(
     hdv_id = int(traffic.ids[0])
     hdv_s, hdv_v, hdv_d = traffic.s_m[0], traffic.v_mps[0], traffic.d_m[0]
     lengths = traffic.length_m
+    widths = np.full(len(lengths), DEFAULT_WIDTH_M)
+    if traffic.width_m is not None:
+        widths = np.where(np.isfinite(traffic.width_m), traffic.width_m, DEFAULT_WIDTH_M)
     half_ego = 0.5 * cfg.ego_length_m
     left = traffic.left_d_m
     rows: list[dict[str, Any]] = []
@@ -345,6 +355,7 @@ def run_episode(
                 d_m=float(d_col[i]),
                 length_m=float(lengths[i]),
                 in_ego_lane=bool(lane[i]),
+                width_m=float(widths[i]),
             )
             for i in idx
         )

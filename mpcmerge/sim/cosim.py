@@ -209,6 +209,7 @@ def run_cosim(
     own_vars = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_SPEED_LAT, tc.VAR_LANE_ID)
     hist: dict[int, list[tuple[float, float, float, float, float]]] = {}
     lengths: dict[int, float] = {}
+    widths: dict[int, float] = {}
     a_points: dict[int, tuple[float, float]] = {}  # vehicle -> (t_A, d_A)
     from_ramp: set[int] = set()
     estimators: dict[int, list[Any]] = {}
@@ -228,6 +229,7 @@ def run_cosim(
             for vid in libsumo.simulation.getDepartedIDList():
                 libsumo.vehicle.subscribe(vid, own_vars)
                 lengths[int(vid)] = libsumo.vehicle.getLength(vid)
+                widths[int(vid)] = libsumo.vehicle.getWidth(vid)
                 if vid in ads_ids:
                     libsumo.vehicle.setLaneChangeMode(vid, _LANE_CHANGE_OFF)
             if gone is not None:  # this step's subscription results are lost: only end its encounter
@@ -312,8 +314,8 @@ def run_cosim(
                 if not reason:
                     try:
                         reason = _encounter_step(
-                            libsumo, vid, st, results, hist, lengths, lane_role, from_ramp, estimators,
-                            predictor, t, k, cfg, width, handback_x, ad, bd, step_ms,
+                            libsumo, vid, st, results, hist, lengths, widths, lane_role, from_ramp,
+                            estimators, predictor, t, k, cfg, width, handback_x, ad, bd, step_ms,
                         )  # fmt: skip
                     except libsumo.TraCIException as exc:
                         reason = f"libsumo: {exc}"
@@ -390,6 +392,7 @@ def _encounter_step(
     results: dict[str, Any],
     hist: dict[int, list[tuple[float, float, float, float, float]]],
     lengths: dict[int, float],
+    widths: dict[int, float],
     lane_role: dict[int, LaneRole],
     from_ramp: set[int],
     estimators: dict[int, list[Any]],
@@ -428,6 +431,7 @@ def _encounter_step(
                 d_m=d,
                 length_m=lengths[i],
                 in_ego_lane=in_lane,
+                width_m=widths[i],
             )
         )
         enc.seen.setdefault(i, []).append((st["k"], s, d, v, lengths[i]))

@@ -86,6 +86,8 @@ class Traffic:
     """History tables of the vehicles (for predictors without an array path), filled on demand."""
     source: pd.DataFrame | None = field(default=None, repr=False)
     """Where :attr:`frames` come from: a track table with the vehicles' rows."""
+    width_m: np.ndarray | None = None
+    """Widths ``(n,)`` [m] (``None``: unknown, the planner's default width)."""
 
     @property
     def lane_width_m(self) -> float:
@@ -181,6 +183,8 @@ class TrafficIndex:
     """Vehicles with a merge event: id → (t_A, d at A, boundary)."""
     tracks: pd.DataFrame = field(repr=False)
     """The track table (for history tables of predictors without an array path)."""
+    width_m: dict[int, float] = field(default_factory=dict, repr=False)
+    """Each vehicle's width [m] (from the tracks' ``width_m``; a vehicle without one is unknown)."""
 
     @classmethod
     def from_tracks(cls, tracks: pd.DataFrame, events: pd.DataFrame | None = None) -> TrafficIndex:
@@ -195,10 +199,17 @@ class TrafficIndex:
                 "s_max": g["s_m"].max(),
             }
         )
-        first = g["length_m"].first()
-        lengths = dict(
-            zip(first.index.to_numpy().tolist(), first.to_numpy(dtype=float).tolist(), strict=True)
-        )
+        cols = ["length_m"] + (["width_m"] if "width_m" in tracks.columns else [])
+        first = g[cols].first()
+        keys = first.index.to_numpy().tolist()
+        lengths = dict(zip(keys, first["length_m"].to_numpy(dtype=float).tolist(), strict=True))
+        widths: dict[int, float] = {}
+        if "width_m" in first.columns:
+            widths = {
+                k: w
+                for k, w in zip(keys, first["width_m"].to_numpy(dtype=float).tolist(), strict=True)
+                if math.isfinite(w) and w > 0
+            }
         main = tracks[tracks["lane_role"] == LaneRole.MAINLINE.value]
         med = main.groupby("lane")["d_m"].median()
         centres = dict(zip(med.index.to_numpy().tolist(), med.to_numpy(dtype=float).tolist(), strict=True))
@@ -212,6 +223,7 @@ class TrafficIndex:
         return cls(
             series=series,
             length_m=lengths,
+            width_m=widths,
             span=span,
             lane_centre_d_m=centres,
             merge_points=points,
@@ -310,4 +322,5 @@ def recorded_traffic(
         removed_ids=tuple(removed),
         merge_points=points,
         source=index.tracks,
+        width_m=np.array([index.width_m.get(v, math.nan) for v in kept]),
     )

@@ -18,6 +18,7 @@ from mpcmerge.planning.scene import (
     Role,
     assess_scene,
     future_on,
+    occupies_lane,
     predictions_by_id,
 )
 from mpcmerge.prediction.base import Prediction
@@ -172,6 +173,28 @@ def test_roles_in_the_lane_band():
     # without the left boundary (the two-body default) vehicle 4 would count as entering at once
     wide = Observation(t_s=0.0, ego=obs.ego, others=obs.others, ego_length_m=L)
     assert assess_scene(wide, predictions_by_id(wide, preds), P, {}).roles[4] == Role.MERGER
+
+
+def test_a_vehicle_on_the_left_lane_line_is_a_leader_by_its_body():
+    # centre 0.2 m left of the lane, body (1.8 m wide) 0.7 m into it: in the way now
+    on_line = car(1, 12.0, 9.0, d=3.70, in_lane=False)
+    clear = car(2, 30.0, 9.0, d=4.45, in_lane=False)  # body's right edge 0.05 m left of the line
+    narrow = car(3, 50.0, 9.0, d=3.70, in_lane=False)
+    narrow = SurroundingVehicle(3, narrow.state, d_m=3.70, length_m=L, in_ego_lane=False, width_m=0.3)
+    ramp_side = car(4, 12.0, 9.0, d=-0.2, in_lane=False)  # merge boundary: the centre counts
+    obs = scene_obs(on_line, clear, narrow, ramp_side)
+    assert [occupies_lane(obs, o) for o in obs.others] == [True, False, False, False]
+    scene = assess_scene(obs, {}, P, {})
+    assert scene.roles == {1: Role.LEADER, 2: Role.OTHER, 3: Role.OTHER, 4: Role.OTHER}
+    assert scene.state is DrivingState.RTA and scene.critical_id == 1  # gap 7.4 m at 14 m/s
+    res = MPCPlanner().plan(obs, None)
+    assert res.state is DrivingState.RTA and res.critical_vehicle_id == 1
+    assert RuleBasedPlanner().plan(obs, None).critical_vehicle_id == 1
+    # without a left boundary (the two-body replay) nothing changes
+    wide = Observation(t_s=0.0, ego=obs.ego, others=obs.others, ego_length_m=L)
+    assert not any(occupies_lane(wide, o) for o in wide.others)
+    with pytest.raises(ConfigError, match="width_m"):
+        SurroundingVehicle(5, VehicleState(0.0, 1.0), d_m=0.0, length_m=L, in_ego_lane=True, width_m=-1.0)
 
 
 def test_scene_state_is_the_most_severe():

@@ -70,6 +70,9 @@ def test_the_vehicle_the_ads_replaces_is_removed_and_the_lane_is_found(data_dir)
     assert traffic.left_d_m == pytest.approx(LANE_W)  # right boundary 0 + 2 x the lane-1 centre 1.75
     assert traffic.recorded and traffic.sensor_range_m == 150.0
     assert 1 in traffic.merge_points  # the HDV's point A, for the online style estimate
+    widths = dict(zip(traffic.ids.tolist(), traffic.width_m.tolist(), strict=True))
+    tracks = load_dataset(data_dir).tracks.groupby("vehicle_id")["width_m"].first()
+    assert widths == {v: pytest.approx(tracks[v]) for v in widths}  # the planner sees each body
     with pytest.raises(ConfigError, match="sensor_range_m"):
         TrafficConfig(sensor_range_m=0.0)
 
