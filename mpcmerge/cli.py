@@ -133,6 +133,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         plan_events=None if args.events == 0 else args.events,
         workers=args.workers,
         force=args.force,
+        cosim_minutes=None if args.cosim_minutes == 0 else args.cosim_minutes,
     )
     run_demo(cfg)
     return 0
@@ -292,6 +293,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--events", type=int, default=60, help="closed-loop events, evenly spaced by id (default 60; 0: all)"
     )
     demo.add_argument("--workers", type=int, default=2, help="closed-loop processes (default 2)")
+    demo.add_argument(
+        "--cosim-minutes",
+        type=float,
+        default=5.0,
+        help="simulated minutes of each co-simulation cell (default 5, warm-up included; 0: skip)",
+    )
     demo.add_argument("--force", action="store_true", help="redo every stage, ignoring the cache")
     demo.set_defaults(func=_cmd_demo)
     return parser

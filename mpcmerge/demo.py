@@ -15,7 +15,10 @@ Stages, each into its own folder under ``--out`` (default ``runs/demo``):
 6. ``traffic``: the same planners and predictors (and constant velocity) in recorded traffic,
    every recorded vehicle within 150 m replayed, on :attr:`DemoConfig.traffic_events` events
    (``mpcmerge plan evaluate --traffic recorded``);
-7. ``report.md`` and ``report.html``: the tables and figures of all stages.
+7. ``cosim``: the ADS inside SUMO among reactive drivers, :attr:`DemoConfig.cosim_minutes`
+   simulated minutes per cell, SUMO's own driver and the rule and MPC planners with no
+   prediction, constant velocity and the demo transformer (``mpcmerge cosim``);
+8. ``report.md`` and ``report.html``: the tables and figures of all stages.
 
 A stage is skipped when its folder holds a ``demo_stage.json`` for the same key: the hash of its
 configuration and of the keys of the stages it reads. The file is written last, after every output
@@ -39,9 +42,9 @@ from typing import Any
 from mpcmerge import __version__
 from mpcmerge.data.io import atomic_open, cache_key, file_sha256, write_json
 
-__all__ = ["STAGES", "DemoConfig", "run_demo", "traffic_table"]
+__all__ = ["STAGES", "DemoConfig", "cosim_table", "run_demo", "traffic_table"]
 
-STAGES = ("data", "style", "models", "prediction", "planning", "traffic")
+STAGES = ("data", "style", "models", "prediction", "planning", "traffic", "cosim")
 """The demo's stages, in order (the report is always rebuilt)."""
 STAGE_FILE = "demo_stage.json"
 
@@ -72,6 +75,9 @@ class DemoConfig:
     """Redo every stage."""
     sim_minutes: float | None = None
     """Simulated minutes of the SUMO scenario (``None``: the embedded default's 22)."""
+    cosim_minutes: float | None = 5.0
+    """Simulated minutes of each co-simulation cell, warm-up of 2 minutes included (``None``:
+    no co-simulation stage)."""
 
 
 def _stage_key(folder: Path) -> str | None:
@@ -257,7 +263,31 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 
         _run_stage(name, folders[name], key, cfg.force, grid, walls)
 
-    # 7. the report
+    # 7. the ADS inside SUMO
+    if cfg.cosim_minutes is not None:
+        from mpcmerge.sim.cosim import CosimConfig
+        from mpcmerge.sim.cosim_outputs import cosim_to_folder
+
+        cosim_cfg = CosimConfig(minutes=cfg.cosim_minutes)
+        cosim_key = cache_key("cosim", models_key, style_key, dataclasses.asdict(cosim_cfg))
+
+        def cosim() -> None:
+            update, close = _progress("co-simulation (simulated seconds, all cells)", "s")
+            try:
+                cosim_to_folder(
+                    folders["cosim"],
+                    cosim_cfg,
+                    model=str(folders["models"]),
+                    style_model=str(folders["style"] / "classifier_clusters.json"),
+                    workers=cfg.workers,
+                    progress=update,
+                )
+            finally:
+                close()
+
+        _run_stage("cosim", folders["cosim"], cosim_key, cfg.force, cosim, walls)
+
+    # 8. the report
     walls["total"] = round(time.perf_counter() - t_start, 1)
     text = report_markdown(out, data_summary, walls)
     with atomic_open(out / "report.md", "w") as fh:
@@ -325,6 +355,14 @@ def _summary_lines(out: Path, data_summary: dict[str, Any]) -> list[str]:
                 f"  recorded traffic {run['planner']}+{run['predictor']}: {run['n_episodes']} episodes, "
                 f"{run['collisions_at_fault']} at fault, {run['collisions_not_at_fault']} not at fault, "
                 f"{run['n_vehicles_seen']:.1f} vehicles seen per episode"
+            )
+    cosim = out / "cosim" / "metrics.json"
+    if cosim.exists():
+        for run in _load(cosim)["runs"]:
+            lines.append(
+                f"  inside SUMO {run['planner']}+{run['predictor']}: {run['n_encounters']} encounters "
+                f"({run['n_encounters_with_merge']} with a merge), {run['collisions_at_fault']} at fault, "
+                f"{run['collisions'] - run['collisions_at_fault']} not at fault"
             )
     return lines
 
@@ -420,6 +458,12 @@ def report_markdown(out: Path, data_summary: dict[str, Any], walls: dict[str, An
     traffic = out / "traffic" / "metrics.json"
     if traffic.exists():
         lines += ["", *traffic_table(_load(traffic))]
+    cosim = out / "cosim" / "metrics.json"
+    if cosim.exists():
+        lines += ["", *cosim_table(_load(cosim))]
+        for fig in ("min_ttc", "speed_profiles"):
+            if (out / "cosim" / "figures" / f"{fig}.png").exists():
+                lines += ["", f"![{fig}](cosim/figures/{fig}.png)"]
     lines += ["", "Full grids and the paper's tables beside ours: docs/planning.md, docs/prediction.md.", ""]
     return "\n".join(lines)
 
@@ -449,6 +493,38 @@ def traffic_table(metrics: dict[str, Any]) -> list[str]:
             f"| {_f(r['min_ttc_s']['p10'])} / {_f(r['min_ttc_s']['median'])} | {_f(r['rear_ttc_s']['p10'])} "
             f"| {_f(r['tet_s']['mean'], 3)} | {_f(r['max_decel_mps2']['p95'])} | {r['fallbacks']} |"
         )
+    return lines
+
+
+def cosim_table(metrics: dict[str, Any]) -> list[str]:
+    """The co-simulation section of the report: one row per planner + predictor."""
+    cfg = metrics["config"]
+    lines = [
+        "## Closed loop inside SUMO (reactive traffic)",
+        "",
+        f"Seed {metrics['seed']}, {metrics['minutes']:g} simulated minutes per cell, an ADS every "
+        f"{cfg['ads_every_s']:g} s after a {cfg['warmup_s']:g} s warm-up; SUMO's drivers react to the "
+        "ADS. `sumo` is SUMO's own driver in the same seats. An encounter is one ADS's passage of "
+        "the merge; *with a merge*: a ramp vehicle entered the target lane within "
+        f"{cfg['merge_radius_m']:g} m of it. At fault: the ADS ran into the vehicle ahead.",
+        "",
+        "| planner + predictor | encounters (with a merge) | collisions (at fault) "
+        "| min TTC p10 / median [s] | TET mean [s] | max decel p95 [m/s²] | RMS jerk mean [m/s³] "
+        "| merges ahead | step median / p99 [ms] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in metrics["runs"]:
+        ttc, step = r["min_ttc_s"], r["step_ms"]
+        steps = "–" if step["median"] is None else f"{_f(step['median'], 2)} / {_f(step['p99'], 1)}"
+        enc = f"{r['n_encounters']} ({r['n_encounters_with_merge']})"
+        lines.append(
+            f"| {r['planner']} + {r['predictor']} | {enc} | {r['collisions']} ({r['collisions_at_fault']}) "
+            f"| {_f(ttc['p10'])} / {_f(ttc['median'])} | {_f(r['tet_s']['mean'])} "
+            f"| {_f(r['max_decel_mps2']['p95'])} | {_f(r['rms_jerk_mps3']['mean'])} "
+            f"| {_f(r['merges_ahead_share'])} | {steps} |"
+        )
+    for note in metrics.get("notes", []):
+        lines += ["", f"Note: {note}."]
     return lines
 
 

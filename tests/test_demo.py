@@ -50,11 +50,13 @@ def test_the_demo_end_to_end_on_a_short_simulation(tmp_path):
         plan_events=4,
         traffic_events=2,
         workers=1,
+        cosim_minutes=3.5,
     )
     first = run_demo(cfg)
     report = (tmp_path / "demo" / "report.md").read_text()
     assert "## Closed loop" in report and "transformer" in report
     assert "## Closed loop in recorded traffic" in report
+    assert "## Closed loop inside SUMO (reactive traffic)" in report and "| mpc + transformer |" in report
     assert (tmp_path / "demo" / "report.html").read_text().startswith("<!DOCTYPE html>")
     again = run_demo(cfg)
     assert all(str(v).startswith("cached") for k, v in again["walls"].items() if k != "total")
@@ -90,4 +92,18 @@ def test_the_command_line_and_the_library_have_the_same_defaults():
         default.max_time_s,
         default.random_state,
         default.C,
+    )
+
+
+def test_the_demo_command_has_the_library_defaults():
+    from mpcmerge.cli import build_parser
+    from mpcmerge.demo import DemoConfig
+
+    args = build_parser().parse_args(["demo"])
+    default = DemoConfig()
+    assert (args.out, args.events, args.workers, args.cosim_minutes) == (
+        default.out,
+        default.plan_events,
+        default.workers,
+        default.cosim_minutes,
     )

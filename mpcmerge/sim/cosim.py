@@ -39,7 +39,7 @@ import numpy as np
 
 from mpcmerge.data.sumo.runner import lane_table, sumo_command
 from mpcmerge.data.sumo.scenario import ScenarioConfig, build_network, write_routes
-from mpcmerge.exceptions import ConfigError, SimulationError
+from mpcmerge.exceptions import ConfigError, MpcMergeError, SimulationError
 from mpcmerge.planning.base import Observation, Planner, SurroundingVehicle, VehicleState
 from mpcmerge.planning.model import actuator_lag_model
 from mpcmerge.prediction.base import Prediction, Predictor
@@ -332,8 +332,8 @@ def run_cosim(
             k += 1
             if t + dt >= horizon - 1e-9:
                 break
-    except SimulationError:
-        raise
+    except MpcMergeError:
+        raise  # ours (a bad forecast input, a planner error): its own message, not SUMO's
     except Exception as exc:
         raise SimulationError(
             f"SUMO failed during the co-simulation: {exc}; see {workdir / 'sumo.log'}"

@@ -8,6 +8,7 @@ the cells of ``mpcmerge cosim`` in parallel processes.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -188,6 +189,22 @@ def run_cell(
     return rows, facts["step_ms"], float(facts["wall_s"]), series
 
 
+def _check_model_horizon(model: str, planners: Sequence[str], step_s: float) -> None:
+    """A clear error before SUMO starts if the model cannot forecast as far as a planner looks."""
+    from mpcmerge.planning.registry import make_planner
+    from mpcmerge.prediction.registry import cached_model
+    from mpcmerge.sim.closed_loop import _prediction_horizon_s
+
+    reach = getattr(cached_model(model), "max_horizon_s", math.inf)
+    for name in dict.fromkeys(planners):
+        need = _prediction_horizon_s(make_planner(name, dt_s=step_s), step_s)
+        if need > reach + 1e-9:
+            raise ConfigError(
+                f"--model {model}: it forecasts {reach:g} s ahead, the {name} planner looks {need:g} s "
+                "ahead; train it with `mpcmerge predict train --horizon-s` of at least that"
+            )
+
+
 def cosim_cells(
     cfg: CosimConfig,
     planners: Sequence[str],
@@ -219,6 +236,8 @@ def cosim_cells(
             find_checkpoint(model)  # a clear error before SUMO starts
     if style_model is not None and not Path(style_model).is_file():
         raise ConfigError(f"--style-model {style_model}: file does not exist")
+    if "transformer" in preds and model is not None:
+        _check_model_horizon(model, [p for p in planners if p != "sumo"], cfg.step_s)
     cells: list[CosimCell] = []
     for planner in dict.fromkeys(planners):
         for pred in ["none"] if planner == "sumo" else preds:

@@ -141,3 +141,45 @@ def test_a_vehicle_that_vanishes_ends_its_encounter_and_the_run_goes_on(tmp_path
     assert [e.ads_id for e in gone] == _Vanishing.removed
     assert "not known" in gone[0].end_reason  # the command for it failed: that encounter ends
     assert sum(e.end_reason == "handed back" for e in encounters) >= 3  # the others went on
+
+
+def test_the_transformer_drives_in_sumo_and_the_demo_reports_it(tmp_path):
+    # the demo's cosim stage: a trained model and the style classifier's path, then its report table
+    from mpcmerge.cli import main
+    from mpcmerge.demo import cosim_table
+    from mpcmerge.sim.cosim_outputs import cosim_to_folder
+    from tests.prediction import TINY_TRANSFORMER, TINY_WINDOWS, synthetic_folder
+
+    data = synthetic_folder(tmp_path / "data", n_events=10)
+    cfg_file = tmp_path / "cfg.json"
+    cfg_file.write_text(
+        json.dumps(
+            {
+                "windows": {**TINY_WINDOWS, "window_choices_s": [1.0, 2.0]},
+                "transformer": TINY_TRANSFORMER,
+                "train": {"max_epochs": 1, "batch_size": 64, "max_train_windows": None},
+                "decoding_modes": ["direct"],
+                "per_style": False,
+                "train_lstm": False,
+                "selection_horizons_s": [1.0, 3.0],
+            }
+        )
+    )
+    short, models = tmp_path / "short", tmp_path / "models"
+    argv = ["predict", "train", "--data", str(data), "--config", str(cfg_file), "--quiet", "--out"]
+    assert main([*argv, str(short)]) == 0  # forecasts 3 s ahead
+    with pytest.raises(ConfigError, match="forecasts 3 s ahead, the mpc planner looks 10 s ahead"):
+        cosim_cells(CosimConfig(**TINY), ["mpc"], ["transformer"], tmp_path, model=str(short))
+    assert main([*argv, str(models), "--horizon-s", "10"]) == 0
+    metrics, notes = cosim_to_folder(
+        tmp_path / "cosim", CosimConfig(**TINY), ["sumo", "mpc"], ["transformer"], model=str(models)
+    )
+    assert notes == []
+    runs = {(r["planner"], r["predictor"]): r for r in metrics["runs"]}
+    assert set(runs) == {("sumo", "none"), ("mpc", "transformer")}
+    r = runs[("mpc", "transformer")]
+    assert r["n_encounters"] >= 5 and r["step_ms"]["median"] > 0
+    table = cosim_table(metrics)
+    assert table[0] == "## Closed loop inside SUMO (reactive traffic)"
+    rows = [ln for ln in table if ln.startswith("| mpc + transformer") or ln.startswith("| sumo + none")]
+    assert len(rows) == 2 and rows[0].endswith("| – |")  # SUMO's driver has no step time of ours
