@@ -1,3 +1,4 @@
+import dataclasses
 import importlib.util
 import json
 import sys
@@ -320,3 +321,84 @@ def test_prediction_interval_reaches_the_workers_and_guards_the_folder(data_dir,
     assert (res.rows["prediction_model_share"] < 0.6).all()
     with pytest.raises(ConfigError, match="prediction_interval_s"):  # the folder holds the 0.5 s rows
         run_sweep(_spec(data_dir, planners=("mpc",), params={}), tmp_path / "slow")
+
+
+# -- co-simulation cells ----------------------------------------------------------------------------
+
+
+COSIM = {
+    "seeds": (42, 7),
+    "planners": ("sumo", "mpc"),
+    "predictors": ("none",),
+    "minutes": 2.5,
+    "warmup_s": 60.0,
+}
+
+
+@pytest.fixture(scope="module")
+def cosim_pool(tmp_path_factory):
+    pytest.importorskip("libsumo")
+    from mpcmerge.sweep.cosim import CosimSweep, run_cosim_sweep
+
+    out = tmp_path_factory.mktemp("cosim_pool")
+    seen: list[tuple[int, int]] = []
+    spec = CosimSweep(**COSIM)
+    result = run_cosim_sweep(spec, out, workers=2, progress=lambda d, t: seen.append((d, t)))
+    return spec, result, seen
+
+
+def test_cosim_cells_give_the_rows_of_mpcmerge_cosim_and_resume(cosim_pool, tmp_path):
+    from mpcmerge.sim.cosim_outputs import cosim_to_folder
+    from mpcmerge.sweep.cosim import run_cosim_sweep
+
+    spec, pool, seen = cosim_pool
+    assert (pool.n_cells, pool.n_run, seen[-1]) == (4, 4, (4, 4))
+    rows = pool.rows
+    assert set(rows["cell"]) == {f"cosim/{p}/none/seed={s}" for p in ("sumo", "mpc") for s in (42, 7)}
+    ref, _ = cosim_to_folder(tmp_path / "ref", spec.config(42), ["sumo", "mpc"], ["none"], figures=False)
+    mine = rows[rows["seed"] == 42].drop(columns=["cell", "seed"])
+    theirs = pd.read_parquet(tmp_path / "ref" / "encounters.parquet")
+    order = ["planner", "t_start_s", "ads_id"]
+    pd.testing.assert_frame_equal(
+        mine.sort_values(order).reset_index(drop=True)[theirs.columns],
+        theirs.sort_values(order).reset_index(drop=True),
+    )  # the rows of `mpcmerge cosim`
+    by_seed = {g["seed"]: {r["planner"]: r for r in g["runs"]} for g in pool.summary["groups"]}
+    assert by_seed[42]["mpc"]["n_encounters"] == {r["planner"]: r for r in ref["runs"]}["mpc"]["n_encounters"]
+    assert by_seed[7]["mpc"] != by_seed[42]["mpc"]  # another seed, other traffic
+    again = run_cosim_sweep(spec, pool.out_dir, workers=2)
+    assert (again.n_run, again.n_skipped) == (0, 4)  # resumed: nothing to redo
+    pd.testing.assert_frame_equal(again.rows, rows)
+    with pytest.raises(ConfigError, match="another sweep"):
+        run_cosim_sweep(dataclasses.replace(spec, minutes=3.0), pool.out_dir)
+
+
+@pytest.mark.skipif(not HAVE_RAY, reason='ray is not installed (pip install "mpcmerge[distributed]")')
+@pytest.mark.filterwarnings("ignore:unclosed file:ResourceWarning")
+@pytest.mark.filterwarnings(r"ignore:subprocess \d+ is still running:ResourceWarning")
+def test_cosim_cells_on_ray_give_the_same_rows(cosim_pool, tmp_path):
+    from mpcmerge.sweep.cosim import run_cosim_sweep
+
+    spec, pool, _ = cosim_pool
+    on_ray = run_cosim_sweep(spec, tmp_path, backend="ray", workers=2)
+    assert on_ray.n_run == 4
+    pd.testing.assert_frame_equal(on_ray.rows, pool.rows)
+
+
+def test_cosim_sweep_options_are_checked_before_sumo_starts(tmp_path, capsys):
+    from mpcmerge.cli import main
+    from mpcmerge.sim.cosim import CosimConfig
+    from mpcmerge.sweep.cosim import CosimSweep
+
+    assert CosimSweep().config(42) == CosimConfig()  # the defaults of `mpcmerge cosim`
+    with pytest.raises(ConfigError, match="distinct seeds"):
+        CosimSweep(seeds=(1, 1))
+    assert main(["sweep", "--cosim", "--out", str(tmp_path / "a"), "--predictors", "oracle"]) == 2
+    assert "oracle" in capsys.readouterr().err
+    assert main(["sweep", "--cosim", "--out", str(tmp_path / "b"), "--data", "d"]) == 2
+    assert "--data is for closed-loop sweeps" in capsys.readouterr().err
+    assert main(["sweep", "--out", str(tmp_path / "c")]) == 2
+    assert "needs --data" in capsys.readouterr().err
+    assert main(["sweep", "--data", "d", "--out", str(tmp_path / "d"), "--planners", "sumo"]) == 2
+    assert "for --cosim sweeps" in capsys.readouterr().err
+    assert not any((tmp_path / x).exists() for x in "abcd")

@@ -301,6 +301,7 @@ def run_cosim(
                         st["enc"].collisions.append(
                             {"t_s": t, "other_id": int(other), "ads_collider": ads_first, "type": c.type}
                         )
+            forecasts: dict[tuple[int, float], tuple[Prediction, float]] = {}
             for vid in list(active):
                 st = active[vid]
                 enc: Encounter = st["enc"]
@@ -316,6 +317,7 @@ def run_cosim(
                         reason = _encounter_step(
                             libsumo, vid, st, results, hist, lengths, widths, lane_role, from_ramp,
                             estimators, predictor, t, k, cfg, width, handback_x, ad, bd, step_ms,
+                            forecasts,
                         )  # fmt: skip
                     except libsumo.TraCIException as exc:
                         reason = f"libsumo: {exc}"
@@ -405,8 +407,14 @@ def _encounter_step(
     ad: np.ndarray,
     bd: np.ndarray,
     step_ms: list[float],
+    forecasts: dict[tuple[int, float], tuple[Prediction, float]],
 ) -> str:
-    """One control step of one ADS; returns the reason it ends ("" while it goes on)."""
+    """One control step of one ADS; returns the reason it ends ("" while it goes on).
+
+    ``forecasts`` holds this step's forecasts by (vehicle, horizon) with their share of the batch's
+    time [ms]: a vehicle several ADSs perceive is forecast once (the same history, style estimate
+    and horizon give the same forecast), and each ADS's step time counts it at that cost.
+    """
     enc: Encounter = st["enc"]
     me = int(vid)
     h_me = hist[me][-1]
@@ -444,6 +452,7 @@ def _encounter_step(
     x[0], x[1] = s_me, v_me  # SUMO moved it; the lag state a is the model's own
     a_cmd = float("nan")
     state = ""
+    reused_ms = 0.0  # forecasts another ADS computed this step: counted at their cost
     t0 = time.perf_counter()
     if planner is not None:
         obs = Observation(
@@ -462,11 +471,12 @@ def _encounter_step(
                 if -width <= o.d_m < 2 * width
                 and o.state.s_m - s_me > -(0.5 * o.length_m + 0.5 * ego_len) - o.length_m
             ]
-            predictions = {}
-            if want:
+            horizon_s = _prediction_horizon_s(planner, cfg.step_s)
+            todo = [i for i in want if (i, horizon_s) not in forecasts]
+            if todo:
                 histories = []
                 ps: list[float | None] = []
-                for i in want:
+                for i in todo:
                     arr = np.asarray(hist[i])
                     histories.append((arr[:, 0], arr[:, 1:5]))
                     entry = estimators.get(i)
@@ -478,9 +488,16 @@ def _encounter_step(
                     raise ConfigError(
                         f"the co-simulation needs a predictor with predict_arrays_batch, not {predictor!r}"
                     )
-                horizon_s = _prediction_horizon_s(planner, cfg.step_s)
-                preds = batch(histories, horizon_s, dt_s=cfg.step_s, p_aggressive=ps, vehicle_ids=want)
-                predictions = dict(zip(want, preds, strict=True))
+                t_batch = time.perf_counter()
+                preds = batch(histories, horizon_s, dt_s=cfg.step_s, p_aggressive=ps, vehicle_ids=todo)
+                share_ms = 1e3 * (time.perf_counter() - t_batch) / len(todo)
+                for i, pred in zip(todo, preds, strict=True):
+                    forecasts[(i, horizon_s)] = (pred, share_ms)
+            predictions = {}
+            for i in want:
+                pred, cost_ms = forecasts[(i, horizon_s)]
+                predictions[i] = pred
+                reused_ms += cost_ms if i not in todo else 0.0
         res = planner.plan(obs, predictions)
         a_cmd = res.accel_mps2
         state = res.state.value
@@ -488,7 +505,7 @@ def _encounter_step(
         x_next[1] = max(x_next[1], 0.0)
         libsumo.vehicle.setSpeed(vid, float(x_next[1]))
         x[2] = x_next[2]
-        step_ms.append(1e3 * (time.perf_counter() - t0))
+        step_ms.append(1e3 * (time.perf_counter() - t0) + reused_ms)
     enc.rows.append(
         {"t_s": t, "s_m": s_me, "v_mps": v_me, "a_cmd_mps2": a_cmd, "state": state, "length_m": ego_len}
     )

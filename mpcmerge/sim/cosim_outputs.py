@@ -189,6 +189,23 @@ def run_cell(
     return rows, facts["step_ms"], float(facts["wall_s"]), series
 
 
+_COST = {
+    ("rule", "none"): 1.0,
+    ("rule", "cv"): 3.5,
+    ("sumo", "none"): 3.5,
+    ("mpc", "none"): 6.0,
+    ("mpc", "cv"): 10.0,
+    ("rule", "transformer"): 12.0,
+    ("mpc", "transformer"): 16.0,
+}
+"""Relative wall time of the cells (the default run's, 2026-12-17; the transformer's a guess)."""
+
+
+def _expected_cost(cell: CosimCell) -> float:
+    """A rank of a cell's wall time: the pool starts the longest first, so the last to end is short."""
+    return _COST.get((cell.planner, cell.predictor), 10.0)
+
+
 def _check_model_horizon(model: str, planners: Sequence[str], step_s: float) -> None:
     """A clear error before SUMO starts if the model cannot forecast as far as a planner looks."""
     from mpcmerge.planning.registry import make_planner
@@ -301,7 +318,8 @@ def cosim_to_folder(
             cf.ProcessPoolExecutor(max_workers=min(workers, len(cells)), mp_context=ctx) as pool,
         ):
             queue = manager.Queue()
-            futures = {pool.submit(run_cell, cell, queue, j): j for j, cell in enumerate(cells)}
+            order = sorted(range(len(cells)), key=lambda j: -_expected_cost(cells[j]))  # longest first
+            futures = {pool.submit(run_cell, cells[j], queue, j): j for j in order}
             pending = set(futures)
             while pending:
                 finished, pending = cf.wait(pending, timeout=1.0)

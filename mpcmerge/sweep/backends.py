@@ -6,7 +6,7 @@ import contextlib
 import logging
 import os
 import signal
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -123,19 +123,37 @@ def _run_process(
         for ch in chunks:
             on_done(_run_chunk(ch.shared, ch.cells, worker=False))
         return
+    _pool_map(_run_chunk, [(ch.shared, ch.cells) for ch in chunks], workers, on_done)
+
+
+def _pool_map(
+    fn: Callable[..., Any],
+    arguments: Sequence[tuple[Any, ...]],
+    workers: int,
+    on_done: Callable[[Any], None],
+    *,
+    spawn: bool = False,
+) -> None:
+    """``fn(*args)`` for every ``args`` in a process pool, ``on_done`` with each result as it ends.
+
+    At most two tasks per worker are queued at a time; ``spawn``: fresh interpreters (for code that
+    is not fork-safe, such as libsumo).
+    """
+    import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 
-    todo = iter(chunks)
-    pending: set[Future[list[dict[str, Any]]]] = set()
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    todo = iter(arguments)
+    pending: set[Future[Any]] = set()
+    ctx = mp.get_context("spawn") if spawn else None
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
         try:
 
             def submit() -> None:
-                ch = next(todo, None)
-                if ch is not None:
-                    pending.add(pool.submit(_run_chunk, ch.shared, ch.cells))
+                args = next(todo, None)
+                if args is not None:
+                    pending.add(pool.submit(fn, *args))
 
-            for _ in range(2 * workers):  # a queue of one chunk per worker keeps every worker busy
+            for _ in range(2 * workers):  # a queue of one task per worker keeps every worker busy
                 submit()
             while pending:
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -156,12 +174,13 @@ def _import_ray() -> Any:
     return ray
 
 
-def _run_ray(
-    chunks: Sequence[_Chunk],
-    workers: int | None,
-    address: str | None,
-    on_done: Callable[[list[dict[str, Any]]], None],
-) -> None:
+@contextlib.contextmanager
+def _ray_session(workers: int | None, address: str | None) -> Iterator[Any]:
+    """Ray for the ``with`` block, started here unless the caller already did.
+
+    A local instance of ``workers`` CPUs, or the cluster at ``address``; shut down on leaving if
+    started here.
+    """
     ray = _import_ray()
     import threading
 
@@ -180,8 +199,48 @@ def _run_ray(
         ):  # keep the caller's SIGTERM handler (the CLI's stops like Ctrl-C), not Ray's abort
             signal.signal(signal.SIGTERM, before)
     try:
+        yield ray
+    finally:
+        if owned:
+            ray.shutdown()
+        if before is not None:
+            signal.signal(signal.SIGTERM, before)
+
+
+def _ray_drain(
+    ray: Any, submit: Callable[[], Any | None], window: int, on_done: Callable[[Any], None]
+) -> None:
+    """Keep ``window`` tasks in flight: ``submit`` starts the next one (``None``: nothing left)."""
+    pending: list[Any] = []
+
+    def more() -> None:
+        ref = submit()
+        if ref is not None:
+            pending.append(ref)
+
+    for _ in range(window):
+        more()
+    try:
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            for ref in ready:
+                on_done(ray.get(ref))
+                more()
+    except BaseException:
+        for ref in pending:
+            with contextlib.suppress(Exception):
+                ray.cancel(ref)
+        raise
+
+
+def _run_ray(
+    chunks: Sequence[_Chunk],
+    workers: int | None,
+    address: str | None,
+    on_done: Callable[[list[dict[str, Any]]], None],
+) -> None:
+    with _ray_session(workers, address) as ray:
         cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
-        window = 2 * (workers if workers is not None else cpus)
         remote = ray.remote(num_cpus=1)(_run_chunk)
         # chunks not yet submitted per event: its object is dropped after the last one
         left: dict[int, int] = {}
@@ -189,34 +248,37 @@ def _run_ray(
             left[ch.event_id] = left.get(ch.event_id, 0) + 1
         shared: dict[int, Any] = {}
         todo = iter(chunks)
-        pending: list[Any] = []
 
-        def submit() -> None:
+        def submit() -> Any | None:
             ch = next(todo, None)
             if ch is None:
-                return
+                return None
             if ch.event_id not in shared:  # the event and its track go to the object store once
                 shared[ch.event_id] = ray.put(ch.shared)
-            pending.append(remote.remote(shared[ch.event_id], ch.cells))
+            ref = remote.remote(shared[ch.event_id], ch.cells)
             left[ch.event_id] -= 1
             if not left[ch.event_id]:
                 del shared[ch.event_id]
+            return ref
 
-        for _ in range(window):
-            submit()
-        try:
-            while pending:
-                ready, pending = ray.wait(pending, num_returns=1)
-                for ref in ready:
-                    on_done(ray.get(ref))
-                    submit()
-        except BaseException:
-            for ref in pending:
-                with contextlib.suppress(Exception):
-                    ray.cancel(ref)
-            raise
-    finally:
-        if owned:
-            ray.shutdown()
-        if before is not None:
-            signal.signal(signal.SIGTERM, before)
+        _ray_drain(ray, submit, 2 * (workers if workers is not None else cpus), on_done)
+
+
+def _ray_map(
+    fn: Callable[..., Any],
+    arguments: Sequence[tuple[Any, ...]],
+    workers: int | None,
+    address: str | None,
+    on_done: Callable[[Any], None],
+) -> None:
+    """``fn(*args)`` for every ``args`` as Ray tasks of one CPU each, ``on_done`` with each result."""
+    with _ray_session(workers, address) as ray:
+        cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        remote = ray.remote(num_cpus=1)(fn)
+        todo = iter(arguments)
+
+        def submit() -> Any | None:
+            args = next(todo, None)
+            return None if args is None else remote.remote(*args)
+
+        _ray_drain(ray, submit, 2 * (workers if workers is not None else cpus), on_done)

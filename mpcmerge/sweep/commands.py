@@ -9,7 +9,8 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.sweep.run import run_sweep
@@ -19,27 +20,13 @@ from mpcmerge.sweep.store import PARQUET_FILE, ROWS_FILE, SUMMARY_FILE
 if TYPE_CHECKING:
     pass
 
+R = TypeVar("R")
 
-def cmd_sweep(args: argparse.Namespace) -> int:
-    """``mpcmerge sweep``: run (or resume) a grid; print what ran and where the outputs are."""
+
+def _with_progress(run: Callable[[Callable[[int, int], None]], R]) -> R:
+    """``run(progress)`` with a progress bar of cells on stderr; SIGTERM stops it like Ctrl-C."""
     from tqdm import tqdm
 
-    params = dict(parse_param(p) for p in args.param)
-    if len(params) != len(args.param):
-        raise ConfigError(f"a --param name is given twice: {[p.partition('=')[0] for p in args.param]}")
-    spec = Sweep(
-        data=args.data,
-        planners=tuple(args.planners),
-        predictors=tuple(args.predictors),
-        horizons_s=tuple(args.horizons),
-        n_events=args.events,
-        params=params,
-        model_path=args.model,
-        style_model_path=args.style_model,
-        prediction_interval_s=args.prediction_interval,
-        n_boot=args.n_boot,
-        seed=args.seed,
-    )
     bar: list[Any] = []
 
     def update(done: int, total: int) -> None:
@@ -56,7 +43,85 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     previous = signal.signal(signal.SIGTERM, terminate)
     try:
-        result = run_sweep(
+        return run(update)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if bar:
+            bar[0].close()
+
+
+def _cmd_cosim_sweep(args: argparse.Namespace) -> int:
+    from mpcmerge.sweep.cosim import CosimSweep, run_cosim_sweep
+
+    for name in ("data", "param", "horizons", "events", "prediction_interval"):
+        value = getattr(args, name, None)
+        if value not in (None, [], False):
+            raise ConfigError(f"--{name.replace('_', '-')} is for closed-loop sweeps, not --cosim")
+    spec = CosimSweep(
+        seeds=tuple(args.seeds or [42]),
+        planners=tuple(args.planners or ["sumo", "rule", "mpc"]),
+        predictors=tuple(args.predictors or ["none", "cv"]),
+        minutes=CosimSweep.minutes if args.minutes is None else args.minutes,
+        ads_every_s=CosimSweep.ads_every_s if args.ads_every is None else args.ads_every,
+        model_path=args.model,
+        style_model_path=args.style_model,
+    )
+    result = _with_progress(
+        lambda update: run_cosim_sweep(
+            spec, args.out, backend=args.backend, workers=args.workers, address=args.address, progress=update
+        )
+    )
+    for note in result.notes:
+        print(f"note: {note}")
+    print(
+        f"co-simulation sweep of {result.n_cells} cells on {args.backend}: {result.n_run} run in "
+        f"{result.run_s:.1f} s, {result.n_skipped} already finished"
+    )
+    for group in result.summary["groups"]:
+        for run in group["runs"]:
+            print(
+                f"  [seed {group['seed']}] {run['planner']:>4}+{run['predictor']:<11} "
+                f"encounters={run['n_encounters']:<4} with merge={run['n_encounters_with_merge']:<4} "
+                f"collisions={run['collisions']} at fault={run['collisions_at_fault']}"
+            )
+    print(f"wrote {ROWS_FILE}, {PARQUET_FILE}, {SUMMARY_FILE} to {result.out_dir}")
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """``mpcmerge sweep``: run (or resume) a grid; print what ran and where the outputs are."""
+    if args.cosim:
+        return _cmd_cosim_sweep(args)
+    if args.data is None:
+        raise ConfigError("mpcmerge sweep needs --data DIR (or --cosim for co-simulation cells)")
+    for name in ("seeds", "minutes", "ads_every"):
+        if getattr(args, name) is not None:
+            raise ConfigError(f"--{name.replace('_', '-')} is for --cosim sweeps")
+    if args.planners and "sumo" in args.planners:
+        raise ConfigError("the planner 'sumo' (SUMO's own driver) is for --cosim sweeps")
+    from mpcmerge.sim.evaluate import PLANNERS
+
+    args.planners = args.planners or list(PLANNERS)
+    args.predictors = args.predictors or ["none", "oracle", "cv"]
+    args.horizons = args.horizons or [10.0]
+    params = dict(parse_param(p) for p in args.param)
+    if len(params) != len(args.param):
+        raise ConfigError(f"a --param name is given twice: {[p.partition('=')[0] for p in args.param]}")
+    spec = Sweep(
+        data=args.data,
+        planners=tuple(args.planners),
+        predictors=tuple(args.predictors),
+        horizons_s=tuple(args.horizons),
+        n_events=args.events,
+        params=params,
+        model_path=args.model,
+        style_model_path=args.style_model,
+        prediction_interval_s=args.prediction_interval,
+        n_boot=args.n_boot,
+        seed=args.seed,
+    )
+    result = _with_progress(
+        lambda update: run_sweep(
             spec,
             args.out,
             backend=args.backend,
@@ -65,10 +130,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             batch_size=args.batch_size,
             progress=update,
         )
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        if bar:
-            bar[0].close()
+    )
     rate = f", {result.n_run / result.run_s:.2f} cells/s" if result.n_run and result.run_s > 0 else ""
     print(
         f"sweep of {result.n_cells} cells on {args.backend}: {result.n_run} run in "
@@ -95,11 +157,38 @@ def add_commands(groups: Any) -> None:
         description="Run a closed-loop grid on a local process pool or on Ray. Finished cells are appended "
         "to OUT/rows.jsonl as they finish; rerunning the same command resumes. See docs/sweep.md.",
     )
-    p.add_argument("--data", required=True, help="data folder (from `mpcmerge data ...`)")
+    p.add_argument("--data", default=None, help="data folder (from `mpcmerge data ...`; not with --cosim)")
     p.add_argument("--out", required=True, help="output folder (rows.jsonl, rows.parquet, summary.json)")
-    p.add_argument("--planners", nargs="+", choices=PLANNERS, default=list(PLANNERS))
-    p.add_argument("--predictors", nargs="+", choices=PREDICTORS, default=["none", "oracle", "cv"])
-    p.add_argument("--horizons", nargs="+", type=float, default=[10.0], help="t_p values [s] (default 10)")
+    p.add_argument(
+        "--planners",
+        nargs="+",
+        choices=(*PLANNERS, "sumo"),
+        default=None,
+        help="default: rule mpc (with --cosim: sumo rule mpc; sumo is SUMO's own driver)",
+    )
+    p.add_argument(
+        "--predictors",
+        nargs="+",
+        choices=PREDICTORS,
+        default=None,
+        help="default: none oracle cv (with --cosim: none cv; no oracle)",
+    )
+    p.add_argument(
+        "--cosim",
+        action="store_true",
+        help="co-simulation cells (the ADS inside SUMO, `mpcmerge cosim`): seeds x planners x predictors",
+    )
+    p.add_argument("--seeds", nargs="+", type=int, default=None, help="--cosim: scenario seeds (default 42)")
+    p.add_argument(
+        "--minutes", type=float, default=None, help="--cosim: simulated minutes per cell (default 12)"
+    )
+    p.add_argument(
+        "--ads-every",
+        type=float,
+        default=None,
+        help="--cosim: one ADS departure every this many s (default 4)",
+    )
+    p.add_argument("--horizons", nargs="+", type=float, default=None, help="t_p values [s] (default 10)")
     p.add_argument("--events", type=int, default=None, help="run N events, evenly spaced by id (default all)")
     p.add_argument(
         "--param",

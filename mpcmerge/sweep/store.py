@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 from mpcmerge.exceptions import ConfigError, DataFormatError
 
 if TYPE_CHECKING:
+    from mpcmerge.sweep.cosim import CosimSweep
     from mpcmerge.sweep.spec import Sweep
 
 log = logging.getLogger(__name__)
@@ -136,7 +137,7 @@ def _code_key() -> str:
     return h.hexdigest()[:16]
 
 
-def _check_context(out: Path, spec: Sweep, context: dict[str, Any]) -> None:
+def _check_context(out: Path, spec: Sweep | CosimSweep, context: dict[str, Any]) -> None:
     """Refuse a folder of another sweep's rows; record this run (``sweep.json``).
 
     The data folder's key and the model paths must match. A change of the code only warns (a
