@@ -85,13 +85,22 @@ class CosimConfig:
     """An encounter has a merge when a ramp vehicle enters the target lane this close to the ADS [m]."""
     actuator_lag_s: float = 0.0
     """First-order lag of the ADS's acceleration [s] (the replays' default: none)."""
+    time_to_teleport_s: float = 120.0
+    """SUMO ``--time-to-teleport`` [s] (the data set's): a vehicle stuck this long jumps ahead; an
+    ADS that does ends its encounter (``"teleport"``)."""
 
     def __post_init__(self) -> None:
         for name in ("minutes", "ads_every_s", "step_s", "sensor_range_m", "merge_radius_m"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"CosimConfig.{name} must be a positive finite number, got {v!r}")
-        for name in ("warmup_s", "takeover_before_m", "handback_margin_m", "actuator_lag_s"):
+        for name in (
+            "warmup_s",
+            "takeover_before_m",
+            "handback_margin_m",
+            "actuator_lag_s",
+            "time_to_teleport_s",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"CosimConfig.{name} must be a finite number >= 0, got {v!r}")
@@ -104,8 +113,13 @@ class CosimConfig:
             raise ConfigError(f"CosimConfig.step_s={self.step_s!r}: SUMO time is integer milliseconds")
 
     def scenario(self) -> ScenarioConfig:
-        """The data set's scenario with this seed, length and step."""
-        return ScenarioConfig(seed=self.seed, minutes=self.minutes, step_length_s=self.step_s)
+        """The data set's scenario with this seed, length, step and teleport time."""
+        return ScenarioConfig(
+            seed=self.seed,
+            minutes=self.minutes,
+            step_length_s=self.step_s,
+            time_to_teleport_s=self.time_to_teleport_s,
+        )
 
 
 @dataclass

@@ -183,3 +183,23 @@ def test_the_transformer_drives_in_sumo_and_the_demo_reports_it(tmp_path):
     assert table[0] == "## Closed loop inside SUMO (reactive traffic)"
     rows = [ln for ln in table if ln.startswith("| mpc + transformer") or ln.startswith("| sumo + none")]
     assert len(rows) == 2 and rows[0].endswith("| – |")  # SUMO's driver has no step time of ours
+
+
+class _Stopping(_Reckless):
+    """Stops its vehicle in the lane and keeps it there: SUMO teleports a vehicle stuck that long."""
+
+    def plan(self, observation, predictions=None):
+        res = self.inner.plan(observation, predictions)
+        return dataclasses.replace(res, accel_mps2=-6.0)
+
+
+def test_an_ads_that_teleports_ends_its_encounter_and_the_run_goes_on(tmp_path):
+    cfg = CosimConfig(**TINY, time_to_teleport_s=5.0)
+    encounters, _ = run_cosim(cfg, "rule", _Stopping, None, tmp_path)
+    reasons = [e.end_reason for e in encounters]
+    assert "teleport" in reasons, reasons
+    first = next(e for e in encounters if e.end_reason == "teleport")
+    assert first.rows and first.rows[-1]["v_mps"] == pytest.approx(0.0, abs=0.05)  # it stood still
+    assert len(encounters) >= 5  # every other ADS still got its encounter
+    with pytest.raises(ConfigError, match="time_to_teleport_s"):
+        CosimConfig(time_to_teleport_s=-1.0)
