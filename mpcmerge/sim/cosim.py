@@ -192,7 +192,8 @@ def run_cosim(
 ) -> tuple[list[Encounter], dict[str, Any]]:
     """Run one planner cell of the co-simulation; returns its encounters and run facts.
 
-    ``make_planner`` builds one planner per encounter (``None`` for ``planner_name="sumo"``: SUMO's
+    ``make_planner`` builds a planner for an encounter when no planner of an ended one is free to
+    reuse (reset first; ``None`` for ``planner_name="sumo"``: SUMO's
     driver keeps the seat). Raises :class:`SimulationError` if SUMO cannot start.
     """
     try:
@@ -228,6 +229,7 @@ def run_cosim(
     from_ramp: set[int] = set()
     estimators: dict[int, list[Any]] = {}
     active: dict[str, dict[str, Any]] = {}  # ADS id -> its loop state
+    spare: list[Planner] = []  # planners of ended encounters (reset before reuse, as in the replays)
     done: list[Encounter] = []
     step_ms: list[float] = []
     t_wall = time.perf_counter()
@@ -293,8 +295,9 @@ def run_cosim(
                 _, x, _, _, v0 = hist[int(vid)][-1]  # this step's centre and speed
                 if x >= takeover_x:
                     ads_ids.discard(vid)
-                    planner = make_planner() if make_planner is not None else None
-                    if planner is not None:
+                    planner = None
+                    if make_planner is not None:  # a planner of an ended encounter, or a new one
+                        planner = spare.pop() if spare else make_planner()
                         planner.reset()
                         libsumo.vehicle.setSpeedMode(vid, _SPEED_MODE_OFF)
                     active[vid] = {
@@ -338,6 +341,8 @@ def run_cosim(
                 if reason:
                     enc.end_reason = reason
                     done.append(enc)
+                    if st["planner"] is not None:
+                        spare.append(st["planner"])
                     del active[vid]
                     _release(libsumo, tc, vid, cfg.sensor_range_m)
             for i in [i for i in hist if str(i) not in results]:
