@@ -5,9 +5,9 @@ Both planners plan against a *scene* (docs/planning.md, "Scenes"):
 * **Roles.** A vehicle whose centre is in the ADS's lane is a **leader** unless it is wholly
   behind the ADS (gap below −(L + L_ADS)); the nearest such vehicle behind is the **follower**
   (rear-end risk, no headway row). So is a vehicle whose centre lies left of the lane but whose
-  body reaches into it (centre below the left boundary plus half its width): a vehicle on the
-  lane line, changing lanes into or out of the ADS's lane, is in the way now, whatever its
-  forecast (:func:`occupies_lane`). The merge boundary on the right keeps the paper's rule: a
+  body reaches more than :data:`ENCROACHMENT_M` into it: a vehicle on the lane line, changing
+  lanes into or out of the ADS's lane, is in the way now, whatever its forecast
+  (:func:`occupies_lane`). The merge boundary on the right keeps the paper's rule: a
   ramp vehicle counts from its centre's crossing. A vehicle outside the lane with a forecast that
   enters the lane band within t_p, not wholly behind the ADS at that time, is a **merger**. Every
   other vehicle (other lanes, further followers, vehicles without a forecast that are not in the
@@ -40,6 +40,7 @@ from mpcmerge.planning.situation import Situation, assess_entry, assess_vehicle,
 from mpcmerge.prediction.base import Prediction
 
 __all__ = [
+    "ENCROACHMENT_M",
     "EXTENSION_MARGIN_RATE_MPS",
     "SEVERITY",
     "Role",
@@ -50,6 +51,10 @@ __all__ = [
     "occupies_lane",
     "predictions_by_id",
 ]
+
+ENCROACHMENT_M = 0.1
+"""How far a vehicle's body must reach over the ADS's left lane line to count as in the lane [m]
+(:func:`occupies_lane`): less is lane-keeping wander, a body on the line, a passing car."""
 
 EXTENSION_MARGIN_RATE_MPS = 0.5
 """Least growth of a forecast's margin past its last step [m/s] (a speed error of 0.5 m/s)."""
@@ -145,15 +150,16 @@ def occupies_lane(observation: Observation, vehicle: SurroundingVehicle) -> bool
     """Whether a perceived vehicle is in the ADS's lane for the planner.
 
     Its centre is in the lane (``in_ego_lane``), or its centre lies left of the lane
-    (``d ≥ lane_left_boundary_d_m``) and its body reaches into it (``d − width/2 <`` the left
-    boundary). The right boundary is the merge boundary: there a vehicle counts from its centre's
-    crossing, the paper's lane-change point, and before it through its forecast (a merger).
+    (``d ≥ lane_left_boundary_d_m``) and its body reaches more than :data:`ENCROACHMENT_M` into
+    it (``d − width/2 <`` the left boundary − :data:`ENCROACHMENT_M`). The right boundary is the
+    merge boundary: there a vehicle counts from its centre's crossing, the paper's lane-change
+    point, and before it through its forecast (a merger).
     """
     if vehicle.in_ego_lane:
         return True
     left = observation.lane_left_boundary_d_m
     d = vehicle.d_m
-    return left <= d < left + 0.5 * vehicle.width_m
+    return left <= d < left + 0.5 * vehicle.width_m - ENCROACHMENT_M
 
 
 def predictions_by_id(observation: Observation, predictions: Predictions) -> dict[int, Prediction]:

@@ -258,7 +258,12 @@ def add_cosim_command(groups: Any) -> None:
     p = groups.add_parser("cosim", help="the ADS drives inside SUMO among reactive drivers")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--seed", type=int, default=42, help="scenario seed (default 42, the data's)")
-    p.add_argument("--minutes", type=float, default=12.0, help="simulated minutes per cell (default 12)")
+    p.add_argument(
+        "--minutes",
+        type=float,
+        default=12.0,
+        help="simulated minutes per cell, warm-up included (default 12)",
+    )
     p.add_argument(
         "--ads-every", type=float, default=4.0, help="one ADS departure every this many s (default 4)"
     )

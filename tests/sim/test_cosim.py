@@ -203,3 +203,12 @@ def test_an_ads_that_teleports_ends_its_encounter_and_the_run_goes_on(tmp_path):
     assert len(encounters) >= 5  # every other ADS still got its encounter
     with pytest.raises(ConfigError, match="time_to_teleport_s"):
         CosimConfig(time_to_teleport_s=-1.0)
+
+
+def test_the_command_line_has_the_library_defaults():
+    from mpcmerge.cli import build_parser
+
+    args = build_parser().parse_args(["cosim", "--out", "o"])
+    default = CosimConfig()
+    assert (args.seed, args.minutes, args.ads_every) == (default.seed, default.minutes, default.ads_every_s)
+    assert args.workers == 2 and args.planners == ["sumo", "rule", "mpc"]
