@@ -178,7 +178,7 @@ def test_roles_in_the_lane_band():
 def test_a_vehicle_on_the_left_lane_line_is_a_leader_by_its_body():
     # centre 0.2 m left of the lane, body (1.8 m wide) 0.7 m into it: in the way now
     on_line = car(1, 12.0, 9.0, d=3.70, in_lane=False)
-    clear = car(2, 30.0, 9.0, d=4.25, in_lane=False)  # body 0.25 m over the line: lane-keeping wander
+    clear = car(2, 30.0, 9.0, d=4.35, in_lane=False)  # body 0.05 m over the line: on it, not in the lane
     narrow = car(3, 50.0, 9.0, d=3.70, in_lane=False)
     narrow = SurroundingVehicle(3, narrow.state, d_m=3.70, length_m=L, in_ego_lane=False, width_m=0.3)
     ramp_side = car(4, 12.0, 9.0, d=-0.2, in_lane=False)  # merge boundary: the centre counts
