@@ -85,7 +85,7 @@ class SurroundingVehicle:
     """Its length [m]."""
     in_ego_lane: bool
     """Whether its centre is in the ADS's lane (for a merging vehicle: the merge happened)."""
-    width_m: float = 1.8  # DEFAULT_WIDTH_M
+    width_m: float = DEFAULT_WIDTH_M
     """Its width [m]. A vehicle whose centre lies left of the ADS's lane but whose body reaches
     into it counts as in the lane (docs/planning.md, "Scenes"); :data:`DEFAULT_WIDTH_M` (a
     passenger car) unless the sensor or the data tell."""
