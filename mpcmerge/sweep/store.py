@@ -8,13 +8,9 @@ import logging
 import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from mpcmerge.exceptions import ConfigError, DataFormatError
-
-if TYPE_CHECKING:
-    from mpcmerge.sweep.cosim import CosimSweep
-    from mpcmerge.sweep.spec import Sweep
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +133,13 @@ def _code_key() -> str:
     return h.hexdigest()[:16]
 
 
-def _check_context(out: Path, spec: Sweep | CosimSweep, context: dict[str, Any]) -> None:
+class _Spec(Protocol):
+    """A sweep's specification: what ``sweep.json`` records of it."""
+
+    def to_json(self) -> dict[str, Any]: ...
+
+
+def _check_context(out: Path, spec: _Spec, context: dict[str, Any]) -> None:
     """Refuse a folder of another sweep's rows; record this run (``sweep.json``).
 
     The data folder's key and the model paths must match. A change of the code only warns (a
