@@ -283,7 +283,9 @@ def run_cosim(
                         estimators[i] = [est, None]
             for i, entry in estimators.items():  # samples after A, as a sensor at the step rate sees them
                 seen = hist.get(i)
-                if seen and seen[-1][0] > entry[0].t_a_s:
+                # this step's sample only: a vehicle that left the road keeps its last one until the
+                # end of the step, and pushing that again would repeat a time
+                if seen and seen[-1][0] == t and t > entry[0].t_a_s:
                     entry[0].push(seen[-1][0], seen[-1][2])
                     entry[1] = None  # estimate on demand
             collisions = libsumo.simulation.getCollisions()

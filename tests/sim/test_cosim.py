@@ -171,9 +171,24 @@ def test_the_transformer_drives_in_sumo_and_the_demo_reports_it(tmp_path):
     with pytest.raises(ConfigError, match="forecasts 3 s ahead, the mpc planner looks 10 s ahead"):
         cosim_cells(CosimConfig(**TINY), ["mpc"], ["transformer"], tmp_path, model=str(short))
     assert main([*argv, str(models), "--horizon-s", "10"]) == 0
-    metrics, notes = cosim_to_folder(
-        tmp_path / "cosim", CosimConfig(**TINY), ["sumo", "mpc"], ["transformer"], model=str(models)
+    from mpcmerge.data.dataset import build_from_tracks
+    from mpcmerge.data.events import EventConfig
+    from tests.style.test_synthetic_events import style_tracks
+
+    build_from_tracks(
+        style_tracks(8, 8), tmp_path / "sdata", source="synthetic", source_key="k", event_cfg=EventConfig()
     )
+    style_args = ["--data", str(tmp_path / "sdata"), "--out", str(tmp_path / "style"), "--max-time-s", "0.5"]
+    assert main(["style", "evaluate", *style_args, "--repeats", "20"]) == 0
+    style = tmp_path / "style" / "classifier_clusters.json"
+    metrics, notes = cosim_to_folder(
+        tmp_path / "cosim",
+        CosimConfig(**TINY),
+        ["sumo", "mpc"],
+        ["transformer"],
+        model=str(models),
+        style_model=str(style),
+    )  # the demo's stage: a trained model and the online style estimate
     assert notes == []
     runs = {(r["planner"], r["predictor"]): r for r in metrics["runs"]}
     assert set(runs) == {("sumo", "none"), ("mpc", "transformer")}
