@@ -51,7 +51,7 @@ STAGE_FILE = "demo_stage.json"
 
 @dataclass(frozen=True, kw_only=True)
 class DemoConfig:
-    """What the demo runs (the defaults take about a quarter of an hour on two free cores)."""
+    """What the demo runs (the defaults take about 20–25 minutes on two free cores)."""
 
     out: str = "runs/demo"
     """Output folder."""
