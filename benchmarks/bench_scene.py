@@ -13,6 +13,8 @@ little more than one vehicle. Measured on recorded scenes:
    data, the OSQP solve) and ``solve_time_s``, median and p99, and their ratios.
 3. The same with the other vehicles placed where they cannot matter (two lanes away): the QPs are
    then identical, so the difference is the scene's own cost (roles, states, the minimum).
+4. Steps 2 and 3 again with ``MPCConfig(shift_warm_start=True)`` for both planners (each step
+   starts from the previous step's solution shifted by one step), with the OSQP iterations.
 
     python -m benchmarks.bench_scene --data DATA [--events 12] [--vehicles 20] [--out benchmarks/results]
 
@@ -36,7 +38,7 @@ from benchmarks._machine import machine_info
 from mpcmerge.data.dataset import load_dataset
 from mpcmerge.data.io import atomic_open, write_json
 from mpcmerge.planning.base import Observation, PlanResult
-from mpcmerge.planning.mpc import MPCPlanner, SolverFallbackWarning
+from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
 from mpcmerge.prediction.base import Prediction
 from mpcmerge.prediction.models.kinematic import OraclePredictor
 from mpcmerge.sim.closed_loop import make_scenario, run_episode
@@ -110,12 +112,15 @@ def _far(obs: Observation, preds: dict[int, Prediction], keep: int) -> tuple[Obs
     return dataclasses.replace(obs, others=moved), shifted
 
 
-def replay(episodes: list[list[tuple[Observation, dict]]], mode: str) -> dict[str, np.ndarray]:
+def replay(
+    episodes: list[list[tuple[Observation, dict]]], mode: str, config: MPCConfig | None = None
+) -> dict[str, np.ndarray]:
     """Step and solve times of the whole scenes against one vehicle, interleaved step by step."""
-    times: dict[str, list[float]] = {k: [] for k in ("scene_step", "one_step", "scene_solve", "one_solve")}
+    keys = ("scene_step", "one_step", "scene_solve", "one_solve", "scene_iter", "one_iter")
+    times: dict[str, list[float]] = {k: [] for k in keys}
     same_state = []
     for steps in episodes:
-        scene_planner, one_planner = MPCPlanner(), MPCPlanner()
+        scene_planner, one_planner = MPCPlanner(config), MPCPlanner(config)
         for obs, preds in steps:
             probe = scene_planner.qp_data(obs, preds).scene
             assert probe is not None
@@ -130,6 +135,8 @@ def replay(episodes: list[list[tuple[Observation, dict]]], mode: str) -> dict[st
             times["one_step"].append(b.step_time_s)
             times["scene_solve"].append(a.solve_time_s)
             times["one_solve"].append(b.solve_time_s)
+            times["scene_iter"].append(a.iterations)
+            times["one_iter"].append(b.iterations)
             same_state.append(a.state == b.state)
     out = {k: np.asarray(v) for k, v in times.items()}
     out["same_state"] = np.asarray(same_state)
@@ -143,6 +150,10 @@ def _stats(t: dict[str, np.ndarray]) -> dict[str, Any]:
     res: dict[str, Any] = {
         "n_steps": len(t["scene_step"]),
         "same_state_share": float(np.mean(t["same_state"])),
+        "iterations": {
+            who: {"median": float(np.median(t[f"{who}_iter"])), "mean": float(np.mean(t[f"{who}_iter"]))}
+            for who in ("scene", "one")
+        },
     }
     for kind in ("step", "solve"):
         for who in ("scene", "one"):
@@ -170,7 +181,16 @@ def main() -> None:
     t0 = time.perf_counter()
     episodes = record_scenes(args.data, args.events, args.vehicles)
     recorded_s = time.perf_counter() - t0
-    results = {mode: _stats(replay(episodes, mode)) for mode in ("recorded", "irrelevant")}
+    shifted = MPCConfig(shift_warm_start=True)
+    results = {}
+    for name, mode, config in (
+        ("recorded", "recorded", None),
+        ("irrelevant", "irrelevant", None),
+        ("recorded_shifted", "recorded", shifted),
+        ("irrelevant_shifted", "irrelevant", shifted),
+    ):
+        print(f"replaying: {name}", flush=True)
+        results[name] = _stats(replay(episodes, mode, config))
     doc = {
         "benchmark": "bench_scene",
         "machine": machine_info(),
@@ -194,21 +214,26 @@ def main() -> None:
         f"its forecast; the two planners run side by side on the same steps. Target: ≤ {TARGET}×. "
         f"Load average at the end: {os.getloadavg()[0]:.2f}.",
         "",
-        "| scenes | steps | step median [ms] scene / one | ratio | step p99 [ms] scene / one | ratio "
-        "| QP solve median / p99 ratio | assembly median [ms] scene / one | same state |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| scenes | warm start | steps | step median [ms] scene / one | ratio | step p99 [ms] scene / one "
+        "| ratio | QP solve median / p99 ratio | OSQP iterations mean scene / one "
+        "| assembly median [ms] scene / one | same state |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     names = {
         "recorded": f"recorded ({args.vehicles} nearest vehicles)",
         "irrelevant": f"{args.vehicles} vehicles, all but one two lanes away",
     }
-    for mode, r in results.items():
+    for key, r in results.items():
+        mode, _, shift = key.partition("_")
+        it = r["iterations"]
         lines.append(
-            f"| {names[mode]} | {r['n_steps']} | {r['scene_step_ms']['median']:.3f} / "
+            f"| {names[mode]} | {'shifted' if shift else 'previous (default)'} | {r['n_steps']} | "
+            f"{r['scene_step_ms']['median']:.3f} / "
             f"{r['one_step_ms']['median']:.3f} | {r['step_ratio']['median']:.2f} | "
             f"{r['scene_step_ms']['p99']:.2f} / {r['one_step_ms']['p99']:.2f} | "
             f"{r['step_ratio']['p99']:.2f} | "
             f"{r['solve_ratio']['median']:.2f} / {r['solve_ratio']['p99']:.2f} | "
+            f"{it['scene']['mean']:.0f} / {it['one']['mean']:.0f} | "
             f"{r['assembly_ms']['scene']['median']:.3f} / {r['assembly_ms']['one']['median']:.3f} | "
             f"{r['same_state_share']:.0%} |"
         )

@@ -91,6 +91,17 @@ class MPCConfig:
     residuals alone); computing it is part of every termination check."""
     warm_start: bool = True
     """Warm-start each solve from the previous solution."""
+    shift_warm_start: bool = False
+    """Warm-start each step from the previous step's primal and dual solution shifted forward by
+    the steps elapsed (the plan's tail extended at constant speed, stations re-expressed from the
+    new origin) instead of the unshifted previous solution, which lies one step out of phase with
+    the new horizon. Applies when the observation time advanced by a whole number of QP steps
+    (1 … N−1) since the last solved step; otherwise, and after :meth:`MPCPlanner.reset`, the solve
+    starts from OSQP's own iterate as without it. On the 1329 recorded 20-vehicle scene steps of
+    ``benchmarks/bench_scene.py`` it cut the mean OSQP iterations per step from 118 to 66 and
+    made the scene's solve time equal to the one-vehicle solve's (``bench_scene.md``). Off by
+    default: the closed-loop results of the docs were measured without it, and the commands differ
+    within OSQP's tolerance."""
     backend: str = "osqp"
     """``"osqp"`` (set up once, update and warm-start) or a solver name of qpsolvers (the problem is
     solved anew each step; for comparisons)."""
@@ -243,11 +254,15 @@ class MPCPlanner:
         self._vehicle_states: dict[int, DrivingState] = {}
         self._warned = False
         self.n_fallbacks = 0
+        # the last usable OSQP solution (x, y) and, after a step, the step's (x, y, origin, time)
+        self._last_xy: tuple[np.ndarray, np.ndarray] | None = None
+        self._last_step: tuple[np.ndarray, np.ndarray, float, float] | None = None
 
     # -- data of one step ------------------------------------------------------------------------
     def reset(self) -> None:
         """Forget the driving states (start of a new episode); the factorisation is kept."""
         self._state = None
+        self._last_step = None
         self._vehicle_states = {}
 
     def qp_data(self, obs: Observation, prediction: Predictions, *, emergency: bool = False) -> QPData:
@@ -458,12 +473,13 @@ class MPCPlanner:
             res = self._solver.solve(raise_error=False)
             status = res.info.status_val
             ok = self._osqp.SolverStatus
-            if status == ok.OSQP_SOLVED:
-                return np.asarray(res.x), "solved", int(res.info.iter)
-            if status == ok.OSQP_SOLVED_INACCURATE:
-                return np.asarray(res.x), "inaccurate", int(res.info.iter)
-            if status == ok.OSQP_MAX_ITER_REACHED and res.x is not None:
-                return np.asarray(res.x), "budget", int(res.info.iter)  # checked by the caller
+            if status in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE) or (
+                status == ok.OSQP_MAX_ITER_REACHED and res.x is not None
+            ):
+                self._last_xy = (np.array(res.x), np.array(res.y))
+                name = {ok.OSQP_SOLVED: "solved", ok.OSQP_SOLVED_INACCURATE: "inaccurate"}
+                # a budget iterate is checked by the caller
+                return self._last_xy[0], name.get(status, "budget"), int(res.info.iter)
             self._forget_iterate()
             return None, str(res.info.status), int(res.info.iter)
         import qpsolvers
@@ -520,7 +536,8 @@ class MPCPlanner:
         ok = self._osqp.SolverStatus
         if res.info.status_val in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE, ok.OSQP_MAX_ITER_REACHED):
             names = {ok.OSQP_SOLVED: "solved", ok.OSQP_SOLVED_INACCURATE: "inaccurate"}
-            return np.asarray(res.x), names.get(res.info.status_val, "budget"), int(res.info.iter)
+            self._last_xy = (np.array(res.x), np.array(res.y))
+            return self._last_xy[0], names.get(res.info.status_val, "budget"), int(res.info.iter)
         self._forget_iterate()
         return None, str(res.info.status), int(res.info.iter)
 
@@ -528,6 +545,47 @@ class MPCPlanner:
         """After a failed solve OSQP's iterate is garbage: start the next solve from zero, not from it."""
         assert self._solver is not None
         self._solver.warm_start(x=np.zeros(self.layout.n_var), y=np.zeros(self.layout.n_con))
+        self._last_xy = None
+
+    def _shift_iterate(self, obs: Observation) -> None:
+        """Warm-start from the last step's solution moved forward by the elapsed steps.
+
+        See :attr:`MPCConfig.shift_warm_start`.
+        """
+        last = self._last_step
+        if last is None or self._solver is None:
+            return
+        x, y, origin, t_prev = last
+        lay, n = self.layout, self.layout.n_steps
+        ratio = (obs.t_s - t_prev) / self.config.dt_s
+        m = round(ratio)
+        if not 1 <= m < n or abs(ratio - m) > 1e-6:
+            return
+        states = x[: 3 * (n + 1)].reshape(n + 1, 3)
+        tail = np.repeat(states[-1:], m, axis=0)
+        tail[:, 0] += states[-1, 1] * self.config.dt_s * np.arange(1, m + 1)
+        shifted = np.vstack([states[m:], tail])
+        shifted[:, 0] -= obs.ego.s_m - origin
+
+        def block(v: np.ndarray, width: int) -> np.ndarray:
+            tail = np.repeat(v[-width:].reshape(1, width), m, axis=0).ravel()
+            return np.concatenate([v[width * m :], tail])
+
+        jerk = x[lay.j(0) : lay.j(n - 1) + 1]
+        slack = x[lay.eps(1) : lay.eps(n) + 1]
+        x_new = np.concatenate([shifted.ravel(), block(jerk, 1), block(slack, 1)])
+        y_new = y.copy()
+        for rows, width in (
+            (lay.rows_dyn, 3),
+            (lay.rows_state, 3),
+            (lay.rows_jerk, 1),
+            (lay.rows_eps, 1),
+            (lay.rows_headway, 1),
+            (lay.rows_ttc, 1),
+        ):
+            if rows.stop > rows.start:
+                y_new[rows] = block(y[rows], width)
+        self._solver.warm_start(x=x_new, y=y_new)
 
     def _feasible(self, z: np.ndarray, data: QPData) -> bool:
         """The planner's own check: finite, and the constraints hold to a loose tolerance."""
@@ -556,6 +614,8 @@ class MPCPlanner:
         p = cfg.strategy
         data = self.qp_data(observation, prediction)
         t_solve = time.perf_counter()
+        if cfg.shift_warm_start and cfg.warm_start:
+            self._shift_iterate(observation)
         z, status, iters, feasible = self._solve_checked(data)
         solve_s = time.perf_counter() - t_solve
         escalated = data.emergency_braking
@@ -580,6 +640,10 @@ class MPCPlanner:
             if feasible2:
                 data, z, status, feasible, escalated = hard, z2, status2, True, True
         self._state = data.situation.state
+        if self._last_xy is not None:
+            self._last_step = (*self._last_xy, data.origin_s_m, observation.t_s)
+        else:
+            self._last_step = None
         scene = data.scene
         assert scene is not None
         self._vehicle_states = scene.vehicle_states
