@@ -253,7 +253,7 @@ def cmd_cosim(args: argparse.Namespace) -> int:
 
 def add_cosim_command(groups: Any) -> None:
     """Add ``cosim`` to the CLI's sub-parsers ``groups``."""
-    from mpcmerge.sim.cosim import COSIM_PLANNERS
+    from mpcmerge.sim.cosim import COSIM_PLANNERS, CosimConfig
 
     p = groups.add_parser("cosim", help="the ADS drives inside SUMO among reactive drivers")
     p.add_argument("--out", required=True, help="output folder")
@@ -261,8 +261,8 @@ def add_cosim_command(groups: Any) -> None:
     p.add_argument(
         "--minutes",
         type=float,
-        default=12.0,
-        help="simulated minutes per cell, warm-up included (default 12)",
+        default=CosimConfig.minutes,
+        help=f"simulated minutes per cell, warm-up included (default {CosimConfig.minutes:g})",
     )
     p.add_argument(
         "--ads-every", type=float, default=4.0, help="one ADS departure every this many s (default 4)"

@@ -67,7 +67,7 @@ class CosimConfig:
 
     seed: int = 42
     """Seed of the scenario (demand, populations, SUMO's own ``--seed``)."""
-    minutes: float = 12.0
+    minutes: float = 30.0
     """Simulated time [min], warm-up included."""
     warmup_s: float = 120.0
     """No ADS departs before this time [s] (the road fills first)."""

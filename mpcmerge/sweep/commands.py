@@ -180,7 +180,7 @@ def add_commands(groups: Any) -> None:
     )
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="--cosim: scenario seeds (default 42)")
     p.add_argument(
-        "--minutes", type=float, default=None, help="--cosim: simulated minutes per cell (default 12)"
+        "--minutes", type=float, default=None, help="--cosim: simulated minutes per cell (default 30)"
     )
     p.add_argument(
         "--ads-every",

@@ -61,7 +61,7 @@ class CosimSweep:
     """``sumo`` (SUMO's own driver), ``rule``, ``mpc``; stored as a tuple."""
     predictors: Sequence[str] = ("none", "cv")
     """Predictors of ``rule`` and ``mpc`` (``sumo`` has none); stored as a tuple."""
-    minutes: float = 12.0
+    minutes: float = 30.0
     """Simulated minutes per cell."""
     ads_every_s: float = 4.0
     """Cadence of ADS departures [s]."""
