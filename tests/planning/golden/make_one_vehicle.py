@@ -106,9 +106,11 @@ def _prediction(arr: np.ndarray) -> Prediction:
     return Prediction(*(arr[i] for i in range(6)), predictor="stored")
 
 
-def replay(seq: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Feed one stored sequence to a fresh MPC and a fresh rule planner; their commands and states."""
-    mpc, rule = MPCPlanner(), RuleBasedPlanner()
+def replay(seq: dict[str, np.ndarray], mpc_config=None) -> dict[str, np.ndarray]:
+    """Feed one stored sequence to a fresh MPC (of ``mpc_config``, default ``MPCConfig()``) and a
+    fresh rule planner; their commands and states."""
+    mpc = MPCPlanner() if mpc_config is None else MPCPlanner(mpc_config)
+    rule = RuleBasedPlanner()
     out: dict[str, list] = {k: [] for k in ("mpc_a", "mpc_state", "mpc_status", "rule_a", "rule_state")}
     boundary, ego_len = float(seq["boundary"]), float(seq["ego_length"])
     for i in range(len(seq["t"])):
