@@ -13,8 +13,10 @@ little more than one vehicle. Measured on recorded scenes:
    data, the OSQP solve) and ``solve_time_s``, median and p99, and their ratios.
 3. The same with the other vehicles placed where they cannot matter (two lanes away): the QPs are
    then identical, so the difference is the scene's own cost (roles, states, the minimum).
-4. Steps 2 and 3 again with ``MPCConfig(shift_warm_start=True)`` for both planners (each step
-   starts from the previous step's solution shifted by one step), with the OSQP iterations.
+4. Steps 2 and 3 with the default ``MPCConfig()`` (its shifted warm start: each step starts from
+   the previous step's solution shifted by one step) and again with
+   ``MPCConfig(shift_warm_start=False)`` (the unshifted warm start of before), with the OSQP
+   iterations.
 
     python -m benchmarks.bench_scene --data DATA [--events 12] [--vehicles 20] [--out benchmarks/results]
 
@@ -181,13 +183,13 @@ def main() -> None:
     t0 = time.perf_counter()
     episodes = record_scenes(args.data, args.events, args.vehicles)
     recorded_s = time.perf_counter() - t0
-    shifted = MPCConfig(shift_warm_start=True)
+    unshifted = MPCConfig(shift_warm_start=False)
     results = {}
     for name, mode, config in (
         ("recorded", "recorded", None),
         ("irrelevant", "irrelevant", None),
-        ("recorded_shifted", "recorded", shifted),
-        ("irrelevant_shifted", "irrelevant", shifted),
+        ("recorded_unshifted", "recorded", unshifted),
+        ("irrelevant_unshifted", "irrelevant", unshifted),
     ):
         print(f"replaying: {name}", flush=True)
         results[name] = _stats(replay(episodes, mode, config))
@@ -227,7 +229,7 @@ def main() -> None:
         mode, _, shift = key.partition("_")
         it = r["iterations"]
         lines.append(
-            f"| {names[mode]} | {'shifted' if shift else 'previous (default)'} | {r['n_steps']} | "
+            f"| {names[mode]} | {'unshifted' if shift else 'shifted (default)'} | {r['n_steps']} | "
             f"{r['scene_step_ms']['median']:.3f} / "
             f"{r['one_step_ms']['median']:.3f} | {r['step_ratio']['median']:.2f} | "
             f"{r['scene_step_ms']['p99']:.2f} / {r['one_step_ms']['p99']:.2f} | "

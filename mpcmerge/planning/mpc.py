@@ -14,7 +14,7 @@ from mpcmerge.planning.base import DrivingState, Observation, PlanResult, PlanSt
 from mpcmerge.planning.model import jerk_integrator
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.qp import BIG, QPLayout, QPWeights, build_matrices, cost_vector
-from mpcmerge.planning.scene import Scene, SceneVehicle, assess_scene, future_on, predictions_by_id
+from mpcmerge.planning.scene import Role, Scene, SceneVehicle, assess_scene, future_on, predictions_by_id
 from mpcmerge.planning.situation import Situation
 
 __all__ = ["MPCConfig", "MPCPlanner", "QPData", "SolverFallbackWarning"]
@@ -42,6 +42,14 @@ class MPCConfig:
     """Time constant of the speed reference towards v_C in CRUISE [s]."""
     use_margins: bool = True
     """Tighten the headway constraint by the prediction's ``s_margin_m`` (its error quantile)."""
+    braking_leaders: bool = True
+    """A leader (ahead in the ADS's lane) perceived braking (``state.a_mps2 < 0``) is taken to keep
+    braking at that rate until it stops, wherever that lies behind its forecast or constant-speed
+    extrapolation: the headway bounds and the rear guard's contact check use the nearer of the two.
+    A forecast from the history of positions and speeds (constant velocity, the transformer) says
+    nothing of a deceleration that began a moment ago; openpilot's lead model likewise extrapolates
+    the lead's measured acceleration. Observations whose other vehicles carry no acceleration (the
+    replays: ``a_mps2 = 0``) are unaffected."""
     headway_buffer_m: float = 0.5
     """Extra distance on the headway row [m], so that solver tolerance never puts the planned gap
     just inside D_S (which the state logic would read as RTA)."""
@@ -91,17 +99,19 @@ class MPCConfig:
     residuals alone); computing it is part of every termination check."""
     warm_start: bool = True
     """Warm-start each solve from the previous solution."""
-    shift_warm_start: bool = False
+    shift_warm_start: bool = True
     """Warm-start each step from the previous step's primal and dual solution shifted forward by
     the steps elapsed (the plan's tail extended at constant speed, stations re-expressed from the
     new origin) instead of the unshifted previous solution, which lies one step out of phase with
     the new horizon. Applies when the observation time advanced by a whole number of QP steps
     (1 … N−1) since the last solved step; otherwise, and after :meth:`MPCPlanner.reset`, the solve
     starts from OSQP's own iterate as without it. On the 1329 recorded 20-vehicle scene steps of
-    ``benchmarks/bench_scene.py`` it cut the mean OSQP iterations per step from 118 to 66 and
-    made the scene's solve time equal to the one-vehicle solve's (``bench_scene.md``). Off by
-    default: the closed-loop results of the docs were measured without it, and the commands differ
-    within OSQP's tolerance."""
+    ``benchmarks/bench_scene.py`` it cut the mean OSQP iterations per step from 118 to 65 and
+    made the scene's solve time equal to the one-vehicle solve's (``bench_scene.md``); on the
+    golden one-vehicle sequences it needs 42 % fewer iterations and lands closer to Clarabel's
+    optimum. ``False`` restores the unshifted warm start of the earlier releases (the commands
+    differ within OSQP's tolerance, by up to 0.12 m/s² on single steps; the docs say which
+    closed-loop runs used which)."""
     backend: str = "osqp"
     """``"osqp"`` (set up once, update and warm-start) or a solver name of qpsolvers (the problem is
     solved anew each step; for comparisons)."""
@@ -413,11 +423,23 @@ class MPCPlanner:
         constant speed from its current state with zero margin.
         """
         pred = sv.prediction
+        state = sv.vehicle.state
         if pred is not None:
             s_hat, v_hat, margin = future_on(pred, t_k)
-            return s_hat, v_hat, margin if self.config.use_margins else 0.0 * t_k
-        state = sv.vehicle.state
-        return state.s_m + state.v_mps * self._t_rel, np.full_like(t_k, state.v_mps), np.zeros_like(t_k)
+            if not self.config.use_margins:
+                margin = 0.0 * t_k
+        else:
+            s_hat = state.s_m + state.v_mps * self._t_rel
+            v_hat, margin = np.full_like(t_k, state.v_mps), np.zeros_like(t_k)
+        if state.a_mps2 < 0.0 and sv.role is Role.LEADER and self.config.braking_leaders:
+            # braking at its current rate until it stops (MPCConfig.braking_leaders)
+            a, v0, t = state.a_mps2, max(state.v_mps, 0.0), self._t_rel
+            t_b = np.minimum(t, v0 / -a)
+            s_b = state.s_m + v0 * t_b + 0.5 * a * t_b**2
+            nearer = s_b < s_hat
+            s_hat = np.where(nearer, s_b, s_hat)
+            v_hat = np.where(nearer, v0 + a * t_b, v_hat)
+        return s_hat, v_hat, margin
 
     def _follower_close(self, scene: Scene) -> bool:
         """Whether the scene's follower is close.

@@ -408,6 +408,20 @@ def _release(libsumo: Any, tc: Any, vid: str, sensor_range_m: float) -> None:
             call()
 
 
+def _perceived_accel(history: list[tuple[float, float, float, float, float]], step_s: float) -> float:
+    """A perceived vehicle's acceleration: its speed's change over the last step (0 without one).
+
+    What a radar's range-rate track gives; SUMO's speeds are exact, so over one step this is the
+    acceleration SUMO applied (its drivers change speed once per step).
+    """
+    if len(history) < 2:
+        return 0.0
+    (t0, *_, v0), (t1, *_, v1) = history[-2], history[-1]
+    if not 0.0 < t1 - t0 <= 1.5 * step_s:
+        return 0.0
+    return (v1 - v0) / (t1 - t0)
+
+
 def _encounter_step(
     libsumo: Any,
     vid: str,
@@ -456,7 +470,7 @@ def _encounter_step(
         others.append(
             SurroundingVehicle(
                 vehicle_id=i,
-                state=VehicleState(s_m=s, v_mps=v),
+                state=VehicleState(s_m=s, v_mps=v, a_mps2=_perceived_accel(hist[i], cfg.step_s)),
                 d_m=d,
                 length_m=lengths[i],
                 in_ego_lane=in_lane,

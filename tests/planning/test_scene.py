@@ -24,6 +24,9 @@ from mpcmerge.planning.scene import (
 from mpcmerge.prediction.base import Prediction
 from tests.planning.golden.make_one_vehicle import OUT as GOLDEN
 from tests.planning.golden.make_one_vehicle import replay
+from tests.planning.golden.make_qp_digest import OUT as QP_DIGEST
+from tests.planning.golden.make_qp_digest import digest, qp_vectors
+from tests.planning.golden.make_qp_digest import sequences as qp_sequences
 
 L = 4.6
 HALF = L  # half of the two lengths (both 4.6 m)
@@ -68,25 +71,93 @@ def _sequences():
         yield k, {n[len(f"s{k}_") :]: z[n] for n in z.files if n.startswith(f"s{k}_")}
 
 
+def test_one_vehicle_scenes_give_the_stored_qp_data():
+    """Every step of the 10 sequences: the QP (q, l, u) equals that of the planners of c63de1f.
+
+    ``tests/planning/golden/make_qp_digest.py``; a direct computation, so it holds on any CPU."""
+    z = np.load(QP_DIGEST)
+    planner = MPCPlanner()
+    n_steps = 0
+    for k, seq in enumerate(qp_sequences()):
+        proj, norm = digest(qp_vectors(planner, seq))
+        np.testing.assert_allclose(norm, z[f"s{k}_norm"], rtol=1e-9, atol=0)
+        scale = z[f"s{k}_norm"][:, None]
+        assert np.max(np.abs(proj - z[f"s{k}_proj"]) / scale) <= 1e-9, k
+        n_steps += len(norm)
+    assert n_steps == 1200
+
+
 def test_one_vehicle_scenes_give_the_stored_commands():
-    """10 recorded sequences (tests/planning/golden/make_one_vehicle.py, planners of c63de1f)."""
+    """10 recorded sequences (tests/planning/golden/make_one_vehicle.py, planners of c63de1f).
+
+    The planners of c63de1f warm-started each solve from the unshifted previous solution, so the
+    MPC replays them with ``shift_warm_start=False``; ``test_warm_start.py`` compares the default
+    (shifted) warm start with it. States, statuses and the rule planner's commands are identical;
+    the MPC's commands are identical up to the floating-point arithmetic of the CPU: the file was
+    made on another machine (1e-9 there, an Intel Xeon), and on another CPU a last-bit difference can
+    make a warm-started OSQP solve stop at another iteration, so that single commands move within
+    OSQP's tolerance (up to 0.06 m/s² measured on an AMD EPYC, with 87 % of the steps within
+    1e-9). The QP data themselves are checked exactly by the test above."""
     seqs = list(_sequences())
     assert len(seqs) == 10
     kinds = {str(seq["kind"]) for _, seq in seqs}
     assert kinds == {"oracle", "cv", "none"}
     states = set()
+    deltas = []
     for _, seq in seqs:
-        out = replay(seq)
-        assert np.max(np.abs(out["mpc_a"] - seq["mpc_a"])) <= 1e-9
+        out = replay(seq, MPCConfig(shift_warm_start=False))
+        deltas.append(np.abs(out["mpc_a"] - seq["mpc_a"]))
         assert np.max(np.abs(out["rule_a"] - seq["rule_a"])) <= 1e-9
         assert (out["mpc_state"] == seq["mpc_state"]).all()
         assert (out["rule_state"] == seq["rule_state"]).all()
         assert (out["mpc_status"] == seq["mpc_status"]).all()
         states |= {str(s) for s in seq["mpc_state"]}
     assert states == {"cruise", "follow", "aia", "rta"}  # the reference covers every state
+    deltas = np.concatenate(deltas)
+    assert np.max(deltas) <= 0.1
+    assert np.mean(deltas <= 1e-9) >= 0.75
 
 
 # -- several vehicles, one QP ----------------------------------------------------------------------
+
+
+def test_a_braking_leader_is_taken_to_brake_until_it_stops():
+    """MPCConfig.braking_leaders: the headway bound follows the leader's braking path, not CV."""
+    braking = SurroundingVehicle(1, VehicleState(30.0, 12.0, -2.0), d_m=1.75, length_m=L, in_ego_lane=True)
+    steady = car(1, 30.0, 12.0)
+    planner = MPCPlanner()
+    t = planner._t_rel
+    t_stop = np.minimum(t, 6.0)
+    s_brake = 30.0 + 12.0 * t_stop - t_stop**2
+    for pred in (None, line(0.0, 30.0, 12.0, 1.75, 0.0)):  # constant speed, or a CV forecast
+        data = planner.qp_data(scene_obs(braking, v_ego=15.0), pred)
+        bound = data.upper[planner.layout.rows_headway]
+        np.testing.assert_allclose(
+            bound, s_brake - HALF - P.d_s0_m - planner.config.headway_buffer_m, atol=1e-9
+        )
+        res = planner.plan(scene_obs(braking, v_ego=15.0), pred)
+        planner.reset()
+        plain = planner.plan(scene_obs(steady, v_ego=15.0), pred)
+        planner.reset()
+        assert res.accel_mps2 < plain.accel_mps2 - 0.2  # it brakes for the stop ahead
+    off = MPCPlanner(MPCConfig(braking_leaders=False))
+    np.testing.assert_array_equal(
+        off.qp_data(scene_obs(braking, v_ego=15.0), None).upper,
+        off.qp_data(scene_obs(steady, v_ego=15.0), None).upper,
+    )
+    # accelerating leaders and braking mergers keep their forecast
+    faster = SurroundingVehicle(1, VehicleState(30.0, 12.0, 1.0), d_m=1.75, length_m=L, in_ego_lane=True)
+    np.testing.assert_array_equal(
+        planner.qp_data(scene_obs(faster, v_ego=15.0), None).upper,
+        planner.qp_data(scene_obs(steady, v_ego=15.0), None).upper,
+    )
+    merger = SurroundingVehicle(2, VehicleState(10.0, 12.0, -2.0), d_m=-1.75, length_m=L, in_ego_lane=False)
+    merger0 = SurroundingVehicle(2, VehicleState(10.0, 12.0), d_m=-1.75, length_m=L, in_ego_lane=False)
+    fc = {2: line(0.0, 10.0, 12.0, -1.75, 1.0)}
+    np.testing.assert_array_equal(
+        planner.qp_data(scene_obs(merger, v_ego=15.0), fc).upper,
+        planner.qp_data(scene_obs(merger0, v_ego=15.0), fc).upper,
+    )
 
 
 def test_two_leaders_the_lower_bound_binds_at_each_step():

@@ -1,4 +1,4 @@
-"""The shifted warm start (``MPCConfig.shift_warm_start``)."""
+"""The shifted warm start (``MPCConfig.shift_warm_start``, on by default)."""
 
 import dataclasses
 import warnings
@@ -56,8 +56,8 @@ def test_no_shift_when_the_step_is_not_a_whole_number_of_qp_steps():
     """Observations 0.15 s apart (QP steps of 0.1 s): the solve starts from OSQP's own iterate."""
     seq = _sequence(4)
     steps = list(_steps(seq, time_scale=1.5))[:40]
-    plain = _run(MPCPlanner(), steps)
-    shifted = _run(MPCPlanner(MPCConfig(shift_warm_start=True)), steps)
+    plain = _run(MPCPlanner(MPCConfig(shift_warm_start=False)), steps)
+    shifted = _run(MPCPlanner(), steps)
     assert [r.accel_mps2 for r in shifted] == [r.accel_mps2 for r in plain]
     assert [r.iterations for r in shifted] == [r.iterations for r in plain]
 
@@ -87,10 +87,11 @@ def test_reset_forgets_the_step_to_shift():
     assert len(calls) == 9
     _run(planner, steps[11:14])
     assert len(calls) == 12
-    plain = MPCPlanner()
+    assert MPCConfig().shift_warm_start  # on by default
+    plain = MPCPlanner(MPCConfig(shift_warm_start=False))
     plain_calls = _spy(plain)
     _run(plain, steps)
-    assert plain_calls == []  # off by default
+    assert plain_calls == []
 
 
 def test_shift_moves_the_plan_forward_and_reexpresses_stations():
