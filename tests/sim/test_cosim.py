@@ -64,6 +64,46 @@ def test_a_bad_plan_really_collides_and_is_at_fault(tmp_path):
     assert row["collision"] and row["collision_at_fault"] and row["min_ttc_s"] == 0.0
 
 
+class _Watcher:
+    """The rule planner, keeping every observation it gets."""
+
+    name = "watcher"
+
+    def __init__(self) -> None:
+        self.inner = make_planner("rule")
+        self.seen: list = []
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def plan(self, observation, predictions=None):
+        self.seen.append(observation)
+        return self.inner.plan(observation, predictions)
+
+
+def test_the_planner_perceives_each_vehicles_acceleration(tmp_path):
+    """``a_mps2`` of every perceived vehicle: its speed change over the last step (MPC's braking leaders)."""
+    watchers: list[_Watcher] = []
+
+    def factory():
+        watchers.append(_Watcher())
+        return watchers[-1]
+
+    run_cosim(CosimConfig(**TINY), "rule", factory, None, tmp_path)
+    checked = braking = 0
+    for w in watchers:
+        for before, now in zip(w.seen, w.seen[1:], strict=False):
+            if abs(now.t_s - before.t_s - 0.1) > 1e-6:
+                continue  # another encounter of the same planner
+            prev = {o.vehicle_id: o.state.v_mps for o in before.others}
+            for o in now.others:
+                if o.vehicle_id in prev:
+                    assert o.state.a_mps2 == pytest.approx((o.state.v_mps - prev[o.vehicle_id]) / 0.1, abs=1e-6)
+                    checked += 1
+                    braking += o.state.a_mps2 < -0.5
+    assert checked > 1000 and braking > 10
+
+
 def test_mpc_in_sumo_is_deterministic_and_complete(tmp_path):
     from mpcmerge.sim.cosim_outputs import cosim_to_folder
 
