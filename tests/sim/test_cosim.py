@@ -98,7 +98,8 @@ def test_the_planner_perceives_each_vehicles_acceleration(tmp_path):
             prev = {o.vehicle_id: o.state.v_mps for o in before.others}
             for o in now.others:
                 if o.vehicle_id in prev:
-                    assert o.state.a_mps2 == pytest.approx((o.state.v_mps - prev[o.vehicle_id]) / 0.1, abs=1e-6)
+                    expected = (o.state.v_mps - prev[o.vehicle_id]) / 0.1
+                    assert o.state.a_mps2 == pytest.approx(expected, abs=1e-6)
                     checked += 1
                     braking += o.state.a_mps2 < -0.5
     assert checked > 1000 and braking > 10
