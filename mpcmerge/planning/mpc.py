@@ -109,9 +109,9 @@ class MPCConfig:
     ``benchmarks/bench_scene.py`` it cut the mean OSQP iterations per step from 118 to 65 and
     made the scene's solve time equal to the one-vehicle solve's (``bench_scene.md``); on the
     golden one-vehicle sequences it needs 42 % fewer iterations and lands closer to Clarabel's
-    optimum. ``False`` restores the unshifted warm start of the earlier releases (the commands
-    differ within OSQP's tolerance, by up to 0.12 m/s² on single steps; the docs say which
-    closed-loop runs used which)."""
+    optimum. ``False``: the unshifted warm start, the previous default (the commands differ within
+    OSQP's tolerance, by up to 0.12 m/s² on single steps; the docs say which closed-loop runs used
+    which)."""
     backend: str = "osqp"
     """``"osqp"`` (set up once, update and warm-start) or a solver name of qpsolvers (the problem is
     solved anew each step; for comparisons)."""
