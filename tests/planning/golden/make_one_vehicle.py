@@ -31,13 +31,14 @@ from pathlib import Path
 import numpy as np
 
 from mpcmerge.data.dataset import load_dataset
-from mpcmerge.planning.base import Observation, SurroundingVehicle, VehicleState
+from mpcmerge.planning.base import Observation
 from mpcmerge.planning.mpc import MPCPlanner, SolverFallbackWarning
 from mpcmerge.planning.rule import RuleBasedPlanner
 from mpcmerge.prediction.base import Prediction
 from mpcmerge.prediction.models.kinematic import ConstantVelocityPredictor, OraclePredictor
 from mpcmerge.sim.closed_loop import make_scenario, run_episode
 from mpcmerge.sim.evaluate import select_events
+from tests.planning.golden.make_qp_digest import observation, prediction
 
 OUT = Path(__file__).with_name("one_vehicle.npz")
 STEPS = 120
@@ -85,25 +86,7 @@ class _Recorder:
         return res
 
 
-def _observation(t: float, ego: np.ndarray, hdv: np.ndarray, boundary: float, ego_len: float) -> Observation:
-    other = SurroundingVehicle(
-        vehicle_id=int(hdv[0]),
-        state=VehicleState(s_m=float(hdv[1]), v_mps=float(hdv[2])),
-        d_m=float(hdv[3]),
-        length_m=float(hdv[4]),
-        in_ego_lane=bool(hdv[5]),
-    )
-    return Observation(
-        t_s=float(t),
-        ego=VehicleState(s_m=float(ego[0]), v_mps=float(ego[1]), a_mps2=float(ego[2])),
-        others=(other,),
-        ego_length_m=ego_len,
-        lane_boundary_d_m=boundary,
-    )
-
-
-def _prediction(arr: np.ndarray) -> Prediction:
-    return Prediction(*(arr[i] for i in range(6)), predictor="stored")
+_observation, _prediction = observation, prediction  # shared with make_qp_digest.py
 
 
 def replay(seq: dict[str, np.ndarray], mpc_config=None) -> dict[str, np.ndarray]:

@@ -40,8 +40,8 @@ def sequences(path: Path = SEQUENCES):
         yield {n[len(f"s{k}_") :]: z[n] for n in z.files if n.startswith(f"s{k}_")}
 
 
-def step_inputs(seq: dict[str, np.ndarray], i: int) -> tuple[Observation, Prediction | None]:
-    hdv, ego = seq["hdv"][i], seq["ego"][i]
+def observation(t: float, ego: np.ndarray, hdv: np.ndarray, boundary: float, ego_len: float) -> Observation:
+    """The observation of one stored step: the ADS and the one HDV."""
     other = SurroundingVehicle(
         vehicle_id=int(hdv[0]),
         state=VehicleState(s_m=float(hdv[1]), v_mps=float(hdv[2])),
@@ -49,17 +49,25 @@ def step_inputs(seq: dict[str, np.ndarray], i: int) -> tuple[Observation, Predic
         length_m=float(hdv[4]),
         in_ego_lane=bool(hdv[5]),
     )
-    obs = Observation(
-        t_s=float(seq["t"][i]),
+    return Observation(
+        t_s=float(t),
         ego=VehicleState(s_m=float(ego[0]), v_mps=float(ego[1]), a_mps2=float(ego[2])),
         others=(other,),
-        ego_length_m=float(seq["ego_length"]),
-        lane_boundary_d_m=float(seq["boundary"]),
+        ego_length_m=ego_len,
+        lane_boundary_d_m=boundary,
     )
-    if not seq["has_pred"][i]:
-        return obs, None
-    arr = seq["pred"][i].astype(float)
-    return obs, Prediction(*(arr[j] for j in range(6)), predictor="stored")
+
+
+def prediction(arr: np.ndarray) -> Prediction:
+    """A stored forecast (6 rows: t, s, d, v, s margin, d margin)."""
+    return Prediction(*(arr[j] for j in range(6)), predictor="stored")
+
+
+def step_inputs(seq: dict[str, np.ndarray], i: int) -> tuple[Observation, Prediction | None]:
+    obs = observation(
+        seq["t"][i], seq["ego"][i], seq["hdv"][i], float(seq["boundary"]), float(seq["ego_length"])
+    )
+    return obs, (prediction(seq["pred"][i].astype(float)) if seq["has_pred"][i] else None)
 
 
 def qp_vectors(planner: MPCPlanner, seq: dict[str, np.ndarray]) -> np.ndarray:
