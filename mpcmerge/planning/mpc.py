@@ -6,6 +6,7 @@ import logging
 import time
 import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -492,18 +493,7 @@ class MPCPlanner:
         cfg = self.config
         if self._solver is not None:
             self._solver.update(q=data.q, l=data.lower, u=data.upper)
-            res = self._solver.solve(raise_error=False)
-            status = res.info.status_val
-            ok = self._osqp.SolverStatus
-            if status in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE) or (
-                status == ok.OSQP_MAX_ITER_REACHED and res.x is not None
-            ):
-                self._last_xy = (np.array(res.x), np.array(res.y))
-                name = {ok.OSQP_SOLVED: "solved", ok.OSQP_SOLVED_INACCURATE: "inaccurate"}
-                # a budget iterate is checked by the caller
-                return self._last_xy[0], name.get(status, "budget"), int(res.info.iter)
-            self._forget_iterate()
-            return None, str(res.info.status), int(res.info.iter)
+            return self._take(self._solver.solve(raise_error=False))
         import qpsolvers
         import scipy.sparse as sp
 
@@ -555,11 +545,22 @@ class MPCPlanner:
             res = self._solver.solve(raise_error=False)
         finally:
             self._solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter)
+        return self._take(res)
+
+    def _take(self, res: Any) -> tuple[np.ndarray | None, str, int]:
+        """An OSQP result as (solution, status name, iterations); keeps it for the shifted warm start.
+
+        Solved, solved inaccurately, or stopped at the iteration budget with an iterate (which the
+        caller checks); otherwise the iterate is forgotten and the solution is ``None``.
+        """
         ok = self._osqp.SolverStatus
-        if res.info.status_val in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE, ok.OSQP_MAX_ITER_REACHED):
-            names = {ok.OSQP_SOLVED: "solved", ok.OSQP_SOLVED_INACCURATE: "inaccurate"}
+        status = res.info.status_val
+        if status in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE) or (
+            status == ok.OSQP_MAX_ITER_REACHED and res.x is not None
+        ):
             self._last_xy = (np.array(res.x), np.array(res.y))
-            return self._last_xy[0], names.get(res.info.status_val, "budget"), int(res.info.iter)
+            name = {ok.OSQP_SOLVED: "solved", ok.OSQP_SOLVED_INACCURATE: "inaccurate"}.get(status, "budget")
+            return self._last_xy[0], name, int(res.info.iter)
         self._forget_iterate()
         return None, str(res.info.status), int(res.info.iter)
 
