@@ -43,6 +43,16 @@ class MPCConfig:
     """Time constant of the speed reference towards v_C in CRUISE [s]."""
     use_margins: bool = True
     """Tighten the headway constraint by the prediction's ``s_margin_m`` (its error quantile)."""
+    monotone_margins: bool = True
+    """A forecast's lower bound ``ŝ − margin`` is kept from falling behind the vehicle's current
+    station or the bound of an earlier step: vehicles do not reverse, so ``s_k ≥ s_j`` for ``j ≤ k``
+    and the running maximum of the bounds (floored at the current station) holds at the same level
+    as each bound. A margin that grows faster than a slow vehicle moves (the transformer's error
+    quantile grows by 3–5 m/s between 2 and 10 s) otherwise puts the headway bound of a slow or
+    stopped leader behind the ADS late in the horizon: the QP needs the soft headway row's slack
+    while braking at its limits, escalates to maximum braking, and OSQP runs to its iteration budget
+    (docs/cosim.md, "The transformer cells"). A zero margin (constant velocity, no forecast) is
+    unchanged."""
     braking_leaders: bool = True
     """A leader (ahead in the ADS's lane) perceived braking (``state.a_mps2 < 0``) is taken to keep
     braking at that rate until it stops, wherever that lies behind its forecast or constant-speed
@@ -440,6 +450,10 @@ class MPCPlanner:
             nearer = s_b < s_hat
             s_hat = np.where(nearer, s_b, s_hat)
             v_hat = np.where(nearer, v0 + a * t_b, v_hat)
+        if self.config.monotone_margins and np.any(margin > 0.0):
+            # the lower bound never behind where the vehicle is, or was bound to be (it does not reverse)
+            lower = np.maximum.accumulate(np.maximum(s_hat - margin, state.s_m))
+            margin = np.maximum(s_hat - lower, 0.0)
         return s_hat, v_hat, margin
 
     def _follower_close(self, scene: Scene) -> bool:

@@ -1,6 +1,7 @@
 """Scenes: every perceived vehicle, one QP (docs/planning.md, "Scenes")."""
 
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -158,6 +159,34 @@ def test_a_braking_leader_is_taken_to_brake_until_it_stops():
         planner.qp_data(scene_obs(merger, v_ego=15.0), fc).upper,
         planner.qp_data(scene_obs(merger0, v_ego=15.0), fc).upper,
     )
+
+
+def test_a_margin_never_puts_the_bound_behind_where_the_vehicle_is_or_was_bound_to_be():
+    """MPCConfig.monotone_margins: ŝ − margin floored at the station and kept non-decreasing."""
+    slow = car(1, 40.0, 2.0)
+    pred = line(0.0, 40.0, 2.0, 1.75, 0.0)
+    grow = {1: replace(pred, s_margin_m=6.0 * (pred.t_s - pred.t_s[0]))}  # 6 m/s of margin, 2 m/s of motion
+    obs = scene_obs(slow, v_ego=5.0)
+    planner = MPCPlanner()
+    raw = MPCPlanner(MPCConfig(monotone_margins=False))
+    lay = planner.layout
+    bound = planner.qp_data(obs, grow).upper[lay.rows_headway]
+    floor = 40.0 - HALF - P.d_s0_m - planner.config.headway_buffer_m
+    assert np.all(np.diff(bound) >= -1e-12) and bound.min() >= floor - 1e-12
+    # the margin outgrows the motion everywhere: the first step's bound (margin 0 there) holds on
+    np.testing.assert_allclose(bound, floor + 2.0 * 0.1, atol=1e-9)
+    raw_bound = raw.qp_data(obs, grow).upper[lay.rows_headway]
+    assert raw_bound[-1] < floor - 35.0  # without it the bound falls behind the vehicle at 4 m/s
+    # a margin slower than the motion, and no margin, are unchanged
+    for m in (0.0, 0.5):
+        fc = {1: replace(pred, s_margin_m=m * (pred.t_s - pred.t_s[0]))}
+        np.testing.assert_allclose(
+            planner.qp_data(obs, fc).upper, raw.qp_data(obs, fc).upper, rtol=0.0, atol=1e-9
+        )
+    # with the raw margin braking at comfort cannot keep the bound: the step escalates
+    res, res_raw = planner.plan(obs, grow), raw.plan(obs, grow)
+    assert res_raw.braking_escalated and not res.braking_escalated
+    assert res.accel_mps2 > res_raw.accel_mps2 + 1.0
 
 
 def test_two_leaders_the_lower_bound_binds_at_each_step():
