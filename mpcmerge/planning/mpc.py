@@ -51,7 +51,7 @@ class MPCConfig:
     quantile grows by 3–5 m/s between 2 and 10 s) otherwise puts the headway bound of a slow or
     stopped leader behind the ADS late in the horizon: the QP needs the soft headway row's slack
     while braking at its limits, escalates to maximum braking, and OSQP runs to its iteration budget
-    (docs/cosim.md, "The transformer cells"). A zero margin (constant velocity, no forecast) is
+    (docs/cosim.md, "With the transformer"). A zero margin (constant velocity, no forecast) is
     unchanged."""
     braking_leaders: bool = True
     """A leader (ahead in the ADS's lane) perceived braking (``state.a_mps2 < 0``) is taken to keep
