@@ -7,7 +7,7 @@ import numpy as np
 
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
 from tests.planning.golden.make_one_vehicle import OUT as GOLDEN
-from tests.planning.golden.make_one_vehicle import _observation, _prediction
+from tests.planning.golden.make_qp_digest import step_inputs
 
 
 def _sequence(k):
@@ -17,11 +17,9 @@ def _sequence(k):
 
 def _steps(seq, *, time_scale=1.0):
     for i in range(len(seq["t"])):
-        boundary, length = float(seq["boundary"]), float(seq["ego_length"])
-        obs = _observation(seq["t"][i], seq["ego"][i], seq["hdv"][i], boundary, length)
+        obs, pred = step_inputs(seq, i)
         if time_scale != 1.0:
             obs = dataclasses.replace(obs, t_s=obs.t_s * time_scale)
-        pred = _prediction(seq["pred"][i].astype(float)) if seq["has_pred"][i] else None
         if pred is not None and time_scale != 1.0:
             pred = dataclasses.replace(pred, t_s=obs.t_s + (pred.t_s - seq["t"][i]))
         yield obs, pred

@@ -38,7 +38,7 @@ from mpcmerge.prediction.base import Prediction
 from mpcmerge.prediction.models.kinematic import ConstantVelocityPredictor, OraclePredictor
 from mpcmerge.sim.closed_loop import make_scenario, run_episode
 from mpcmerge.sim.evaluate import select_events
-from tests.planning.golden.make_qp_digest import observation, prediction
+from tests.planning.golden.make_qp_digest import step_inputs
 
 OUT = Path(__file__).with_name("one_vehicle.npz")
 STEPS = 120
@@ -86,19 +86,14 @@ class _Recorder:
         return res
 
 
-_observation, _prediction = observation, prediction  # shared with make_qp_digest.py
-
-
 def replay(seq: dict[str, np.ndarray], mpc_config=None) -> dict[str, np.ndarray]:
     """Feed one stored sequence to a fresh MPC (of ``mpc_config``, default ``MPCConfig()``) and a
     fresh rule planner; their commands and states."""
     mpc = MPCPlanner() if mpc_config is None else MPCPlanner(mpc_config)
     rule = RuleBasedPlanner()
     out: dict[str, list] = {k: [] for k in ("mpc_a", "mpc_state", "mpc_status", "rule_a", "rule_state")}
-    boundary, ego_len = float(seq["boundary"]), float(seq["ego_length"])
     for i in range(len(seq["t"])):
-        obs = _observation(seq["t"][i], seq["ego"][i], seq["hdv"][i], boundary, ego_len)
-        pred = _prediction(seq["pred"][i].astype(float)) if seq["has_pred"][i] else None
+        obs, pred = step_inputs(seq, i)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", SolverFallbackWarning)
             m = mpc.plan(obs, pred)
