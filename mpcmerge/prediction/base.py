@@ -44,6 +44,15 @@ class Prediction:
     """The quantile the margins correspond to (``None`` when margins are not quantiles)."""
     extra: dict[str, np.ndarray] = field(default_factory=dict)
     """Anything else a predictor wants to expose (e.g. samples); not used by the planner."""
+    modes: np.ndarray | None = None
+    """A multimodal predictor's ``K`` futures, shape ``(K, H, 3)``: channels ``(s_m, d_m, v_mps)``
+    on ``t_s`` (``None`` for a single-trajectory predictor). The mean fields above stay the
+    forecast for planners that want one trajectory."""
+    mode_probs: np.ndarray | None = None
+    """Probabilities of the ``modes``, shape ``(K,)``, summing to 1."""
+    p_merge: np.ndarray | None = None
+    """Calibrated probability that the vehicle's centre has entered the target lane by
+    ``t_s[k]``, shape ``(H,)``, non-decreasing in ``k`` (``None``: the predictor gives none)."""
 
     def __post_init__(self) -> None:
         names = ("t_s", "s_m", "d_m", "v_mps", "s_margin_m", "d_margin_m")
@@ -67,6 +76,23 @@ class Prediction:
             raise ConfigError("Prediction.t_s must be strictly increasing")
         if (stacked[4:] < 0).any():
             raise ConfigError("Prediction margins must be >= 0")
+        if self.modes is not None or self.mode_probs is not None:
+            modes = np.asarray(self.modes, dtype=float)
+            probs = np.asarray(self.mode_probs, dtype=float)
+            if modes.ndim != 3 or modes.shape[1:] != (h[0], 3) or probs.shape != (modes.shape[0],):
+                raise ConfigError(
+                    f"Prediction.modes must have shape (K, {h[0]}, 3) and mode_probs (K,), got "
+                    f"{modes.shape} and {probs.shape}"
+                )
+            if not (np.isfinite(modes).all() and np.isfinite(probs).all()) or abs(probs.sum() - 1) > 1e-6:
+                raise ConfigError("Prediction.modes must be finite and mode_probs finite, summing to 1")
+            object.__setattr__(self, "modes", modes)
+            object.__setattr__(self, "mode_probs", probs)
+        if self.p_merge is not None:
+            pm = np.asarray(self.p_merge, dtype=float)
+            if pm.shape != h or not np.isfinite(pm).all() or (pm < 0).any() or (pm > 1).any():
+                raise ConfigError(f"Prediction.p_merge must have shape {h} with values in [0, 1]")
+            object.__setattr__(self, "p_merge", pm)
 
     @property
     def horizon_s(self) -> float:

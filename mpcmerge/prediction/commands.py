@@ -31,12 +31,16 @@ def _train_config(args: argparse.Namespace) -> Any:
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_threads=args.threads))
     if args.max_epochs is not None:
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_epochs=args.max_epochs))
-    if args.modes:
-        cfg = dataclasses.replace(cfg, decoding_modes=tuple(args.modes))
-    if args.no_per_style:
-        cfg = dataclasses.replace(cfg, per_style=False)
-    if args.no_lstm:
-        cfg = dataclasses.replace(cfg, train_lstm=False)
+    modes = tuple(args.modes) if args.modes else cfg.decoding_modes
+    if (args.compare or args.per_style) and not modes:
+        modes = ("direct",)
+    cfg = dataclasses.replace(
+        cfg,
+        decoding_modes=modes,
+        per_style=(cfg.per_style or args.per_style) and not args.no_per_style,
+        train_lstm=(cfg.train_lstm or args.compare or args.lstm) and not args.no_lstm,
+        train_interaction=cfg.train_interaction and not args.no_interaction,
+    )
     return cfg
 
 
@@ -74,7 +78,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             f"{info['train_wall_s']:.1f} s"
         )
     sel = index["selection"]
-    lines.append(f"  decoding chosen on validation: {sel['best_decoding']}; default: {index['default']}")
+    if "best_decoding" in sel:
+        lines.append(f"  previous transformer's decoding chosen on validation: {sel['best_decoding']}")
+    lines.append(f"  default: {index['default']}")
     print("\n".join(lines))
     return 0
 
@@ -125,8 +131,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         lines.append(f"  {name:<24} " + "  ".join(cells))
     for r in metrics.get("targets_5s", {}).values():
         if isinstance(r, dict):
+            what = r.get("metric", "RMSE")
             lines.append(
-                f"  5 s target transformer/{r['reference']}: {r['ratio']} {r['ratio_ci95']} "
+                f"  5 s target transformer/{r['reference']} ({what}): {r['ratio']} {r['ratio_ci95']} "
                 f"(≤ {r['limit']}: {r['met']})"
             )
     lines.append(
@@ -142,7 +149,9 @@ def add_commands(groups: argparse._SubParsersAction) -> None:
     cmds = predict.add_subparsers(dest="command", required=True)
 
     train = cmds.add_parser(
-        "train", help="train the transformer, its per-style variants and the LSTM baseline"
+        "train",
+        help="train the default transformer (interaction-aware, multimodal, calibrated); --compare adds "
+        "the previous transformer and the LSTM",
     )
     train.add_argument(
         "--data", required=True, help="data folder (from `mpcmerge data simulate` or `data read`)"
@@ -159,10 +168,27 @@ def add_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument("--threads", type=int, default=None, help="torch threads during training (default 1)")
     train.add_argument("--max-epochs", type=int, default=None, help="upper bound on epochs (default 24)")
     train.add_argument(
-        "--modes", nargs="+", choices=["direct", "rollout"], default=None, help="decoding modes to train"
+        "--compare",
+        action="store_true",
+        help="also train the previous single-trajectory transformer (direct) and the LSTM, for the "
+        "comparison of `predict evaluate`",
     )
+    train.add_argument(
+        "--modes",
+        nargs="+",
+        choices=["direct", "rollout"],
+        default=None,
+        help="decoding modes of the previous transformer to train (default none)",
+    )
+    train.add_argument("--per-style", action="store_true", help="also train per-style previous transformers")
+    train.add_argument("--lstm", action="store_true", help="also train the LSTM baseline")
     train.add_argument("--no-per-style", action="store_true", help="skip the per-style transformers")
     train.add_argument("--no-lstm", action="store_true", help="skip the LSTM baseline")
+    train.add_argument(
+        "--no-interaction",
+        action="store_true",
+        help="skip the default transformer (then the previous one of --modes becomes the default)",
+    )
     train.add_argument("--quiet", action="store_true", help="no progress bars")
     train.set_defaults(func=cmd_train)
 

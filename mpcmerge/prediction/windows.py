@@ -401,7 +401,7 @@ def split_vehicles(
     vehicle_ids: Sequence[int] | np.ndarray,
     styles: Sequence[int] | np.ndarray,
     *,
-    fractions: tuple[float, float, float] = (0.7, 0.15, 0.15),
+    fractions: tuple[float, ...] = (0.7, 0.15, 0.15),
     seed: int = 0,
 ) -> dict[str, np.ndarray]:
     """Split vehicles into train / validation / test, stratified by style.
@@ -413,35 +413,50 @@ def split_vehicles(
     styles
         Its style code (any integers; each value is split on its own).
     fractions
-        Shares of train, validation and test; they must sum to 1.
+        Shares of train, validation and test, or of train, validation, calibration and test;
+        they must sum to 1.
     seed
         Seed of the shuffle (``numpy.random.default_rng``).
 
     Returns
     -------
     dict
-        ``{"train": ids, "val": ids, "test": ids}``, each sorted; disjoint and covering the input.
-        Within each style the validation and test counts are ``round(fraction · n)``.
+        ``{"train": ids, "val": ids, "test": ids}`` (and ``"cal"`` with four shares), each sorted;
+        disjoint and covering the input. Within each style the validation, calibration and test
+        counts are ``round(fraction · n)``, at least 1 for a positive share when the style has
+        more vehicles than there are parts; the test vehicles are drawn first, so a split with
+        four shares has the same test vehicles as one with three and the same test share.
 
     Raises
     ------
     ConfigError
-        If the fractions are not three non-negative numbers summing to 1, or ids repeat.
+        If the fractions are not three or four non-negative numbers summing to 1, or ids repeat.
     """
     ids = np.asarray(vehicle_ids)
     codes = np.asarray(styles)
-    if len(fractions) != 3 or min(fractions) < 0 or abs(sum(fractions) - 1) > 1e-9:
-        raise ConfigError(f"split fractions must be three shares summing to 1, got {fractions!r}")
+    if len(fractions) not in (3, 4) or min(fractions) < 0 or abs(sum(fractions) - 1) > 1e-9:
+        raise ConfigError(f"split fractions must be three or four shares summing to 1, got {fractions!r}")
     if len(np.unique(ids)) != len(ids) or codes.shape != ids.shape:
         raise ConfigError("split_vehicles: vehicle_ids must be unique, with one style per vehicle")
     rng = np.random.default_rng(seed)
+    with_cal = len(fractions) == 4
     out: dict[str, list[np.ndarray]] = {"train": [], "val": [], "test": []}
+    if with_cal:
+        out["cal"] = []
     for code in np.unique(codes):
         group = np.sort(ids[codes == code])
         group = group[rng.permutation(len(group))]
-        n_val = round(fractions[1] * len(group))
-        n_test = round(fractions[2] * len(group))
+
+        def count(share: float, n: int = len(group)) -> int:
+            # a positive share of a group large enough for every part gets at least one vehicle
+            return max(1, round(share * n)) if share > 0 and n >= len(fractions) + 1 else round(share * n)
+
+        n_val = count(fractions[1])
+        n_cal = count(fractions[2]) if with_cal else 0
+        n_test = count(fractions[-1])
         out["test"].append(group[:n_test])
         out["val"].append(group[n_test : n_test + n_val])
-        out["train"].append(group[n_test + n_val :])
+        if with_cal:
+            out["cal"].append(group[n_test + n_val : n_test + n_val + n_cal])
+        out["train"].append(group[n_test + n_val + n_cal :])
     return {k: np.sort(np.concatenate(v)) for k, v in out.items()}

@@ -11,7 +11,12 @@ from mpcmerge.prediction.commands import add_commands
 from tests.prediction import TINY_TRANSFORMER, TINY_WINDOWS, synthetic_folder
 
 TINY_CONFIG = {
+    "split": [0.4, 0.2, 0.2, 0.2],  # 5 vehicles a style: 1 validation, 1 calibration, 1 test each
     "windows": {**TINY_WINDOWS, "window_choices_s": [1.0, 2.0]},
+    "interaction": {"d_model": 16, "n_heads": 2, "n_encoder_layers": 1, "d_ff": 32, "n_modes": 3},
+    "decoding_modes": ["direct", "rollout"],  # the previous transformers and the LSTM, for comparison
+    "per_style": True,
+    "train_lstm": True,
     "transformer": TINY_TRANSFORMER,
     "lstm": {"hidden_size": 8, "n_layers": 1, "step_embedding": 4},
     "train": {"max_epochs": 2, "batch_size": 64, "max_train_windows": None},
@@ -54,6 +59,7 @@ def test_train_writes_the_model_folder(trained, capsys):
     _, _, models = trained
     index = json.loads((models / "index.json").read_text())
     assert set(index["models"]) == {
+        "transformer",
         "transformer_direct",
         "transformer_rollout",
         f"transformer_{index['selection']['best_decoding']}_normal",

@@ -1,4 +1,4 @@
-"""Figures of the prediction stage: the paper's Fig. 8 on held-out vehicles, RMSE by horizon."""
+"""Figures of the prediction stage: Fig. 8 on held-out vehicles, RMSE by horizon, merge reliability."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from mpcmerge.prediction.evaluation.metrics import REPORT_ORDER
 from mpcmerge.prediction.training.pipeline import ModelBundle
 from mpcmerge.prediction.windows import WindowSet
 
-__all__ = ["pick_vehicle", "plot_fig8", "plot_rmse_by_horizon"]
+__all__ = ["pick_vehicle", "plot_fig8", "plot_merge_reliability", "plot_rmse_by_horizon"]
 
 _STYLE_CODE = {"normal": 0, "aggressive": 1}
 
@@ -36,13 +36,23 @@ def pick_vehicle(windows: WindowSet, err: np.ndarray, style: str, horizon_step: 
 
 
 def plot_fig8(
-    bundle: ModelBundle, ds: Any, windows: WindowSet, overall: dict[str, Any], path: str | Path
+    bundle: ModelBundle,
+    ds: Any,
+    windows: WindowSet,
+    overall: dict[str, Any],
+    path: str | Path,
+    *,
+    forecast: np.ndarray | None = None,
 ) -> Path:
     """Fig. 8 like the paper's: recorded vs predicted speed and trajectory of two test vehicles.
 
     Top: speed, bottom: trajectory, of a typical normal and a typical aggressive test vehicle;
     predictions of the default transformer every 2 s from the recorded history only (10 s each),
     CV for comparison.
+
+    ``forecast`` is the default's mean forecast of every window ``(N, H, 4)`` (as evaluated, e.g.
+    with the scene context of an interaction-aware model); without it the default predicts from
+    the windows alone (``predict_states``).
 
     Returns
     -------
@@ -59,7 +69,11 @@ def plot_fig8(
     step = windows.config.step_s
     h = round((pred.max_horizon_s or 10.0) / step)
     p_true = np.where(windows.style < 0, 0.5, windows.style).astype(float)
-    fut_all = pred.predict_states(windows.inputs, p_true if pred.uses_style else None, h)
+    if forecast is not None:
+        h = min(h, forecast.shape[1])
+        fut_all = forecast[:, :h]
+    else:
+        fut_all = pred.predict_states(windows.inputs, p_true if pred.uses_style else None, h)
     err = fut_all - windows.targets[:, :h]
     fig, axes = plt.subplots(2, 2, figsize=(12, 7.5), constrained_layout=True)
     ev = ds.events.set_index("vehicle_id")
@@ -139,7 +153,8 @@ def plot_rmse_by_horizon(metrics: dict[str, Any], path: str | Path) -> Path:
             block = metrics["by_style"][style]
             panels.append((f"{style} ({block['n_vehicles']} vehicles)", block["rmse_m"], block["ci95_m"]))
     default = str(metrics.get("default_transformer", ""))
-    skip = {"oracle", "transformer_p_unknown", default}
+    # "transformer" is the default under its own name or as an alias of another row
+    skip = {"oracle", "transformer_p_unknown"} | ({default} if default != "transformer" else set())
     names = [n for n in REPORT_ORDER if n in metrics["rmse_m"] and n not in skip]
     colors = {n: f"C{i % 10}" for i, n in enumerate(names)}
     h_model = max(float(h) for h in metrics["rmse_m"]["transformer"])
@@ -160,7 +175,7 @@ def plot_rmse_by_horizon(metrics: dict[str, Any], path: str | Path) -> Path:
                 lo = [ci[name][h][0] for h in hs]
                 hi = [ci[name][h][1] for h in hs]
                 lw = 2.6 if name == "transformer" else 1.2
-                label = f"transformer ({default})" if name == "transformer" else name
+                label = f"transformer ({default})" if name == "transformer" != default else name
                 ax.plot(
                     x,
                     y,
@@ -180,6 +195,77 @@ def plot_rmse_by_horizon(metrics: dict[str, Any], path: str | Path) -> Path:
             ax.grid(alpha=0.3, which="both")
     axes[0, 0].legend(fontsize=7)
     axes[1, 0].legend(fontsize=7)
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def plot_merge_reliability(
+    tau_s: list[float],
+    p: np.ndarray,
+    labels: np.ndarray,
+    known: np.ndarray,
+    path: str | Path,
+    *,
+    brier: dict[str, Any] | None = None,
+    n_bins: int = 10,
+) -> Path:
+    """Reliability diagram of the merge probability: predicted vs observed frequency at a few ``τ``.
+
+    Parameters
+    ----------
+    tau_s
+        ``(J,)`` times [s] of the columns.
+    p, labels, known
+        ``(N, J)`` predicted probabilities, 0/1 outcomes and where the outcome counts (the
+        windows scored by the Brier score).
+    path
+        PNG to write.
+    brier
+        ``{"<τ s>": score}`` for the legend.
+    n_bins
+        Equal-width probability bins (``sklearn.calibration.calibration_curve``).
+
+    Returns
+    -------
+    pathlib.Path
+        The PNG written.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from sklearn.calibration import calibration_curve
+
+    from mpcmerge.prediction.evaluation.metrics import hkey
+
+    fig, (ax, ax_h) = plt.subplots(
+        2, 1, figsize=(6.5, 7.5), constrained_layout=True, gridspec_kw={"height_ratios": [3, 1]}, sharex=True
+    )
+    ax.plot([0, 1], [0, 1], color="0.5", ls="--", lw=1, label="perfectly calibrated")
+    edges = np.linspace(0, 1, n_bins + 1)
+    for j, tau in enumerate(tau_s):
+        rows = known[:, j]
+        if rows.sum() < 2:
+            continue
+        y, x = labels[rows, j], np.clip(p[rows, j], 0.0, 1.0)
+        label = f"τ = {tau:g} s (n = {int(rows.sum())}"
+        if brier is not None and brier.get(hkey(tau)) is not None:
+            label += f", Brier {brier[hkey(tau)]:.3f}"
+        label += ")"
+        frac, mean_p = calibration_curve(y, x, n_bins=n_bins, strategy="uniform")
+        ax.plot(mean_p, frac, marker="o", ms=4, color=f"C{j}", label=label)
+        ax_h.hist(x, bins=edges, histtype="step", color=f"C{j}")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_ylabel("observed frequency of having entered the lane")
+    ax.set_title("Merge probability, held-out vehicles\n(windows not yet in the target lane at the anchor)")
+    ax.legend(fontsize=7, loc="upper left")
+    ax.grid(alpha=0.3)
+    ax_h.set_xlabel("predicted probability")
+    ax_h.set_ylabel("windows")
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)

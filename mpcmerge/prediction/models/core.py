@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -18,17 +19,65 @@ import pandas as pd
 from mpcmerge.exceptions import ConfigError, DataFormatError
 from mpcmerge.prediction.base import HISTORY_COLUMNS, Prediction
 from mpcmerge.prediction.margins import MarginTable
-from mpcmerge.prediction.windows import STATE_COLUMNS, resample_states
+from mpcmerge.prediction.windows import STATE_COLUMNS, WindowSet, resample_states
 
 __all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_FORMAT_VERSION",
     "StyleMixturePredictor",
     "WindowPredictor",
     "batch_lists",
     "check_p_aggressive",
     "check_states",
+    "checkpoint_head",
     "history_states",
     "output_grid",
+    "position_rmse",
+    "selection_score",
+    "window_p",
 ]
+
+
+CHECKPOINT_FORMAT = "mpcmerge-prediction-checkpoint"
+"""Value of the ``format`` field of every checkpoint."""
+CHECKPOINT_FORMAT_VERSION = 1
+"""Bumped whenever the checkpoint layout changes; other versions are refused."""
+
+
+def checkpoint_head(kind: str, name: str, model_config: Any) -> dict[str, Any]:
+    """The fields every prediction checkpoint starts with (format, versions, kind, name, configuration)."""
+    import dataclasses
+
+    import torch
+
+    from mpcmerge import __version__
+
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_FORMAT_VERSION,
+        "kind": kind,
+        "mpcmerge_version": __version__,
+        "torch_version": str(torch.__version__),
+        "name": name,
+        "model_config": dataclasses.asdict(model_config),
+    }
+
+
+def window_p(windows: WindowSet) -> np.ndarray:
+    """Style probability of each window from its style code: 0, 1, or 0.5 where unknown."""
+    return np.where(windows.style < 0, 0.5, windows.style).astype(float)
+
+
+def position_rmse(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Position RMSE per step ``sqrt(mean(e_s² + e_d²))`` over valid windows, shape ``(H,)`` [m]."""
+    se = ((pred[..., 0] - truth[..., 0]) ** 2 + (pred[..., 1] - truth[..., 1]) ** 2) * mask
+    return np.sqrt(se.sum(axis=0) / np.maximum(mask.sum(axis=0), 1))
+
+
+def selection_score(rmse: np.ndarray, step_s: float, horizons_s: Sequence[float]) -> float:
+    """Mean of a per-step RMSE ``(H,)`` at the given horizons [s] (all steps if none is within ``H``)."""
+    idx = [round(h / step_s) - 1 for h in horizons_s if 0 < round(h / step_s) <= len(rmse)]
+    return float(np.mean(rmse[idx])) if idx else float(np.mean(rmse))
 
 
 def history_states(history: pd.DataFrame, span_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -301,15 +350,25 @@ class WindowPredictor(abc.ABC):
         ``vehicle_ids`` (one per history) is accepted for the protocol's batch form and unused: a
         window predictor needs only the states.
         """
+        return self._predict_arrays(self.window_histories(histories), horizon_s, dt_s, p_aggressive)
+
+    def window_histories(
+        self, histories: Sequence[tuple[np.ndarray, np.ndarray]]
+    ) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The checked rows of each ``(t_s, states)`` history that the input window needs.
+
+        Only those rows (one before the window's span, then the span) are read and checked, so a
+        long history costs no more than a short one.
+        """
         span = self.input_step_s * (self.window_steps - 1)
         arrays = []
         for t_s, states in histories:
             t = np.asarray(t_s, dtype=float)
             start = 0
-            if len(t) > 2:  # only the rows the window needs are read and checked
+            if len(t) > 2:
                 start = max(0, int(np.searchsorted(t, t[-1] - span - 1e-9)) - 1)
             arrays.append(check_states(t[start:], np.asarray(states)[start:], first_row=start))
-        return self._predict_arrays(arrays, horizon_s, dt_s, p_aggressive)
+        return arrays
 
     def _predict_arrays(
         self,

@@ -20,9 +20,9 @@ import torch
 from torch import nn
 
 from mpcmerge.exceptions import ConfigError
-from mpcmerge.prediction.config import TrainConfig
+from mpcmerge.prediction.config import InteractionConfig, TrainConfig
 
-__all__ = ["SequenceModel", "TrainResult", "fit_model", "masked_mse", "thread_limit"]
+__all__ = ["SequenceModel", "TrainResult", "fit_interaction_model", "fit_model", "masked_mse", "thread_limit"]
 
 
 class SequenceModel(Protocol):
@@ -87,6 +87,14 @@ class thread_limit:  # noqa: N801 - used like a function
 
     def __exit__(self, *exc: object) -> None:
         torch.set_num_threads(self.prev)
+
+
+def set_learning_rate(opt: torch.optim.Optimizer, cfg: TrainConfig, epoch: int) -> None:
+    """The learning rate of an epoch (1-based): cosine decay to 5 % over ``max_epochs``, or constant."""
+    if cfg.lr_schedule == "cosine":
+        frac = (epoch - 1) / max(cfg.max_epochs - 1, 1)
+        for group in opt.param_groups:
+            group["lr"] = cfg.learning_rate * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
 
 
 def _batches(n: int, size: int, gen: torch.Generator | None) -> list[torch.Tensor]:
@@ -159,10 +167,7 @@ def fit_model(
         epochs_run = 0
         for epoch in range(1, cfg.max_epochs + 1):
             epochs_run = epoch
-            if cfg.lr_schedule == "cosine":
-                frac = (epoch - 1) / max(cfg.max_epochs - 1, 1)
-                for group in opt.param_groups:
-                    group["lr"] = cfg.learning_rate * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+            set_learning_rate(opt, cfg, epoch)
             model.train()
             pool = torch.arange(len(x_tr))
             if cfg.max_train_windows is not None and cfg.max_train_windows < len(x_tr):
@@ -216,5 +221,125 @@ def fit_model(
         wall_s=round(time.perf_counter() - t0, 2),
         cpu_s=round(time.process_time() - c0, 2),
         n_parameters=n_params,
+        history=history,
+    )
+
+
+def fit_interaction_model(
+    model: nn.Module,
+    tr: Sequence[torch.Tensor],
+    va: Sequence[torch.Tensor],
+    *,
+    window_steps: Sequence[int],
+    cfg: TrainConfig,
+    loss_cfg: InteractionConfig,
+    seed: int,
+    progress: Callable[[int, int, dict[str, float]], None] | None = None,
+) -> TrainResult:
+    """The training loop of the interaction-aware transformer; it ends with its best validation weights.
+
+    As :func:`fit_model` (AdamW, the cosine schedule, one input length drawn per batch, early
+    stopping), with the loss of :func:`~mpcmerge.prediction.models.interaction.interaction_loss`.
+
+    Parameters
+    ----------
+    model
+        An :class:`~mpcmerge.prediction.models.interaction.InteractionTransformer`.
+    tr, va
+        ``(x, y, mask, context, merge_labels, merge_known)`` tensors of the training and
+        validation windows (normalised inputs ``(N, T, F)``, targets ``(N, H, 4)``, mask
+        ``(N, H)``, context ``(N, 10)``, merge labels and their known mask ``(N, J)``).
+    window_steps
+        Input lengths to draw from.
+    cfg
+        Optimisation settings.
+    loss_cfg
+        The loss weights.
+    seed
+        Seed of the batch order and the window draws.
+    progress
+        Per-epoch callback.
+
+    Notes
+    -----
+    Early stopping watches the trajectories' validation loss (the mean's MSE plus the winning
+    mode's): the mode and merge classifiers' validation losses are far noisier on few vehicles
+    and would stop the trajectories early. Each epoch's record also holds every part.
+    """
+    from mpcmerge.prediction.models.interaction import interaction_loss
+
+    if len(tr[0]) == 0 or len(va[0]) == 0:
+        raise ConfigError("fit_interaction_model: need training and validation windows")
+    steps = [int(s) for s in window_steps]
+    t_max = tr[0].shape[1]
+    mcfg, tcfg = loss_cfg, cfg
+    t0, c0 = time.perf_counter(), time.process_time()
+    history: list[dict[str, float]] = []
+    with thread_limit(tcfg.num_threads):
+        torch.manual_seed(seed)
+        gen = torch.Generator().manual_seed(seed)
+        opt = torch.optim.AdamW(model.parameters(), lr=tcfg.learning_rate, weight_decay=tcfg.weight_decay)
+        best = (float("inf"), 0)
+        best_state = copy.deepcopy(model.state_dict())
+        epochs_run = 0
+        for epoch in range(1, tcfg.max_epochs + 1):
+            epochs_run = epoch
+            set_learning_rate(opt, tcfg, epoch)
+            model.train()
+            pool = torch.arange(len(tr[0]))
+            if tcfg.max_train_windows is not None and tcfg.max_train_windows < len(pool):
+                pool = torch.randperm(len(pool), generator=gen)[: tcfg.max_train_windows]
+            total, count = 0.0, 0
+            for idx in torch.split(torch.randperm(len(pool), generator=gen), tcfg.batch_size):
+                rows = pool[idx]
+                n_in = steps[int(torch.randint(len(steps), (1,), generator=gen))]
+                out = model(tr[0][rows, t_max - n_in :], tr[3][rows])
+                loss, _ = interaction_loss(out, tr[1][rows], tr[2][rows], tr[4][rows], tr[5][rows], mcfg)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
+                opt.step()
+                total += float(loss.detach()) * len(rows)
+                count += len(rows)
+            model.eval()
+            v_sum, v_n = 0.0, 0
+            parts_sum: dict[str, float] = {}
+            with torch.no_grad():
+                for j, rows in enumerate(torch.split(torch.arange(len(va[0])), 4 * tcfg.batch_size)):
+                    n_in = steps[j % len(steps)]
+                    out = model(va[0][rows, t_max - n_in :], va[3][rows])
+                    loss, parts = interaction_loss(
+                        out, va[1][rows], va[2][rows], va[4][rows], va[5][rows], mcfg
+                    )
+                    v_sum += float(loss) * len(rows)
+                    v_n += len(rows)
+                    for key, value in parts.items():
+                        parts_sum[key] = parts_sum.get(key, 0.0) + value * len(rows)
+            val_loss = (parts_sum["mean"] + mcfg.mode_weight * parts_sum["wta"]) / max(v_n, 1)
+            rec = {
+                "epoch": float(epoch),
+                "train_loss": total / max(count, 1),
+                "val_loss": val_loss,
+                "val_total_loss": v_sum / max(v_n, 1),
+                **{f"val_{k}": v / max(v_n, 1) for k, v in parts_sum.items()},
+                "wall_s": round(time.perf_counter() - t0, 2),
+            }
+            history.append(rec)
+            if val_loss < best[0] * (1 - 1e-4):
+                best = (val_loss, epoch)
+                best_state = copy.deepcopy(model.state_dict())
+            if progress is not None:
+                progress(epoch, tcfg.max_epochs, {"train_loss": rec["train_loss"], "val_loss": val_loss})
+            if epoch - best[1] >= tcfg.patience:
+                break
+        model.load_state_dict(best_state)
+        model.eval()
+    return TrainResult(
+        best_epoch=best[1],
+        best_val_loss=best[0],
+        epochs_run=epochs_run,
+        wall_s=round(time.perf_counter() - t0, 2),
+        cpu_s=round(time.process_time() - c0, 2),
+        n_parameters=sum(p.numel() for p in model.parameters() if p.requires_grad),
         history=history,
     )

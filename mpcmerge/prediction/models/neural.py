@@ -37,7 +37,15 @@ from mpcmerge.prediction.features import (
     input_features,
 )
 from mpcmerge.prediction.margins import MarginTable
-from mpcmerge.prediction.models.core import WindowPredictor
+from mpcmerge.prediction.models.core import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_FORMAT_VERSION,
+    WindowPredictor,
+    checkpoint_head,
+    position_rmse,
+    selection_score,
+    window_p,
+)
 from mpcmerge.prediction.models.fit import TrainResult, fit_model
 from mpcmerge.prediction.models.lstm import LSTMEncoderDecoder
 from mpcmerge.prediction.models.transformer import TrajectoryTransformer
@@ -54,28 +62,9 @@ __all__ = [
     "window_p",
 ]
 
-CHECKPOINT_FORMAT = "mpcmerge-prediction-checkpoint"
-"""Value of the ``format`` field of every checkpoint."""
-CHECKPOINT_FORMAT_VERSION = 1
-"""Bumped whenever the checkpoint layout changes; other versions are refused."""
-
 _INFER_CHUNK = 1024
 
-
-def window_p(windows: WindowSet) -> np.ndarray:
-    """Style probability of each window from its style code: 0, 1, or 0.5 where unknown."""
-    return np.where(windows.style < 0, 0.5, windows.style).astype(float)
-
-
-def position_rmse(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Position RMSE per step ``sqrt(mean(e_s² + e_d²))`` over valid windows, shape ``(H,)`` [m]."""
-    se = ((pred[..., 0] - truth[..., 0]) ** 2 + (pred[..., 1] - truth[..., 1]) ** 2) * mask
-    return np.sqrt(se.sum(axis=0) / np.maximum(mask.sum(axis=0), 1))
-
-
-def _selection_score(rmse: np.ndarray, step_s: float, horizons_s: Sequence[float]) -> float:
-    idx = [round(h / step_s) - 1 for h in horizons_s if 0 < round(h / step_s) <= len(rmse)]
-    return float(np.mean(rmse[idx])) if idx else float(np.mean(rmse))
+_selection_score = selection_score
 
 
 class NeuralPredictor(WindowPredictor):
@@ -373,13 +362,7 @@ class NeuralPredictor(WindowPredictor):
     def to_checkpoint(self) -> dict[str, Any]:
         """The checkpoint dict (see the module docstring)."""
         return {
-            "format": CHECKPOINT_FORMAT,
-            "format_version": CHECKPOINT_FORMAT_VERSION,
-            "kind": self.kind,
-            "mpcmerge_version": __version__,
-            "torch_version": str(torch.__version__),
-            "name": self.name,
-            "model_config": dataclasses.asdict(self.model_config),
+            **checkpoint_head(self.kind, self.name, self.model_config),
             "dims": {
                 "n_features": len(self.normalizer.features),
                 "horizon_steps": self.window_config.horizon_steps,
@@ -514,8 +497,17 @@ def load_predictor(path: str | Path) -> NeuralPredictor:
             f"{CHECKPOINT_FORMAT_VERSION}; {fix}"
         )
     kind = ckpt.get("kind")
+    if kind == "interaction":
+        from mpcmerge.prediction.models.multimodal import InteractionPredictor
+
+        try:
+            return InteractionPredictor.from_checkpoint(ckpt)  # type: ignore[return-value]
+        except ModelFormatError as exc:
+            raise ModelFormatError(f"{path}: {exc}; {fix}") from exc
     if kind not in _KINDS:
-        raise ModelFormatError(f"{path}: unknown model kind {kind!r}; expected one of {sorted(_KINDS)}")
+        raise ModelFormatError(
+            f"{path}: unknown model kind {kind!r}; expected one of {sorted([*_KINDS, 'interaction'])}"
+        )
     pred_cls, cfg_cls = _KINDS[kind]
     try:
         model_config = cfg_cls(**ckpt["model_config"])

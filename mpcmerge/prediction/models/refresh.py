@@ -19,6 +19,10 @@ how many vehicles are re-predicted in one call for a moved style or an expired p
 first, then the stalest), so the model calls of many vehicles spread over the steps instead of
 all landing on one; the others keep their forecast one more step. Vehicles without a forecast,
 or that left theirs, are always re-predicted.
+
+A wrapped interaction-aware predictor (``uses_context``) makes the wrapper one too: the scene
+given with a vehicle (``context``) goes to the model when that vehicle is re-predicted; a kept
+forecast is kept whatever the scene does (a new scene is no refresh trigger).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ import pandas as pd
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import Prediction, Predictor
+from mpcmerge.prediction.context import SceneContext
 from mpcmerge.prediction.models.core import (
     batch_lists,
     check_p_aggressive,
@@ -122,8 +127,12 @@ class RefreshingPredictor:
     Notes
     -----
     Forecasts are kept per ``vehicle_id`` (``None`` is one vehicle of its own); :meth:`reset`
-    forgets them (a new episode). :attr:`stats` counts why the model ran.
+    forgets them (a new episode). :attr:`stats` counts why the model ran. :attr:`uses_context`
+    is the wrapped predictor's.
     """
+
+    uses_context: bool
+    """Whether the wrapped predictor reads a scene (then the ``context`` given goes to it)."""
 
     def __init__(
         self,
@@ -157,6 +166,7 @@ class RefreshingPredictor:
         self.min_error_m = float(min_error_m)
         self.max_refresh = max_refresh
         self.max_horizon_s = getattr(predictor, "max_horizon_s", None)
+        self.uses_context = bool(getattr(predictor, "uses_context", False))
         self.stats = RefreshStats()
         self._cache: dict[int | None, _Entry] = {}
 
@@ -188,10 +198,16 @@ class RefreshingPredictor:
         dt_s: float = 0.1,
         p_aggressive: float | None = None,
         vehicle_id: int | None = None,
+        context: SceneContext | None = None,
     ) -> Prediction:
         """One vehicle (see :meth:`predict_arrays_batch`)."""
         return self.predict_arrays_batch(
-            [(t_s, states)], horizon_s, dt_s=dt_s, p_aggressive=[p_aggressive], vehicle_ids=[vehicle_id]
+            [(t_s, states)],
+            horizon_s,
+            dt_s=dt_s,
+            p_aggressive=[p_aggressive],
+            vehicle_ids=[vehicle_id],
+            context=None if context is None else [context],
         )[0]
 
     def predict_arrays_batch(
@@ -202,6 +218,7 @@ class RefreshingPredictor:
         dt_s: float = 0.1,
         p_aggressive: Sequence[float | None] | None = None,
         vehicle_ids: Sequence[int | None] | None = None,
+        context: Sequence[SceneContext | None] | None = None,
     ) -> list[Prediction]:
         """Forecasts of several vehicles: reused where fresh, the rest in one model call.
 
@@ -215,6 +232,9 @@ class RefreshingPredictor:
             One probability (or ``None``) per vehicle.
         vehicle_ids
             One id per vehicle (the cache key); ``None``: ``0, 1, …`` by position.
+        context
+            One scene per vehicle (or ``None``), for a wrapped predictor that ``uses_context``
+            (ignored otherwise): the re-predicted vehicles' go to the model with them.
 
         Raises
         ------
@@ -225,6 +245,11 @@ class RefreshingPredictor:
         """
         n = len(histories)
         ps, ids = batch_lists(n, p_aggressive, vehicle_ids, who="predict_arrays_batch", default_ids=range(n))
+        scenes = None
+        if context is not None and self.uses_context:
+            scenes = list(context)
+            if len(scenes) != n:
+                raise ConfigError(f"predict_arrays_batch: {n} histories but {len(scenes)} scenes")
         output_grid(horizon_s, dt_s)  # the horizon and step are checked whatever is reused
         now: list[tuple[np.ndarray, np.ndarray]] = []
         forced: list[int] = []  # re-predicted whatever the cap
@@ -256,7 +281,12 @@ class RefreshingPredictor:
                 zip(
                     run,
                     self._model(
-                        [now[i] for i in run], horizon_s, dt_s, [ps[i] for i in run], [ids[i] for i in run]
+                        [now[i] for i in run],
+                        horizon_s,
+                        dt_s,
+                        [ps[i] for i in run],
+                        [ids[i] for i in run],
+                        None if scenes is None else [scenes[i] for i in run],
                     ),
                     strict=True,
                 )
@@ -313,10 +343,14 @@ class RefreshingPredictor:
         dt_s: float,
         ps: list[float | None],
         ids: list[int | None],
+        scenes: list[SceneContext | None] | None = None,
     ) -> list[Prediction]:
         batch = getattr(self.predictor, "predict_arrays_batch", None)
         if batch is not None:
-            out: list[Prediction] = batch(histories, horizon_s, dt_s=dt_s, p_aggressive=ps, vehicle_ids=ids)
+            extra = {} if scenes is None else {"context": scenes}
+            out: list[Prediction] = batch(
+                histories, horizon_s, dt_s=dt_s, p_aggressive=ps, vehicle_ids=ids, **extra
+            )
             return out
         single = self.predictor.predict_arrays  # type: ignore[attr-defined]  # checked in __init__
         return [

@@ -2,19 +2,23 @@
 
 Layout of a model folder::
 
-    DIR/transformer_direct.pt        style-conditioned transformer, direct decoding
-    DIR/transformer_rollout.pt       style-conditioned transformer, rollout (one-step-ahead) decoding
-    DIR/transformer_<mode>_normal.pt per-style transformers (as the paper) in the better mode
+    DIR/transformer.pt               the default: interaction-aware, multimodal, calibrated
+                                     (:mod:`mpcmerge.prediction.models.multimodal`)
+    DIR/transformer_direct.pt        the previous style-conditioned transformer, direct decoding (--compare)
+    DIR/transformer_rollout.pt       the same, rollout (one-step-ahead) decoding (--modes rollout)
+    DIR/transformer_<mode>_normal.pt per-style previous transformers (as the paper; --per-style)
     DIR/transformer_<mode>_aggressive.pt
-    DIR/lstm.pt                      LSTM encoder–decoder baseline (style-conditioned, same inputs)
+    DIR/lstm.pt                      LSTM encoder–decoder baseline (style-conditioned, same inputs; --compare)
     DIR/baselines.json               CV / CA / no-motion parameters and their validation margins
     DIR/index.json                   split, configuration, selection, wall times; written last
 
-Protocol: vehicles are split 70/15/15 (seeded, stratified by style) into train / validation /
-test. Every model is fitted on the training windows, early-stopped and given its input window and
-margins on the validation windows; the choices between decoding modes and between per-style and
-conditioned models are made on validation too. The test vehicles are only recorded here and are
-used by :func:`mpcmerge.prediction.evaluation.evaluate.evaluate_models` alone.
+Protocol: vehicles are split 70/5/10/15 (seeded, stratified by style) into train / validation /
+calibration / test. Every model is fitted on the training windows, early-stopped and given its
+input window on the validation windows; the previous models' margins are validation-error
+quantiles, the default transformer's are split-conformal on the calibration vehicles (with its
+merge-probability calibration). The choices between decoding modes and between per-style and
+conditioned previous models are made on validation. The test vehicles are only recorded here and
+are used by :func:`mpcmerge.prediction.evaluation.evaluate.evaluate_models` alone.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from mpcmerge import __version__
 from mpcmerge.data.io import invalidate, read_manifest, write_json, write_manifest
 from mpcmerge.exceptions import ConfigError, ModelFormatError
 from mpcmerge.prediction.config import PipelineConfig
+from mpcmerge.prediction.context import SiteGeometry, window_contexts
 from mpcmerge.prediction.margins import MarginTable
 from mpcmerge.prediction.models.core import StyleMixturePredictor, WindowPredictor
 from mpcmerge.prediction.models.kinematic import (
@@ -133,6 +138,7 @@ def train_models(
         If the data has too few events of a style to split, or no windows.
     """
     from mpcmerge.data.dataset import load_dataset
+    from mpcmerge.prediction.models.multimodal import CONTEXT_KEY, InteractionPredictor
     from mpcmerge.prediction.models.neural import LSTMPredictor, NeuralPredictor, TransformerPredictor
 
     cfg = cfg or PipelineConfig()
@@ -150,9 +156,18 @@ def train_models(
             raise ConfigError(
                 f"predict train: the {part} split is empty; the data has only {len(events)} events"
             )
-    fit_events = events[events["vehicle_id"].isin(np.r_[split["train"], split["val"]])]
+    cal_ids = split.get("cal", split["val"])
+    fit_events = events[events["vehicle_id"].isin(np.r_[split["train"], split["val"], cal_ids])]
     windows = build_windows(fit_events, ds.tracks, cfg.windows)
+    site = SiteGeometry.from_data(ds.tracks, events)
+    if cfg.train_interaction:
+        windows.extra[CONTEXT_KEY] = window_contexts(
+            windows.vehicle_id, windows.t_anchor_s, windows.inputs[:, -1], ds.tracks, site
+        )
     train_w, val_w = windows.of_vehicles(split["train"]), windows.of_vehicles(split["val"])
+    # the default transformer's conformal margins and merge calibration: validation and
+    # calibration vehicles together (never trained on; more vehicles, less noisy quantiles)
+    cal_w = windows.of_vehicles(np.unique(np.r_[split["val"], cal_ids]))
     if len(train_w) == 0 or len(val_w) == 0:
         raise ConfigError(
             f"predict train: {len(train_w)} training and {len(val_w)} validation windows; need both. "
@@ -195,6 +210,45 @@ def train_models(
         return pred
 
     conditioned = (*cfg.features, "p")
+    selection: dict[str, Any] = {
+        "criterion": f"mean validation position RMSE [m] at {list(cfg.selection_horizons_s)} s"
+    }
+    default_name = ""
+    if cfg.train_interaction:
+        t0 = time.perf_counter()
+        inter = InteractionPredictor.fit(
+            train_w,
+            val_w,
+            cal_w,
+            site=site,
+            model_config=cfg.interaction,
+            features=conditioned,
+            train_config=cfg.train,
+            seed=cfg.seed,
+            margin_quantile=cfg.margin_quantile,
+            conformal_levels=cfg.conformal_levels,
+            selection_horizons_s=cfg.selection_horizons_s,
+            name="transformer",
+            progress=stage("transformer"),
+        )
+        inter.save(folder / "transformer.pt")
+        wall["transformer"] = round(time.perf_counter() - t0, 2)
+        summary = inter.train_summary
+        models["transformer"] = {
+            "file": "transformer.pt",
+            "kind": "interaction",
+            "conditioned": True,
+            "n_modes": inter.n_modes,
+            "input_window_s": inter.input_window_s,
+            "val_score_m": summary["val_selection_score_m"],
+            "n_parameters": summary["n_parameters"],
+            "best_epoch": summary["best_epoch"],
+            "epochs_run": summary["epochs_run"],
+            "train_wall_s": wall["transformer"],
+            "fit_cpu_s": summary["cpu_s"],
+        }
+        trained["transformer"] = inter
+        default_name = "transformer"
     for mode in cfg.decoding_modes:
         name = f"transformer_{mode}"
         trained[name] = fit_one(
@@ -204,14 +258,14 @@ def train_models(
             model_config=dataclasses.replace(cfg.transformer, decoding=mode),
             features=conditioned,
         )
-    best_mode = min(cfg.decoding_modes, key=lambda m: float(models[f"transformer_{m}"]["val_score_m"]))
-    default_name = f"transformer_{best_mode}"
-    selection: dict[str, Any] = {
-        "criterion": f"mean validation position RMSE [m] at {list(cfg.selection_horizons_s)} s",
-        "decoding": {m: models[f"transformer_{m}"]["val_score_m"] for m in cfg.decoding_modes},
-        "best_decoding": best_mode,
-    }
-    if cfg.per_style:
+    best_mode = ""
+    if cfg.decoding_modes:
+        best_mode = min(cfg.decoding_modes, key=lambda m: float(models[f"transformer_{m}"]["val_score_m"]))
+        selection["decoding"] = {m: models[f"transformer_{m}"]["val_score_m"] for m in cfg.decoding_modes}
+        selection["best_decoding"] = best_mode
+    if not cfg.train_interaction:
+        default_name = f"transformer_{best_mode}"
+    if cfg.per_style and best_mode:
         per: dict[str, Any] = {}
         for style in ("normal", "aggressive"):
             per[style] = fit_one(
@@ -225,9 +279,9 @@ def train_models(
         share = float(np.mean(codes[np.isin(events["vehicle_id"].to_numpy(), split["train"])] == 1))
         mixture = StyleMixturePredictor(per["normal"], per["aggressive"], prior_p_aggressive=share)
         mix_score = round(_val_score(mixture, val_w, cfg), 6)
-        cond_score = float(models[default_name]["val_score_m"])
+        cond_score = float(models[f"transformer_{best_mode}"]["val_score_m"])
         selection["per_style_vs_conditioned"] = {"per_style": mix_score, "conditioned": cond_score}
-        if mix_score < cond_score:
+        if mix_score < cond_score and not cfg.train_interaction:
             default_name = "transformer_per_style"
         selection["prior_p_aggressive"] = share
     selection["default"] = default_name
@@ -258,7 +312,8 @@ def train_models(
         "config": cfg.to_dict(),
         "data": {"folder": str(Path(data)), "key": _data_key(Path(data)), "n_events": len(events)},
         "split": {k: [int(v) for v in ids] for k, ids in split.items()},
-        "n_windows": {"train": len(train_w), "val": len(val_w)},
+        "n_windows": {"train": len(train_w), "val": len(val_w), "cal": len(cal_w)},
+        "site": site.to_dict(),
         "models": models,
         "baselines": sorted(baselines),
         "selection": selection,

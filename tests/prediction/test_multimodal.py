@@ -1,0 +1,248 @@
+"""The default transformer: scene context, modes, conformal margins, merge probability, checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from mpcmerge.exceptions import ConfigError, ModelFormatError  # noqa: E402
+from mpcmerge.prediction import Prediction, TrainConfig, WindowConfig, build_windows, split_vehicles  # noqa: E402
+from mpcmerge.prediction.config import InteractionConfig  # noqa: E402
+from mpcmerge.prediction.conformal import ConformalMargins, MergeCalibration, merge_labels  # noqa: E402
+from mpcmerge.prediction.context import (  # noqa: E402
+    CONTEXT_FEATURES,
+    SEARCH_RANGE_M,
+    SceneContext,
+    SiteGeometry,
+    context_features,
+    window_contexts,
+)
+from mpcmerge.prediction.models.multimodal import CONTEXT_KEY, InteractionPredictor  # noqa: E402
+from mpcmerge.prediction.models.neural import load_predictor  # noqa: E402
+from tests.prediction import TINY_WINDOWS, synthetic_tracks  # noqa: E402
+
+SITE = SiteGeometry(right_d_m=0.0, lane_width_m=3.5, accel_end_s_m=700.0)
+TINY = {"d_model": 16, "n_heads": 2, "n_encoder_layers": 1, "n_decoder_layers": 1, "d_ff": 32, "n_modes": 3}
+FEATS = ("ds", "dd", "vs", "v", "d", "p")
+
+
+def _feat(name: str, values: np.ndarray) -> float:
+    return float(values[CONTEXT_FEATURES.index(name)])
+
+
+def test_context_finds_the_target_lane_leader_and_follower_and_the_queue_ahead():
+    # target at s=500 in the acceleration lane (d=-1.75); target lane (0..3.5): one ahead, two behind
+    scene = SceneContext(
+        s_m=np.array([530.0, 480.0, 460.0, 510.0, 900.0, np.nan]),
+        d_m=np.array([1.75, 1.8, 1.7, -1.7, 1.75, 1.75]),
+        v_mps=np.array([15.0, 12.0, 20.0, 3.0, 30.0, 10.0]),
+        length_m=np.full(6, 5.0),
+        target_length_m=5.0,
+    )
+    f = context_features(500.0, -1.75, 10.0, scene, SITE)
+    assert _feat("accel_left_m", f) == pytest.approx(200.0)
+    assert _feat("tl_present", f) == 1 and _feat("tl_gap_m", f) == pytest.approx(25.0)
+    assert _feat("tl_dv_mps", f) == pytest.approx(5.0)
+    assert _feat("tf_present", f) == 1 and _feat("tf_gap_m", f) == pytest.approx(15.0)  # the nearer one
+    assert _feat("tf_dv_mps", f) == pytest.approx(2.0)
+    assert _feat("ol_present", f) == 1 and _feat("ol_gap_m", f) == pytest.approx(5.0)
+    assert _feat("ol_dv_mps", f) == pytest.approx(-7.0)
+
+
+def test_an_empty_road_has_no_neighbours_and_far_gaps():
+    f = context_features(500.0, -1.75, 10.0, SceneContext.empty(), SITE)
+    for role in ("tl", "tf", "ol"):
+        assert _feat(f"{role}_present", f) == 0
+        assert _feat(f"{role}_gap_m", f) == SEARCH_RANGE_M
+    with pytest.raises(ConfigError, match="one shape"):
+        SceneContext(np.zeros(2), np.zeros(3), np.zeros(2), np.zeros(2))
+
+
+def test_window_contexts_read_the_track_table_at_the_anchor():
+    from mpcmerge.data.events import EventConfig, extract_events
+
+    tracks = synthetic_tracks(2)
+    events = extract_events(tracks, EventConfig(boundary_d_m=0.0))
+    w = build_windows(events, tracks, WindowConfig(**TINY_WINDOWS))
+    site = SiteGeometry.from_data(tracks, events)
+    ctx = window_contexts(w.vehicle_id, w.t_anchor_s, w.inputs[:, -1], tracks, site)
+    assert ctx.shape == (len(w), len(CONTEXT_FEATURES))
+    i = len(w) // 2
+    t = w.t_anchor_s[i]
+    at = tracks[(tracks["t_s"] - t).abs() < 1e-6 + 0.5 * 0.1]
+    at = at.loc[(at["t_s"] - t).abs().groupby(at["vehicle_id"]).idxmin()]
+    others = at[at["vehicle_id"] != w.vehicle_id[i]]
+    scene = SceneContext(
+        others["s_m"].to_numpy(),
+        others["d_m"].to_numpy(),
+        others["vs_mps"].to_numpy(),
+        others["length_m"].to_numpy(),
+        float(tracks.loc[tracks["vehicle_id"] == w.vehicle_id[i], "length_m"].iloc[0]),
+    )
+    s0, d0, vs0, _ = w.inputs[i, -1]
+    np.testing.assert_allclose(ctx[i], context_features(s0, d0, vs0, scene, site), atol=0.5)
+    assert ctx[:, CONTEXT_FEATURES.index("tl_present")].max() == 1  # the scenes have a leader
+
+
+def test_four_way_split_keeps_the_test_vehicles_and_is_disjoint():
+    ids = np.arange(200)
+    styles = ids % 2
+    three = split_vehicles(ids, styles, fractions=(0.7, 0.15, 0.15), seed=3)
+    four = split_vehicles(ids, styles, fractions=(0.7, 0.05, 0.1, 0.15), seed=3)
+    np.testing.assert_array_equal(three["test"], four["test"])
+    parts = [set(four[k].tolist()) for k in ("train", "val", "cal", "test")]
+    assert sum(len(p) for p in parts) == 200 and len(set().union(*parts)) == 200
+    assert len(four["cal"]) == 20 and len(four["val"]) == 10
+    with pytest.raises(ConfigError, match="three or four"):
+        split_vehicles(ids, styles, fractions=(0.5, 0.5))
+
+
+def test_conformal_margins_cover_new_draws_at_their_level():
+    rng = np.random.default_rng(0)
+    n, k = 2000, 5
+    horizon = np.arange(1, k + 1, dtype=float)
+    scale = horizon.copy()
+
+    def draw(m):
+        return rng.normal(0, 1, (m, k)) * scale, rng.normal(0, 0.2, (m, k)) * scale
+
+    es, ed = draw(n)
+    style = np.zeros(n, int)
+    mask = np.ones((n, k), bool)
+    cm = ConformalMargins.fit(es, ed, mask, style, horizon, scale, 0.2 * scale, levels=(0.9, 0.95))
+    ts, td = draw(20000)
+    for level in (0.9, 0.95):
+        tab = cm.table(level)
+        cov = ((np.abs(ts) <= tab.s_m["normal"]) & (np.abs(td) <= tab.d_m["normal"])).mean(axis=0)
+        assert np.all(np.abs(cov - level) < 0.02), (level, cov)
+    again = ConformalMargins.from_dict(cm.to_dict())
+    np.testing.assert_allclose(again.table(0.95).s_m["all"], cm.table(0.95).s_m["all"])
+    with pytest.raises(ConfigError, match="no conformal quantile"):
+        cm.table(0.8)
+    with pytest.raises(ModelFormatError):
+        ConformalMargins.from_dict({"horizon_s": [1.0]})
+
+
+def test_merge_labels_and_isotonic_calibration():
+    d = np.array([[-1.0, -0.5, 0.2, 0.5], [-1.0, -1.0, -1.0, -1.0], [-1.0, 0.1, -0.2, -0.2]])
+    mask = np.array([[1, 1, 1, 1], [1, 1, 0, 0], [1, 1, 1, 1]], bool)
+    lab, known = merge_labels(d, mask, 0.0, np.array([1, 3]))
+    np.testing.assert_array_equal(lab, [[0, 1], [0, 0], [1, 1]])  # once in, it has entered
+    np.testing.assert_array_equal(known, [[1, 1], [1, 0], [1, 1]])
+    rng = np.random.default_rng(1)
+    u = rng.uniform(0, 1, 4000)
+    raw = np.stack([u, np.minimum(1.0, u + 0.2)], axis=1)  # non-decreasing in τ, as the network's
+    truth = (rng.uniform(0, 1, 4000)[:, None] < raw**2).astype(float)  # overconfident raw probabilities
+    cal = MergeCalibration.fit(np.array([1.0, 2.0]), raw, truth, np.ones_like(truth, bool))
+    out = cal.apply(raw)
+    assert out.min() >= 0 and out.max() <= 1 and np.all(np.diff(out, axis=1) >= 0)
+    brier_raw = np.mean((raw - truth) ** 2)
+    assert np.mean((cal.apply(raw) - truth) ** 2) < brier_raw
+    assert MergeCalibration.from_dict(cal.to_dict()).apply(raw[:5]).shape == (5, 2)
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    from mpcmerge.data.events import EventConfig, extract_events
+
+    tracks = synthetic_tracks(8)
+    events = extract_events(tracks, EventConfig(boundary_d_m=0.0))
+    w = build_windows(events, tracks, WindowConfig(**TINY_WINDOWS))
+    site = SiteGeometry.from_data(tracks, events)
+    w.extra[CONTEXT_KEY] = window_contexts(w.vehicle_id, w.t_anchor_s, w.inputs[:, -1], tracks, site)
+    ids = np.unique(w.vehicle_id)
+    pred = InteractionPredictor.fit(
+        w.of_vehicles(ids[:4]),
+        w.of_vehicles(ids[4:6]),
+        w.of_vehicles(ids[6:]),
+        site=site,
+        model_config=InteractionConfig(**TINY),
+        features=FEATS,
+        train_config=TrainConfig(max_epochs=2, batch_size=32, max_train_windows=None),
+        selection_horizons_s=(1.0, 3.0),
+    )
+    return pred, tracks
+
+
+def _history(tracks, vid, t_now):
+    g = tracks[(tracks["vehicle_id"] == vid) & (tracks["t_s"] <= t_now)]
+    return g["t_s"].to_numpy(), g[["s_m", "d_m", "vs_mps", "v_mps"]].to_numpy()
+
+
+def test_forecast_carries_mean_modes_margins_and_merge_probability(fitted):
+    pred, tracks = fitted
+    t, x = _history(tracks, 1, 38.0)
+    scene = SceneContext(np.array([x[-1, 0] + 20.0]), np.array([1.75]), np.array([14.0]), np.array([4.5]))
+    with_scene, empty = pred.predict_arrays_batch(
+        [(t, x), (t, x)], 3.0, dt_s=0.1, p_aggressive=[0.2, 0.2], context=[scene, None]
+    )
+    for p in (with_scene, empty):
+        assert isinstance(p, Prediction) and len(p.t_s) == 30
+        assert p.modes is not None and p.modes.shape == (3, 30, 3)
+        assert p.mode_probs is not None and p.mode_probs.sum() == pytest.approx(1.0)
+        assert p.p_merge is not None and np.all(np.diff(p.p_merge) >= 0)
+        assert p.quantile == 0.95 and np.all(p.s_margin_m > 0)
+        assert np.all(np.diff(p.s_m) >= -1e-9)  # never reverses
+    # the scene is read: a leader 20 m ahead changes the forecast
+    assert not np.allclose(with_scene.s_m, empty.s_m)
+    # the protocol's one-vehicle form (no scene) is the empty road
+    single = pred.predict_arrays(t, x, 3.0, dt_s=0.1, p_aggressive=0.2)
+    np.testing.assert_allclose(single.s_m, empty.s_m)
+
+
+def test_checkpoint_round_trip_and_corruption(fitted, tmp_path):
+    pred, tracks = fitted
+    path = pred.save(tmp_path / "transformer.pt")
+    back = load_predictor(path)
+    assert isinstance(back, InteractionPredictor)
+    t, x = _history(tracks, 11, 138.0)
+    a = pred.predict_arrays(t, x, 3.0, p_aggressive=0.7)
+    b = back.predict_arrays(t, x, 3.0, p_aggressive=0.7)
+    np.testing.assert_allclose(a.s_m, b.s_m)
+    np.testing.assert_allclose(a.p_merge, b.p_merge)
+    np.testing.assert_allclose(a.s_margin_m, b.s_margin_m)
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["conformal"] = {"horizon_s": [1.0]}
+    torch.save(ckpt, tmp_path / "bad.pt")
+    with pytest.raises(ModelFormatError, match="conformal"):
+        load_predictor(tmp_path / "bad.pt")
+    (tmp_path / "cut.pt").write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(ModelFormatError, match="corrupt or truncated"):
+        load_predictor(tmp_path / "cut.pt")
+
+
+def test_prediction_checks_modes_and_merge_probability():
+    base = {
+        "t_s": np.array([1.0, 2.0]),
+        "s_m": np.zeros(2),
+        "d_m": np.zeros(2),
+        "v_mps": np.zeros(2),
+        "s_margin_m": np.zeros(2),
+        "d_margin_m": np.zeros(2),
+        "predictor": "x",
+    }
+    Prediction(
+        **base, modes=np.zeros((2, 2, 3)), mode_probs=np.array([0.5, 0.5]), p_merge=np.array([0.1, 0.4])
+    )
+    with pytest.raises(ConfigError, match="modes must have shape"):
+        Prediction(**base, modes=np.zeros((2, 3, 3)), mode_probs=np.array([0.5, 0.5]))
+    with pytest.raises(ConfigError, match="summing to 1"):
+        Prediction(**base, modes=np.zeros((2, 2, 3)), mode_probs=np.array([0.5, 0.6]))
+    with pytest.raises(ConfigError, match="p_merge"):
+        Prediction(**base, p_merge=np.array([0.1, 1.2]))
+
+
+def test_another_output_grid_interpolates_the_mean_and_every_mode(fitted):
+    pred, tracks = fitted
+    t, x = _history(tracks, 1, 38.0)
+    fine = pred.predict_arrays(t, x, 3.0, dt_s=0.1, p_aggressive=0.3)
+    coarse = pred.predict_arrays(t, x, 3.0, dt_s=0.25, p_aggressive=0.3)
+    assert len(coarse.t_s) == 12 and coarse.modes is not None and fine.modes is not None
+    np.testing.assert_allclose(coarse.s_m, np.interp(coarse.t_s, fine.t_s, fine.s_m), atol=1e-9)
+    for k in range(fine.modes.shape[0]):
+        np.testing.assert_allclose(
+            coarse.modes[k, :, 1], np.interp(coarse.t_s, fine.t_s, fine.modes[k, :, 1]), atol=1e-9
+        )
+    assert coarse.p_merge is not None and np.all(np.diff(coarse.p_merge) >= 0)
