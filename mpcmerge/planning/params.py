@@ -59,6 +59,12 @@ class StrategyParams:
     """t_p: how far ahead a predicted merge triggers AIA [s] (the paper's best: 10 s)."""
     speed_gain_per_s: float = 1.0
     """Gain of the rule planner's speed-tracking law a = k (v_ref - v) [1/s]."""
+    merge_probability_threshold: float = 0.3
+    """p*: with a forecast that carries a merge probability (``Prediction.p_merge``), the vehicle
+    counts as entering the lane at the first step where that probability reaches p*, if this is
+    earlier than where its mean trajectory enters (:func:`~mpcmerge.planning.situation.merge_index`).
+    Below one half because a missed merge costs a collision and a false alarm a gentle braking;
+    forecasts without ``p_merge`` are unaffected."""
 
     def __post_init__(self) -> None:
         for name, value in vars(self).items():
@@ -73,6 +79,11 @@ class StrategyParams:
         ):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"StrategyParams.{name} must be > 0, got {getattr(self, name)!r}")
+        if self.merge_probability_threshold > 1:
+            raise ConfigError(
+                f"StrategyParams.merge_probability_threshold must be in [0, 1], got "
+                f"{self.merge_probability_threshold!r}"
+            )
         if self.a_comfort_mps2 > self.a_d_mps2:
             raise ConfigError(
                 f"StrategyParams.a_comfort_mps2 ({self.a_comfort_mps2}) must not exceed "

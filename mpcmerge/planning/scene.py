@@ -36,7 +36,14 @@ import numpy as np
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState, Observation, Predictions, SurroundingVehicle
 from mpcmerge.planning.params import StrategyParams
-from mpcmerge.planning.situation import Situation, assess_entry, assess_vehicle, gap_m, merge_index
+from mpcmerge.planning.situation import (
+    Situation,
+    assess_entry,
+    assess_vehicle,
+    gap_m,
+    merge_index,
+    probable_entry,
+)
 from mpcmerge.prediction.base import Prediction
 
 __all__ = [
@@ -251,9 +258,10 @@ def _entry_steps(
     vehicle.
     """
     right, left = observation.lane_boundary_d_m, observation.lane_left_boundary_d_m
+    p_star = params.merge_probability_threshold
     if len(outside) == 1:
         pred = outside[0][2]
-        return [merge_index(pred, right, observation.t_s, params.prediction_horizon_s, left)]
+        return [merge_index(pred, right, observation.t_s, params.prediction_horizon_s, left, p_star)]
     limit = observation.t_s + params.prediction_horizon_s + 1e-9
     counts = []
     for _, _, pred in outside:
@@ -272,7 +280,7 @@ def _entry_steps(
         first = inside.argmax(axis=1)
         hit = inside[np.arange(len(members)), first]
         for i, f, h in zip(members, first.tolist(), hit.tolist(), strict=True):
-            out[i] = f if h else -1
+            out[i] = probable_entry(outside[i][2], n, f if h else -1, p_star)
     return out
 
 

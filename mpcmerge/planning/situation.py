@@ -18,6 +18,7 @@ __all__ = [
     "gap_m",
     "merge_index",
     "predicted_merge_time",
+    "probable_entry",
 ]
 
 
@@ -65,11 +66,14 @@ def merge_index(
     t_now: float,
     horizon_s: float,
     left_boundary_d_m: float = float("inf"),
+    p_threshold: float | None = None,
 ) -> int:
     """Index of the first forecast step within ``horizon_s`` whose centre is in the lane (-1: none).
 
     As :func:`predicted_merge_time`; a scene runs it for every vehicle outside the lane, so it
-    reads only the steps within the horizon.
+    reads only the steps within the horizon. With ``p_threshold`` and a forecast carrying
+    ``p_merge``, the first step whose merge probability reaches ``p_threshold`` counts too (the
+    earlier of the two; :func:`probable_entry`).
     """
     n = int(np.searchsorted(prediction.t_s, t_now + horizon_s + 1e-9, side="right"))
     if n == 0:
@@ -79,7 +83,22 @@ def merge_index(
     if left_boundary_d_m != float("inf"):
         inside &= d < left_boundary_d_m
     i = int(inside.argmax())
-    return i if inside[i] else -1
+    return probable_entry(prediction, n, i if inside[i] else -1, p_threshold)
+
+
+def probable_entry(prediction: Prediction, n: int, index: int, p_threshold: float | None) -> int:
+    """The earlier of ``index`` (-1: none) and the first step (of ``n``) with ``p_merge >= p_threshold``.
+
+    ``index`` unchanged without a threshold or without ``p_merge``.
+    """
+    pm = prediction.p_merge
+    if p_threshold is None or pm is None or n <= 0:
+        return index
+    hit = pm[:n] >= p_threshold
+    j = int(hit.argmax())
+    if not hit[j]:
+        return index
+    return j if index < 0 else min(index, j)
 
 
 def assess(
@@ -139,7 +158,12 @@ def assess_vehicle(
     if prediction is None:
         return Situation(DrivingState.CRUISE, gap, False, inf, inf)
     i = merge_index(
-        prediction, obs.lane_boundary_d_m, obs.t_s, params.prediction_horizon_s, obs.lane_left_boundary_d_m
+        prediction,
+        obs.lane_boundary_d_m,
+        obs.t_s,
+        params.prediction_horizon_s,
+        obs.lane_left_boundary_d_m,
+        params.merge_probability_threshold,
     )
     return assess_entry(obs, hdv, prediction, i, params, previous)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,12 +22,21 @@ from mpcmerge.planning.base import (
 )
 from mpcmerge.planning.model import actuator_lag_model
 from mpcmerge.prediction.base import Prediction, Predictor
+from mpcmerge.prediction.context import SceneContext, SiteGeometry
 from mpcmerge.sim.metrics import rms_jerk_mps3, scene_safety, tet_s, tit_s2
 from mpcmerge.sim.traffic import Traffic, hdv_traffic
 from mpcmerge.style.classifier import StyleClassifier
 from mpcmerge.style.online import OnlineStyleEstimator
 
-__all__ = ["Episode", "Scenario", "ScenarioConfig", "episode_metrics", "make_scenario", "run_episode"]
+__all__ = [
+    "Episode",
+    "Scenario",
+    "ScenarioConfig",
+    "episode_metrics",
+    "make_scenario",
+    "run_episode",
+    "uses_context",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -250,6 +260,74 @@ def _prediction_horizon_s(planner: Planner, dt_s: float) -> float:
     return max(t_p, steps * dt_s)
 
 
+def uses_context(predictor: object) -> bool:
+    """Whether a predictor reads a scene (``predict_arrays_batch(..., context=...)``)."""
+    return bool(getattr(predictor, "uses_context", False))
+
+
+_Block = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _context_block(traffic: Traffic) -> _Block:
+    """Every vehicle a forecast's scene may hold, ``(ids, length, s, v, d)``.
+
+    The traffic's, then those of :attr:`Traffic.context` (the two-body replay's recorded
+    neighbours) it lacks.
+    """
+    ids, length = traffic.ids, traffic.length_m
+    s, v, d = traffic.s_m, traffic.v_mps, traffic.d_m
+    extra = traffic.context
+    if extra is not None and len(extra.ids):
+        new = ~np.isin(extra.ids, ids)
+        ids, length = np.r_[ids, extra.ids[new]], np.r_[length, extra.length_m[new]]
+        s, v, d = (np.vstack([a, b[new]]) for a, b in ((s, extra.s_m), (v, extra.v_mps), (d, extra.d_m)))
+    return ids, length, s, v, d
+
+
+def _ads_lane_centre_d_m(traffic: Traffic) -> float:
+    """Where the ADS drives laterally in a scene: the centre of its lane.
+
+    The two-body replay has no left boundary: the lane width is its context's, else
+    :class:`~mpcmerge.prediction.context.SiteGeometry`'s default (3.5 m).
+    """
+    width = traffic.lane_width_m
+    if not math.isfinite(width) and traffic.context is not None:
+        width = traffic.context.lane_width_m
+    if not (math.isfinite(width) and width > 0):
+        width = SiteGeometry().lane_width_m
+    return traffic.right_d_m + 0.5 * width
+
+
+def _scene_contexts(
+    block: _Block,
+    k: int,
+    vids: list[int],
+    target_lengths: np.ndarray,
+    ads: tuple[float, float, float, float],
+) -> list[SceneContext]:
+    """The scene of each forecast vehicle at step ``k``.
+
+    Every other vehicle of ``block`` on the road, and the ADS (``ads``: its ``s, d, v, length``).
+    """
+    ids, length, s, v, d = block
+    sk, vk, dk = s[:, k], v[:, k], d[:, k]
+    on = np.isfinite(sk) & np.isfinite(vk) & np.isfinite(dk)
+    a_s, a_d, a_v, a_len = ads
+    out = []
+    for vid, own in zip(vids, target_lengths, strict=True):
+        sel = on & (ids != vid)
+        out.append(
+            SceneContext(
+                np.r_[sk[sel], a_s],
+                np.r_[dk[sel], a_d],
+                np.r_[vk[sel], a_v],
+                np.r_[length[sel], a_len],
+                float(own),
+            )
+        )
+    return out
+
+
 def _forecast(
     predictor: Any,
     traffic: Traffic,
@@ -258,13 +336,20 @@ def _forecast(
     horizon_s: float,
     dt_s: float,
     ps: list[float | None],
+    contexts: list[SceneContext] | None = None,
 ) -> list[Prediction]:
-    """Forecasts of several vehicles: one batched call where the predictor has an array path."""
+    """Forecasts of several vehicles: one batched call where the predictor has an array path.
+
+    ``contexts`` (one scene per vehicle) goes to a predictor that :func:`uses_context` only.
+    """
     series = traffic.series
     histories = [(series[v][0][:u], series[v][1][:u]) for v, u in zip(vids, uptos, strict=True)]
     batch = getattr(predictor, "predict_arrays_batch", None)
     if batch is not None:
-        out: list[Prediction] = batch(histories, horizon_s, dt_s=dt_s, p_aggressive=ps, vehicle_ids=vids)
+        extra = {"context": contexts} if contexts is not None and uses_context(predictor) else {}
+        out: list[Prediction] = batch(
+            histories, horizon_s, dt_s=dt_s, p_aggressive=ps, vehicle_ids=vids, **extra
+        )
         return out
     single = getattr(predictor, "predict_arrays", None)
     if single is not None:
@@ -302,6 +387,13 @@ def run_episode(
     sees), and its ``p_aggressive`` goes to the predictor; before A, and without a classifier, the
     predictor gets ``None`` (its own prior). Point A is the event's recorded one (detecting A
     online is not modelled). The series records the HDV's probability (NaN for none).
+
+    A predictor that :func:`uses_context` also gets each forecast vehicle's scene now
+    (:class:`~mpcmerge.prediction.context.SceneContext`): every other vehicle of the traffic on
+    the road (any lane, perceived or not), the vehicles of :attr:`Traffic.context` (the two-body
+    replay's recorded neighbours of the HDV, :func:`~mpcmerge.sim.traffic.context_traffic`), and
+    the ADS (its station and speed, at the centre of its lane). A two-body ``traffic`` without a
+    context (the default one) gives the HDV a scene of the ADS alone.
     """
     cfg = scenario.config
     dt = cfg.dt_s
@@ -323,6 +415,8 @@ def run_episode(
     if callable(reset):
         reset()  # e.g. a RefreshingPredictor's kept forecasts belong to the last episode
     pred_horizon = _prediction_horizon_s(planner, dt)
+    block = _context_block(traffic) if uses_context(predictor) else None
+    ads_d = _ads_lane_centre_d_m(traffic)
     estimators: dict[int, list[Any]] = {}  # id -> [estimator, next sample, p]
     if style is not None and predictor is not None:
         for vid, (t_a, d_a, boundary) in traffic.merge_points.items():
@@ -389,7 +483,11 @@ def run_episode(
                     entry[2] = est.estimate().p_aggressive
                 ps.append(entry[2] if entry is not None else None)
             if vids:
-                forecasts = _forecast(predictor, traffic, vids, uptos, pred_horizon, dt, ps)
+                scenes = None
+                if block is not None:
+                    ads = (float(x[0]), ads_d, float(x[1]), cfg.ego_length_m)
+                    scenes = _scene_contexts(block, k, vids, lengths[wanted], ads)
+                forecasts = _forecast(predictor, traffic, vids, uptos, pred_horizon, dt, ps, scenes)
                 predictions = dict(zip(vids, forecasts, strict=True))
         res = planner.plan(obs, predictions if predictor is not None else None)
         hdv_entry = estimators.get(hdv_id)

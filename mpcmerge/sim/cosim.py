@@ -10,11 +10,12 @@ gets an :class:`~mpcmerge.planning.base.Observation` of every vehicle within ``s
 (a context subscription), in the ``s_m``/``d_m`` frame of the data (``s`` = global x of the centre,
 ``d`` = global y minus the boundary between the acceleration lane and the target lane), the
 predictor forecasts the vehicles in the ADS's lane or a lane next to it that are not wholly
-behind it (one batched call), and the command moves the vehicle through the replays' actuator-lag
-model; SUMO gets the resulting speed with its safety checks for that vehicle off (speed mode 32),
-so a bad plan really collides. SUMO's collision check is on (``--collision.mingap-factor 0``: an
-overlap, not a gap below ``minGap``) and collisions are read back with
-``simulation.getCollisions``; the vehicles involved are removed, which ends the encounter. The ADS
+behind it (one batched call; an interaction-aware predictor also gets each one's scene: every
+vehicle within 150 m of it, ADSs included), and the command moves the vehicle through the
+replays' actuator-lag model; SUMO gets the resulting speed with its safety checks for that
+vehicle off (speed mode 32), so a bad plan really collides. SUMO's collision check is on
+(``--collision.mingap-factor 0``: an overlap, not a gap below ``minGap``) and collisions are read
+back with ``simulation.getCollisions``; the vehicles involved are removed, which ends the encounter. The ADS
 hands back control (speed mode 31) when its centre passes the end of the acceleration lane plus
 ``handback_margin_m``: one encounter.
 
@@ -43,7 +44,8 @@ from mpcmerge.exceptions import ConfigError, MpcMergeError, SimulationError
 from mpcmerge.planning.base import Observation, Planner, SurroundingVehicle, VehicleState
 from mpcmerge.planning.model import actuator_lag_model
 from mpcmerge.prediction.base import Prediction, Predictor
-from mpcmerge.sim.closed_loop import _prediction_horizon_s
+from mpcmerge.prediction.context import SEARCH_RANGE_M, SceneContext
+from mpcmerge.sim.closed_loop import _prediction_horizon_s, uses_context
 from mpcmerge.style.classifier import StyleClassifier
 from mpcmerge.style.online import OnlineStyleEstimator
 from mpcmerge.types import LaneRole
@@ -321,6 +323,7 @@ def run_cosim(
                             {"t_s": t, "other_id": int(other), "ads_collider": ads_first, "type": c.type}
                         )
             forecasts: dict[tuple[int, float], tuple[Prediction, float]] = {}
+            scene = _StepScene(hist, lengths, t) if uses_context(predictor) else None
             for vid in list(active):
                 st = active[vid]
                 enc: Encounter = st["enc"]
@@ -336,7 +339,7 @@ def run_cosim(
                         reason = _encounter_step(
                             libsumo, vid, st, results, hist, lengths, widths, lane_role, from_ramp,
                             estimators, predictor, t, k, cfg, width, handback_x, ad, bd, step_ms,
-                            forecasts,
+                            forecasts, scene,
                         )  # fmt: skip
                     except libsumo.TraCIException as exc:
                         reason = f"libsumo: {exc}"
@@ -408,6 +411,37 @@ def _release(libsumo: Any, tc: Any, vid: str, sensor_range_m: float) -> None:
             call()
 
 
+class _StepScene:
+    """The vehicles on the road at one step (ADSs included), for the scenes of its forecasts.
+
+    A forecast's scene is every other vehicle within :data:`SEARCH_RANGE_M` of the target along
+    the road: it does not depend on which ADS asks, so the step's forecasts stay shareable.
+    """
+
+    def __init__(
+        self,
+        hist: dict[int, list[tuple[float, float, float, float, float]]],
+        lengths: dict[int, float],
+        t: float,
+    ) -> None:
+        self._hist, self._lengths, self._t = hist, lengths, t
+        self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def context(self, target: int) -> SceneContext:
+        """The scene of vehicle ``target`` (on the road this step) now."""
+        if self._arrays is None:  # built once, at the step's first forecast: (ids, (s, d, vs), length)
+            now = [(i, h[-1]) for i, h in self._hist.items() if h and h[-1][0] == self._t]
+            self._arrays = (
+                np.array([i for i, _ in now], dtype=np.int64),
+                np.array([r[1:4] for _, r in now], dtype=float).reshape(-1, 3),
+                np.array([self._lengths[i] for i, _ in now], dtype=float),
+            )
+        ids, x, length = self._arrays
+        s_t = self._hist[target][-1][1]
+        sel = (ids != target) & (np.abs(x[:, 0] - s_t) <= SEARCH_RANGE_M)
+        return SceneContext(x[sel, 0], x[sel, 1], x[sel, 2], length[sel], float(self._lengths[target]))
+
+
 def _perceived_accel(history: list[tuple[float, float, float, float, float]], step_s: float) -> float:
     """A perceived vehicle's acceleration: its speed's change over the last step (0 without one).
 
@@ -443,12 +477,14 @@ def _encounter_step(
     bd: np.ndarray,
     step_ms: list[float],
     forecasts: dict[tuple[int, float], tuple[Prediction, float]],
+    scene: _StepScene | None = None,
 ) -> str:
     """One control step of one ADS; returns the reason it ends ("" while it goes on).
 
     ``forecasts`` holds this step's forecasts by (vehicle, horizon) with their share of the batch's
-    time [ms]: a vehicle several ADSs perceive is forecast once (the same history, style estimate
-    and horizon give the same forecast), and each ADS's step time counts it at that cost.
+    time [ms]: a vehicle several ADSs perceive is forecast once (the same history, style estimate,
+    scene and horizon give the same forecast), and each ADS's step time counts it at that cost.
+    ``scene`` gives an interaction-aware predictor each target's scene (``None``: no scene).
     """
     enc: Encounter = st["enc"]
     me = int(vid)
@@ -524,7 +560,10 @@ def _encounter_step(
                         f"the co-simulation needs a predictor with predict_arrays_batch, not {predictor!r}"
                     )
                 t_batch = time.perf_counter()
-                preds = batch(histories, horizon_s, dt_s=cfg.step_s, p_aggressive=ps, vehicle_ids=todo)
+                extra = {} if scene is None else {"context": [scene.context(i) for i in todo]}
+                preds = batch(
+                    histories, horizon_s, dt_s=cfg.step_s, p_aggressive=ps, vehicle_ids=todo, **extra
+                )
                 share_ms = 1e3 * (time.perf_counter() - t_batch) / len(todo)
                 for i, pred in zip(todo, preds, strict=True):
                     forecasts[(i, horizon_s)] = (pred, share_ms)

@@ -33,9 +33,16 @@ from mpcmerge.planning.mpc import SolverFallbackWarning
 from mpcmerge.planning.registry import DEFAULT_HORIZON_S, PLANNERS, make_planner
 from mpcmerge.prediction.base import Predictor
 from mpcmerge.prediction.registry import PREDICTORS, cached_model, make_predictor
-from mpcmerge.sim.closed_loop import Episode, ScenarioConfig, make_scenario, run_episode
+from mpcmerge.sim.closed_loop import Episode, ScenarioConfig, make_scenario, run_episode, uses_context
 from mpcmerge.sim.summary import PAPER_TABLE3, TABLE3_HORIZONS_S, bootstrap_ci, summarise, table3_markdown
-from mpcmerge.sim.traffic import TRAFFIC_MODES, TrafficConfig, TrafficIndex, recorded_traffic
+from mpcmerge.sim.traffic import (
+    TRAFFIC_MODES,
+    TrafficConfig,
+    TrafficIndex,
+    context_traffic,
+    hdv_traffic,
+    recorded_traffic,
+)
 from mpcmerge.style.classifier import StyleClassifier
 
 __all__ = [
@@ -117,7 +124,10 @@ class EpisodeTask:
     """``"hdv"``: the two-body replay (the paper's protocol); ``"recorded"``: every recorded vehicle
     within sensor range replays its record (:mod:`mpcmerge.sim.traffic`)."""
     data_folder: str | None = None
-    """The data folder whose tracks recorded traffic replays (loaded once per process)."""
+    """The data folder whose tracks recorded traffic replays (loaded once per process). In the
+    two-body replay, an interaction-aware predictor's scene comes from its tracks too (the recorded
+    vehicles around the HDV, :func:`~mpcmerge.sim.traffic.context_traffic`); without it (``None``)
+    that scene holds the ADS alone."""
     traffic_config: TrafficConfig | None = None
     """Sensor range of recorded traffic (``None``: the defaults)."""
     rear_guard: bool = True
@@ -156,15 +166,16 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     scenario = make_scenario(task.event, task.hdv_track, task.scenario_config)
     planner = make_planner(task.planner, task.horizon_s, scenario.config.dt_s, rear_guard=task.rear_guard)
     traffic = None
+    cfg = scenario.config
+    n = int(np.floor((scenario.t1_s - scenario.t0_s) / cfg.dt_s + 1e-9)) + 1
+    times = scenario.t0_s + cfg.dt_s * np.arange(n)
     if task.traffic == "recorded":
         assert task.data_folder is not None  # checked by EpisodeTask
         index = _cached_traffic_index(str(task.data_folder))
-        cfg = scenario.config
-        n = int(np.floor((scenario.t1_s - scenario.t0_s) / cfg.dt_s + 1e-9)) + 1
         traffic = recorded_traffic(
             index,
             task.event,
-            scenario.t0_s + cfg.dt_s * np.arange(n),
+            times,
             ego_s0_m=scenario.ego0.s_m,
             ego_length_m=cfg.ego_length_m,
             config=task.traffic_config,
@@ -175,6 +186,18 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     else:  # the oracle knows every replayed vehicle's future in recorded traffic
         series = traffic.series if traffic is not None else None
         predictor = make_predictor(task.predictor, task.hdv_track, task.model_path, series=series)
+    if traffic is None and task.data_folder is not None and uses_context(predictor):
+        # the two-body replay: the HDV's recorded neighbours for the predictor's scene only
+        scene = context_traffic(
+            _cached_traffic_index(str(task.data_folder)),
+            task.event,
+            times,
+            ego_s0_m=scenario.ego0.s_m,
+            ego_length_m=cfg.ego_length_m,
+        )
+        traffic = hdv_traffic(
+            scenario.hdv, scenario.hdv_length_m, scenario.boundary_d_m, times, scenario.t_a_s, context=scene
+        )
     style = None if task.style_model_path is None else _cached_style(str(task.style_model_path))
     if predictor is not None and task.prediction_interval_s is not None:
         from mpcmerge.prediction.models.refresh import RefreshingPredictor
@@ -277,7 +300,7 @@ def build_tasks(
             style_model_path=None if style_model_path is None else str(style_model_path),
             prediction_interval_s=prediction_interval_s,
             traffic=traffic,
-            data_folder=str(dataset.folder) if traffic == "recorded" else None,
+            data_folder=str(dataset.folder),  # the two-body replay's scene context reads it too
             traffic_config=traffic_config,
             rear_guard=rear_guard,
         )

@@ -11,6 +11,13 @@ Two ways to move the other vehicles (DESIGN.md, "Three closed loops"), both non-
   (the vehicle directly behind the HDV in the target lane at its LCP), and any recorded vehicle
   whose box overlaps the ADS's at the start in the target lane.
 
+An interaction-aware predictor (``uses_context``) also reads the scene around each vehicle it
+forecasts. In recorded traffic that is the replayed traffic itself; in the two-body replay the
+HDV's record is its response to the recorded vehicles around it, so :func:`context_traffic`
+resamples those (the same ones removed as in :func:`recorded_traffic`) into a
+:class:`ContextTraffic` carried by :attr:`Traffic.context`: the predictor's scene only, never
+what the planner perceives nor what the safety metrics score.
+
 Positions are resampled onto the control grid once per episode (linear interpolation, ``NaN``
 outside a vehicle's record); a vehicle's centre is in the ADS's lane when its ``d`` lies in
 ``[right, left)``, the target lane's boundaries (the right one is the event's merge boundary; the
@@ -29,10 +36,20 @@ import pandas as pd
 from mpcmerge.data.events import MergeEvent
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import HISTORY_COLUMNS
+from mpcmerge.prediction.context import SEARCH_RANGE_M
 from mpcmerge.prediction.windows import STATE_COLUMNS, vehicle_series
 from mpcmerge.types import LaneRole
 
-__all__ = ["TRAFFIC_MODES", "Traffic", "TrafficConfig", "TrafficIndex", "hdv_traffic", "recorded_traffic"]
+__all__ = [
+    "TRAFFIC_MODES",
+    "ContextTraffic",
+    "Traffic",
+    "TrafficConfig",
+    "TrafficIndex",
+    "context_traffic",
+    "hdv_traffic",
+    "recorded_traffic",
+]
 
 TRAFFIC_MODES = ("hdv", "recorded")
 """``"hdv"``: the two-body replay; ``"recorded"``: every recorded vehicle within sensor range."""
@@ -51,6 +68,29 @@ class TrafficConfig:
             raise ConfigError(
                 f"TrafficConfig.sensor_range_m must be a positive number, got {self.sensor_range_m!r}"
             )
+
+
+@dataclass(frozen=True)
+class ContextTraffic:
+    """Recorded vehicles around the HDV on the control grid (``m`` vehicles, ``T`` steps).
+
+    Only the predictor's scene context (:class:`~mpcmerge.prediction.context.SceneContext`) of the
+    two-body replay reads them: the planner does not perceive them and the safety metrics ignore
+    them.
+    """
+
+    ids: np.ndarray
+    """Vehicle ids ``(m,)``."""
+    length_m: np.ndarray
+    """Lengths ``(m,)`` [m]."""
+    s_m: np.ndarray
+    """Stations ``(m, T)`` [m] (``NaN`` outside the vehicle's record)."""
+    v_mps: np.ndarray
+    """Longitudinal speeds ``(m, T)`` [m/s]."""
+    d_m: np.ndarray
+    """Lateral offsets ``(m, T)`` [m]."""
+    lane_width_m: float = math.nan
+    """Width of the target lane (the ADS's) [m] (``NaN``: unknown)."""
 
 
 @dataclass(frozen=True)
@@ -88,6 +128,9 @@ class Traffic:
     """Where :attr:`frames` come from: a track table with the vehicles' rows."""
     width_m: np.ndarray | None = None
     """Widths ``(n,)`` [m] (``None``: unknown, the planner's default width)."""
+    context: ContextTraffic | None = field(default=None, repr=False)
+    """More vehicles for the predictor's scene context only (:func:`context_traffic`; the two-body
+    replay), on top of :attr:`ids`'."""
 
     @property
     def lane_width_m(self) -> float:
@@ -130,7 +173,13 @@ def _resample(times: np.ndarray, t: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def hdv_traffic(
-    hdv: pd.DataFrame, length_m: float, boundary_d_m: float, times: np.ndarray, t_a_s: float = math.nan
+    hdv: pd.DataFrame,
+    length_m: float,
+    boundary_d_m: float,
+    times: np.ndarray,
+    t_a_s: float = math.nan,
+    *,
+    context: ContextTraffic | None = None,
 ) -> Traffic:
     """The two-body replay: the HDV's record alone, always perceived.
 
@@ -146,6 +195,8 @@ def hdv_traffic(
         The control grid ``(T,)`` [s].
     t_a_s
         Its point A (the online style estimate starts there; ``NaN``: no estimate).
+    context
+        The recorded vehicles around it, for the predictor's scene only (:func:`context_traffic`).
     """
     th = hdv["t_s"].to_numpy(dtype=float)
     vid = int(hdv["vehicle_id"].iloc[0])
@@ -164,6 +215,7 @@ def hdv_traffic(
         right_d_m=float(boundary_d_m),
         merge_points=points,
         source=hdv,
+        context=context,
     )
 
 
@@ -323,4 +375,80 @@ def recorded_traffic(
         merge_points=points,
         source=index.tracks,
         width_m=np.array([index.width_m.get(v, math.nan) for v in kept]),
+    )
+
+
+def context_traffic(
+    index: TrafficIndex,
+    event: MergeEvent,
+    times: np.ndarray,
+    *,
+    ego_s0_m: float,
+    ego_length_m: float,
+    range_m: float = SEARCH_RANGE_M,
+) -> ContextTraffic:
+    """The recorded vehicles around the HDV of a two-body replay, for the predictor's scene.
+
+    Every recorded vehicle that comes within ``range_m`` of the HDV (along the road, any lane)
+    during the episode, except the HDV and those the ADS replaces, as in
+    :func:`recorded_traffic`: the event's target-lane follower, and a vehicle whose box overlaps
+    the ADS's at the start in the target lane.
+
+    Parameters
+    ----------
+    index
+        The data set's tracks (:meth:`TrafficIndex.from_tracks`).
+    event
+        The episode's merge event.
+    times
+        The control grid ``(T,)`` [s].
+    ego_s0_m, ego_length_m
+        The ADS's station at ``times[0]`` and its length [m].
+    range_m
+        How far from the HDV a vehicle matters [m] (the context's search range).
+    """
+    f = event.features
+    hdv_id = int(f["vehicle_id"])
+    right = float(f["boundary_d_m"])
+    try:
+        width = index.left_boundary_d_m(int(f["target_lane"]), right) - right
+    except ConfigError:  # no mainline rows in the target lane: the ADS's lane centre is a default
+        width = math.nan
+    t_h, x_h = index.series[hdv_id]
+    hdv_s = np.interp(times, t_h, x_h[:, 0])
+    t0, t1 = float(times[0]), float(times[-1])
+    sp = index.span
+    near = (
+        (sp["t_last"] >= t0)
+        & (sp["t_first"] <= t1)
+        & (sp["s_max"] >= float(hdv_s.min()) - range_m)
+        & (sp["s_min"] <= float(hdv_s.max()) + range_m)
+    )
+    skip = {hdv_id, int(f.get("follower_id", -1))}
+    kept: list[int] = []
+    rows_s, rows_v, rows_d = [], [], []
+    for vid in (int(v) for v in sp.index[near]):
+        if vid in skip:
+            continue
+        t, x = index.series[vid]
+        s = _resample(times, t, x[:, 0])
+        with np.errstate(invalid="ignore"):
+            if not np.any(np.abs(s - hdv_s) <= range_m):
+                continue
+        d = _resample(times, t, x[:, 1])
+        overlap = np.isfinite(s[0]) and abs(s[0] - ego_s0_m) < 0.5 * (index.length_m[vid] + ego_length_m)
+        if overlap and right <= d[0] < right + width:  # it stands where the ADS starts
+            continue
+        kept.append(vid)
+        rows_s.append(s)
+        rows_v.append(_resample(times, t, x[:, 2]))
+        rows_d.append(d)
+    empty = np.empty((0, len(times)))
+    return ContextTraffic(
+        ids=np.array(kept, dtype=np.int64),
+        length_m=np.array([index.length_m[v] for v in kept], dtype=float),
+        s_m=np.stack(rows_s) if kept else empty,
+        v_mps=np.stack(rows_v) if kept else empty,
+        d_m=np.stack(rows_d) if kept else empty,
+        lane_width_m=float(width),
     )

@@ -35,9 +35,11 @@ _LightCell = tuple[
     str | None,
     float | None,
     tuple[tuple[str, float], ...],
+    str | None,
 ]
 """What a worker needs of a cell besides its event: key, planner, predictor, t_p, placement,
-model, style model, parameter values."""
+model, style model, prediction interval, parameter values, data folder (the recorded traffic an
+interaction-aware predictor reads)."""
 
 _WORKER_READY = False
 
@@ -62,7 +64,7 @@ def _run_chunk(
     if worker:
         _prepare_worker(any(c[2] == "transformer" for c in cells))
     out = []
-    for key, planner, predictor, horizon, cfg, model, style, interval, params in cells:
+    for key, planner, predictor, horizon, cfg, model, style, interval, params, data in cells:
         task = EpisodeTask(
             event=event,
             hdv_track=track,
@@ -73,6 +75,7 @@ def _run_chunk(
             scenario_config=cfg,
             style_model_path=style,
             prediction_interval_s=interval,
+            data_folder=data,
         )
         row, _ = run_task(task)
         rec: dict[str, Any] = {"cell": key}
@@ -109,6 +112,7 @@ def _chunks(cells: Sequence[Cell], batch_size: int) -> list[_Chunk]:
                     c.task.style_model_path,
                     c.task.prediction_interval_s,
                     c.params,
+                    None if c.task.data_folder is None else str(c.task.data_folder),
                 )
                 for c in group[i : i + batch_size]
             ]

@@ -461,3 +461,29 @@ def test_random_scenes_always_give_a_feasible_command(vehicles, v_ego, a_ego, t0
             assert -P.a_d_mps2 - 1e-9 <= res.accel_mps2 <= P.a_max_mps2 + 1e-9
             if res.critical_vehicle_id is not None:
                 assert res.vehicle_states[res.critical_vehicle_id] is res.state
+
+
+def test_a_likely_merge_counts_before_the_mean_trajectory_enters():
+    # a vehicle waiting beside the ADS's lane: its mean forecast stays out (d -1.75), but its merge
+    # probability reaches p* = 0.3 at 2 s and 0.9 at 4 s
+    mean = line(0.0, 15.0, 12.0, -1.75, 0.0)
+    p = np.clip((mean.t_s - 1.0) / 3.0 * 0.9, 0.0, 0.9)
+    with_p = replace(mean, p_merge=np.maximum.accumulate(p))
+    merger = car(7, 15.0, 12.0, d=-1.75, in_lane=False)
+    obs = scene_obs(merger)
+    assert assess_scene(obs, {7: mean}, P, {}).roles[7] is Role.OTHER  # the mean alone misses it
+    scene = assess_scene(obs, {7: with_p}, P, {})
+    assert scene.roles[7] is Role.MERGER and scene.state is DrivingState.AIA
+    t_hit = float(with_p.t_s[np.argmax(with_p.p_merge >= P.merge_probability_threshold)])
+    assert scene.critical is not None and scene.critical.situation.t_merge_s == pytest.approx(t_hit)
+    # a higher threshold waits for more evidence; above every probability, the mean decides again
+    late = assess_scene(obs, {7: with_p}, replace(P, merge_probability_threshold=0.8), {})
+    assert late.critical is not None and late.critical.situation.t_merge_s > t_hit
+    never = assess_scene(obs, {7: with_p}, replace(P, merge_probability_threshold=0.95), {})
+    assert never.roles[7] is Role.OTHER
+    # the same with two outside vehicles (the stacked path of the scene)
+    other = car(8, 60.0, 10.0, d=-1.75, in_lane=False)
+    two = assess_scene(scene_obs(merger, other), {7: with_p, 8: line(0.0, 60.0, 10.0, -1.75, 0.0)}, P, {})
+    assert two.roles[7] is Role.MERGER and two.roles[8] is Role.OTHER
+    with pytest.raises(ConfigError, match="merge_probability_threshold"):
+        StrategyParams(merge_probability_threshold=1.5)
