@@ -26,14 +26,31 @@ from mpcmerge.data.io import atomic_open, write_json
 from mpcmerge.prediction.training.pipeline import load_models
 
 
-def _histories(ds, test_ids, n: int, before_a_s: float) -> list:
+def _histories(ds, test_ids, n: int, before_a_s: float) -> tuple[list, list]:
+    """Histories of ``n`` test vehicles up to ``before_a_s`` before their A, and their scenes then."""
+    from mpcmerge.prediction.context import SceneContext
+
     ev = ds.events[ds.events["vehicle_id"].isin(test_ids)].sort_values("event_id").head(n)
-    out = []
+    out, scenes = [], []
+    t_all = ds.tracks["t_s"].to_numpy()
     for row in ev.itertuples(index=False):
         g = ds.tracks[ds.tracks["vehicle_id"] == row.vehicle_id]
         t_now = float(row.t_A_s) - before_a_s
-        out.append(g[(g["t_s"] >= t_now - 35.0) & (g["t_s"] <= t_now)].reset_index(drop=True))
-    return out
+        h = g[(g["t_s"] >= t_now - 35.0) & (g["t_s"] <= t_now)].reset_index(drop=True)
+        out.append(h)
+        t_last = float(h["t_s"].iloc[-1])
+        others = ds.tracks["vehicle_id"].to_numpy() != row.vehicle_id
+        at = ds.tracks[(np.abs(t_all - t_last) < 1e-6) & others]
+        scenes.append(
+            SceneContext(
+                at["s_m"].to_numpy(),
+                at["d_m"].to_numpy(),
+                at["vs_mps"].to_numpy(),
+                at["length_m"].to_numpy(),
+                float(h["length_m"].iloc[-1]),
+            )
+        )
+    return out, scenes
 
 
 def _time(fn, reps: int) -> dict:
@@ -66,7 +83,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     bundle = load_models(args.models)
     ds = load_dataset(args.data)
-    hist = _histories(ds, bundle.split["test"], args.n_vehicles, before_a_s=2.0)
+    hist, scenes = _histories(ds, bundle.split["test"], args.n_vehicles, before_a_s=2.0)
     ps = [0.5] * len(hist)
     rows = {}
     preds = dict(bundle.predictors)
@@ -94,6 +111,12 @@ def main() -> None:
         p_arr = np.full(len(hist), 0.5) if pred.uses_style else None
         core = _time(lambda p=pred, s=states, q=p_arr: p.predict_states(s, q, 100), args.reps)
         rows[name] = {"arrays_batch": arr, "batch": batch, "sequential": seq, "model_only": core}
+        if getattr(pred, "uses_context", False):  # what the closed loops call: with each vehicle's scene
+
+            def with_scenes(p=pred):
+                return p.predict_arrays_batch(arrays, 10.0, dt_s=0.1, p_aggressive=ps, context=scenes)
+
+            rows[name]["arrays_batch_scene"] = _time(with_scenes, args.reps)
     index = bundle.index
     result = {
         "benchmark": "prediction",
@@ -138,6 +161,17 @@ def main() -> None:
             f"{r['sequential']['median_ms']:.2f} | {r['sequential']['p99_ms']:.2f} | "
             f"{r['model_only']['median_ms']:.2f} | {r['model_only']['p99_ms']:.2f} |"
         )
+    scene_rows = {n: r["arrays_batch_scene"] for n, r in rows.items() if "arrays_batch_scene" in r}
+    if scene_rows:
+        lines += [
+            "",
+            "With each vehicle's scene (`predict_arrays_batch(..., context=scenes)`, what the closed loops "
+            "call for an interaction-aware predictor; target ≤ 3 ms median for 8 vehicles):",
+            "",
+            "| predictor | arrays batch with scenes median [ms] | p99 [ms] |",
+            "|---|---|---|",
+        ]
+        lines += [f"| {n} | {r['median_ms']:.2f} | {r['p99_ms']:.2f} |" for n, r in scene_rows.items()]
     lines += [
         "",
         "arrays batch: one `predict_arrays_batch` of the 8 histories held as arrays (what the closed "

@@ -5,9 +5,10 @@ Stages, each into its own folder under ``--out`` (default ``runs/demo``):
 1. ``data``: simulate the SUMO on-ramp scenario, extract the merge events (cached by the data
    stage itself);
 2. ``style``: K-means clusters and the early style classifier (``mpcmerge style evaluate``);
-3. ``models``: a small transformer (direct decoding, style-conditioned, at most
-   :attr:`DemoConfig.max_epochs` epochs on at most :attr:`DemoConfig.max_train_windows` windows
-   per epoch) with its margins and the kinematic baselines (``mpcmerge predict train``);
+3. ``models``: the default transformer (interaction-aware, multimodal, with conformal margins
+   and the calibrated merge probability; at most :attr:`DemoConfig.max_epochs` epochs on at most
+   :attr:`DemoConfig.max_train_windows` windows per epoch) and the kinematic baselines
+   (``mpcmerge predict train``);
 4. ``prediction``: the predictors on held-out vehicles (``mpcmerge predict evaluate``);
 5. ``planning``: the closed loop, rule and MPC planners × no prediction, the oracle and the
    transformer (fed the online style estimate), on :attr:`DemoConfig.plan_events` events evenly
@@ -196,7 +197,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     pipeline = dataclasses.replace(
         base,
         seed=cfg.seed,
-        decoding_modes=("direct",),
+        decoding_modes=(),
         per_style=False,
         train_lstm=False,
         train=dataclasses.replace(
