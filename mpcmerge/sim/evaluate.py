@@ -330,13 +330,23 @@ def run_tasks(
     """Run tasks (on ``workers`` processes if > 1); rows in task order, whatever the scheduling."""
     results: list[tuple[dict[str, Any], Episode | None]] = []
     total = len(tasks)
+    neural = any(t.predictor == "transformer" for t in tasks)
     if workers <= 1 or total <= 1:
-        for i, task in enumerate(tasks):
-            results.append(run_task(task))
-            if progress is not None:
-                progress(i + 1, total)
+        from contextlib import nullcontext
+
+        # one torch thread, as in the workers: on shared cores more threads spin against the
+        # other jobs (a recorded-traffic run took 49 s per episode instead of about 7 s)
+        limit: Any = nullcontext()
+        if neural:
+            from mpcmerge.prediction.models.fit import thread_limit
+
+            limit = thread_limit(1)
+        with limit:
+            for i, task in enumerate(tasks):
+                results.append(run_task(task))
+                if progress is not None:
+                    progress(i + 1, total)
     else:
-        neural = any(t.predictor == "transformer" for t in tasks)
         with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker, initargs=(neural,)) as pool:
             for i, res in enumerate(pool.map(run_task, tasks, chunksize=1)):
                 results.append(res)
