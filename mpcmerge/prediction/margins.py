@@ -124,6 +124,27 @@ class MarginTable:
             out.append(np.interp(tau, grid, np.r_[0.0, vals]))
         return out[0], out[1]
 
+    def margins_batch(
+        self, tau_s: np.ndarray, p_aggressive: list[float | None]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`margins` of several vehicles on one grid, shapes ``(N, len(tau_s))`` each.
+
+        The style tables are interpolated once and mixed per vehicle (``None``: ``"all"``).
+        """
+        tau = np.asarray(tau_s, dtype=float)
+        if tau.size and float(tau.max()) > self.max_horizon_s + 1e-6:
+            self.margins(tau, None)  # the error message
+        grid = np.r_[0.0, self.horizon_s]
+        out = []
+        for table in (self.s_m, self.d_m):
+            on = {k: np.interp(tau, grid, np.r_[0.0, table[k]]) for k in STYLE_KEYS}
+            rows = [
+                on["all"] if p is None else p * on["aggressive"] + (1 - p) * on["normal"]
+                for p in p_aggressive
+            ]
+            out.append(np.array(rows).reshape(len(p_aggressive), len(tau)))
+        return out[0], out[1]
+
     def to_dict(self) -> dict[str, object]:
         """JSON- and ``torch.load(weights_only=True)``-safe form."""
         return {

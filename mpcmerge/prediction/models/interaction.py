@@ -26,7 +26,12 @@ import torch.nn.functional as F  # noqa: N812 - the usual alias
 from torch import nn
 
 from mpcmerge.prediction.config import InteractionConfig, TransformerConfig
-from mpcmerge.prediction.models.transformer import _DecoderLayer, _EncoderLayer, sinusoidal_encoding
+from mpcmerge.prediction.models.transformer import (
+    _DecoderLayer,
+    _EncoderLayer,
+    dropout_layer,
+    sinusoidal_encoding,
+)
 
 __all__ = ["ROLE_SLICES", "InteractionOutput", "InteractionTransformer", "interaction_loss"]
 
@@ -95,7 +100,7 @@ class InteractionTransformer(nn.Module):
         self.embed_site = nn.Linear(1, c)
         self.embed_role = nn.Linear(3, c)
         self.roles = nn.Parameter(0.02 * torch.randn(1 + len(ROLE_SLICES), c))
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = dropout_layer(cfg.dropout)
         self.encoder = nn.ModuleList([_EncoderLayer(layer_cfg) for _ in range(cfg.n_encoder_layers)])
         self.enc_norm = nn.LayerNorm(c)
         self.decoder = nn.ModuleList([_DecoderLayer(layer_cfg) for _ in range(cfg.n_decoder_layers)])

@@ -351,20 +351,20 @@ class InteractionPredictor(WindowPredictor):
         pm = np.concatenate([inside_now[:, None].astype(float), out["p_merge"]], axis=1) @ w_m.T
         pm = np.where(inside_now[:, None], 1.0, np.maximum.accumulate(np.clip(pm, 0.0, 1.0), axis=1))
         probs = out["probs"] / out["probs"].sum(axis=1, keepdims=True)
+        if self.margins is not None:
+            s_margin, d_margin = self.margins.margins_batch(tau, ps)
+        else:
+            s_margin = d_margin = np.zeros((n, len(tau)))
         preds = []
         for i in range(n):
-            if self.margins is not None:
-                sm, dm = self.margins.margins(tau, ps[i])
-            else:
-                sm, dm = np.zeros_like(tau), np.zeros_like(tau)
             preds.append(
                 Prediction(
                     t_s=float(arrays[i][0][-1]) + tau,
                     s_m=on_tau[i, 0, :, 0],
                     d_m=on_tau[i, 0, :, 1],
                     v_mps=on_tau[i, 0, :, 2],
-                    s_margin_m=sm,
-                    d_margin_m=dm,
+                    s_margin_m=s_margin[i],
+                    d_margin_m=d_margin[i],
                     predictor=self.name,
                     p_aggressive=p_used[i] if self.uses_style else ps[i],
                     quantile=self.margin_quantile if self.margins is not None else None,

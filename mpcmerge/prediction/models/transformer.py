@@ -35,7 +35,12 @@ from torch import nn
 
 from mpcmerge.prediction.config import TransformerConfig
 
-__all__ = ["MultiHeadAttention", "TrajectoryTransformer", "sinusoidal_encoding"]
+__all__ = ["MultiHeadAttention", "TrajectoryTransformer", "dropout_layer", "sinusoidal_encoding"]
+
+
+def dropout_layer(p: float) -> nn.Module:
+    """``nn.Dropout(p)``, or ``nn.Identity()`` for ``p = 0`` (nothing to call at inference; no weights)."""
+    return nn.Dropout(p) if p > 0 else nn.Identity()
 
 
 def sinusoidal_encoding(n_positions: int, d_model: int) -> torch.Tensor:
@@ -83,7 +88,9 @@ class MultiHeadAttention(nn.Module):
 
 class _FeedForward(nn.Sequential):
     def __init__(self, d_model: int, d_ff: int, dropout: float) -> None:
-        super().__init__(nn.Linear(d_model, d_ff), nn.GELU(), nn.Linear(d_ff, d_model), nn.Dropout(dropout))
+        super().__init__(
+            nn.Linear(d_model, d_ff), nn.GELU(), nn.Linear(d_ff, d_model), dropout_layer(dropout)
+        )
 
 
 class _EncoderLayer(nn.Module):
@@ -93,7 +100,7 @@ class _EncoderLayer(nn.Module):
         self.attn = MultiHeadAttention(cfg.d_model, cfg.n_heads)
         self.ln2 = nn.LayerNorm(cfg.d_model)
         self.ff = _FeedForward(cfg.d_model, cfg.d_ff, cfg.dropout)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = dropout_layer(cfg.dropout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, T, C) -> (B, T, C)
         h = self.ln1(x)
@@ -111,7 +118,7 @@ class _DecoderLayer(nn.Module):
         self.cross_attn = MultiHeadAttention(cfg.d_model, cfg.n_heads)
         self.ln3 = nn.LayerNorm(cfg.d_model)
         self.ff = _FeedForward(cfg.d_model, cfg.d_ff, cfg.dropout)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = dropout_layer(cfg.dropout)
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, *, causal: bool) -> torch.Tensor:
         # x (B, L, C), memory (B, T, C) -> (B, L, C)
@@ -167,7 +174,7 @@ class TrajectoryTransformer(nn.Module):
         self.embed = nn.Linear(n_features, c)
         n_pos = self.p0 + self.n_tokens * self.patch + 1
         self.register_buffer("pe", sinusoidal_encoding(n_pos, c), persistent=False)
-        self.drop = nn.Dropout(cfg.dropout)
+        self.drop = dropout_layer(cfg.dropout)
         self.encoder = nn.ModuleList([_EncoderLayer(cfg) for _ in range(cfg.n_encoder_layers)])
         self.enc_norm = nn.LayerNorm(c)
         self.decoder = nn.ModuleList([_DecoderLayer(cfg) for _ in range(cfg.n_decoder_layers)])
