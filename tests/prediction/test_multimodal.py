@@ -246,3 +246,18 @@ def test_another_output_grid_interpolates_the_mean_and_every_mode(fitted):
             coarse.modes[k, :, 1], np.interp(coarse.t_s, fine.t_s, fine.modes[k, :, 1]), atol=1e-9
         )
     assert coarse.p_merge is not None and np.all(np.diff(coarse.p_merge) >= 0)
+
+
+def test_margins_of_a_batch_equal_each_vehicles_margins(fitted):
+    pred, _ = fitted
+    tab = pred.margins
+    assert tab is not None
+    tau = np.linspace(0.05, 3.0, 17)
+    ps = [None, 0.0, 0.3, 1.0]
+    s_b, d_b = tab.margins_batch(tau, ps)
+    for i, p in enumerate(ps):
+        s_1, d_1 = tab.margins(tau, p)
+        np.testing.assert_allclose(s_b[i], s_1)
+        np.testing.assert_allclose(d_b[i], d_1)
+    with pytest.raises(ConfigError, match="fitted up to"):
+        tab.margins_batch(np.array([99.0]), [None])
