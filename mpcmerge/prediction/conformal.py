@@ -33,22 +33,14 @@ from typing import Any
 import numpy as np
 
 from mpcmerge.exceptions import ConfigError, ModelFormatError
-from mpcmerge.prediction.margins import STYLE_KEYS, MarginTable
+from mpcmerge.prediction.margins import STYLE_KEYS, MarginTable, _fill_forward, _quantile_by_step
 
 __all__ = ["ConformalMargins", "MergeCalibration", "box_scale", "merge_labels"]
 
 
 def box_scale(err: np.ndarray, mask: np.ndarray, floor: float = 0.05) -> np.ndarray:
     """Per-step median absolute error over valid rows, ``(K,)`` (at least ``floor``; forward-filled)."""
-    a = np.where(mask, np.abs(err), np.nan)
-    out = np.full(err.shape[1], np.nan)
-    has = mask.any(axis=0)
-    if has.any():
-        out[has] = np.nanmedian(a[:, has], axis=0)
-    for k in range(len(out)):
-        if np.isnan(out[k]):
-            out[k] = out[k - 1] if k else floor
-    return np.maximum(out, floor)
+    return np.maximum(_fill_forward(_quantile_by_step(err, mask, 0.5)), floor)
 
 
 def _conformal_quantile(scores: np.ndarray, alpha: float) -> float:
