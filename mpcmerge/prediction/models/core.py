@@ -10,6 +10,7 @@ training windows — and put the result on the caller's output grid with the mar
 from __future__ import annotations
 
 import abc
+import copy
 from collections.abc import Sequence
 from typing import Any
 
@@ -35,6 +36,7 @@ __all__ = [
     "position_rmse",
     "selection_score",
     "window_p",
+    "with_trained_window",
 ]
 
 
@@ -61,6 +63,27 @@ def checkpoint_head(kind: str, name: str, model_config: Any) -> dict[str, Any]:
         "name": name,
         "model_config": dataclasses.asdict(model_config),
     }
+
+
+def with_trained_window(pred: Any, window_s: float) -> Any:
+    """A copy of a learned predictor reading another of its trained input windows.
+
+    ``pred`` has ``window_config``, ``input_window_s``, ``window_steps`` and ``name``.
+
+    Raises
+    ------
+    ConfigError
+        If ``window_s`` is not one of ``pred.window_config.window_choices_s``.
+    """
+    if window_s not in pred.window_config.window_choices_s:
+        raise ConfigError(
+            f"{pred.name}: window {window_s} s is not one of the trained windows "
+            f"{list(pred.window_config.window_choices_s)}"
+        )
+    other = copy.copy(pred)  # shallow: the network and the tables are shared
+    other.input_window_s = float(window_s)
+    other.window_steps = pred.window_config.window_steps(window_s)
+    return other
 
 
 def window_p(windows: WindowSet) -> np.ndarray:

@@ -62,6 +62,7 @@ from mpcmerge.prediction.models.core import (
     position_rmse,
     selection_score,
     window_p,
+    with_trained_window,
 )
 from mpcmerge.prediction.models.fit import fit_interaction_model, thread_limit
 from mpcmerge.prediction.models.interaction import InteractionTransformer
@@ -155,15 +156,7 @@ class InteractionPredictor(WindowPredictor):
 
     def with_window(self, window_s: float) -> InteractionPredictor:
         """The same predictor reading another of its trained input windows."""
-        if window_s not in self.window_config.window_choices_s:
-            raise ConfigError(
-                f"{self.name}: window {window_s} s is not one of {list(self.window_config.window_choices_s)}"
-            )
-        other = type(self).__new__(type(self))
-        other.__dict__.update(self.__dict__)
-        other.input_window_s = float(window_s)
-        other.window_steps = self.window_config.window_steps(window_s)
-        return other
+        return with_trained_window(self, window_s)
 
     # -- the network on arrays ----------------------------------------------------------------
 

@@ -45,6 +45,7 @@ from mpcmerge.prediction.models.core import (
     position_rmse,
     selection_score,
     window_p,
+    with_trained_window,
 )
 from mpcmerge.prediction.models.fit import TrainResult, fit_model
 from mpcmerge.prediction.models.lstm import LSTMEncoderDecoder
@@ -309,16 +310,7 @@ class NeuralPredictor(WindowPredictor):
 
     def with_window(self, window_s: float) -> NeuralPredictor:
         """The same predictor reading another of its trained input windows."""
-        if window_s not in self.window_config.window_choices_s:
-            raise ConfigError(
-                f"{self.name}: window {window_s} s is not one of the trained windows "
-                f"{list(self.window_config.window_choices_s)}"
-            )
-        other = type(self).__new__(type(self))
-        other.__dict__.update(self.__dict__)
-        other.input_window_s = float(window_s)
-        other.window_steps = self.window_config.window_steps(window_s)
-        return other
+        return with_trained_window(self, window_s)
 
     def predict_normalised(
         self, states: np.ndarray, p_aggressive: np.ndarray | None, n_steps: int
