@@ -64,6 +64,18 @@ class MPCConfig:
     headway_buffer_m: float = 0.5
     """Extra distance on the headway row [m], so that solver tolerance never puts the planned gap
     just inside D_S (which the state logic would read as RTA)."""
+    yield_gap_m: float = 4.0
+    """Room left in front of the ADS for a slow vehicle it yields to (AIA) [m]. The headway row
+    toward a vehicle in AIA keeps ``D_s0 + buffer + ∂ v̂`` (``v̂`` its forecast speed) at least this
+    large: a driver who merges from a standstill or a crawl needs a gap it accepts in front of its
+    new follower, and ``D_s0 + buffer = 1.5 m`` is less than many accept (SUMO's lane changer wants
+    at least the follower's ``minGap``, 1.0–3.5 m in the data set's two populations): an ADS that
+    stopped 1.5 m behind a driver waiting at the end of the acceleration lane waited for it while it
+    waited for the ADS (docs/cosim.md, "The jam is a standoff"). A vehicle merging at
+    ``v̂ ≥ (yield_gap − D_s0 − buffer) / ∂`` (3.6 m/s by default) is unaffected, and so are the
+    vehicles in the ADS's lane. The MPC also enters AIA for a vehicle whose predicted gap at the
+    merge is below ``yield_gap − ∂ v̂`` (:func:`~mpcmerge.planning.scene.assess_scene`; the rule
+    planner keeps the paper's ``D_S``). 0: the plain ``D_s0 + buffer`` and ``D_S``."""
     escalate_slack_m: float = 0.5
     """When the plan at comfort braking (CRUISE, FOLLOW, AIA) violates the headway row by more than
     this anywhere on the horizon (its slack), or that solve fails, the step is solved again with
@@ -146,6 +158,10 @@ class MPCConfig:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise ConfigError(f"MPCConfig.{name} must be a positive finite number, got {value!r}")
+        if not isinstance(self.yield_gap_m, int | float) or not (
+            np.isfinite(self.yield_gap_m) and self.yield_gap_m >= 0
+        ):
+            raise ConfigError(f"MPCConfig.yield_gap_m must be a finite number >= 0, got {self.yield_gap_m!r}")
         if self.weights.w_e2 > 1e2:
             raise ConfigError(
                 f"MPCConfig.weights.w_e2={self.weights.w_e2} > 1e2 makes OSQP hit its iteration limit; "
@@ -176,6 +192,9 @@ class QPData:
     (:attr:`MPCConfig.rear_guard`)."""
     scene: Scene | None = None
     """The scene's decision (roles, each vehicle's state, the follower)."""
+    headway_room_m: np.ndarray | None = None
+    """Per step, the distance the headway row keeps beyond ``D_s0 + buffer`` for the vehicle whose
+    bound it is (:attr:`MPCConfig.yield_gap_m`; ``None``: none anywhere) [m]."""
 
 
 class MPCPlanner:
@@ -306,7 +325,9 @@ class MPCPlanner:
         cfg = self.config
         p = cfg.strategy
         lay = self.layout
-        scene = assess_scene(obs, predictions_by_id(obs, prediction), p, self._vehicle_states)
+        scene = assess_scene(
+            obs, predictions_by_id(obs, prediction), p, self._vehicle_states, yield_gap_m=cfg.yield_gap_m
+        )
         sit = scene.situation
         t_k = obs.t_s + self._t_rel
         ego = obs.ego
@@ -314,17 +335,21 @@ class MPCPlanner:
         origin = ego.s_m
         active_vehicles = scene.active  # leaders and mergers whose own state is not CRUISE
         # each one's predicted rear (relative), speed, margin and the steps its bound holds
-        rears, speeds, margins, actives = [], [], [], []
+        rears, speeds, margins, actives, room = [], [], [], [], []
+        standstill = p.d_s0_m + cfg.headway_buffer_m
         for sv in active_vehicles:
             s_hat, v_hat, margin = self._future(sv, t_k)
             half = 0.5 * (sv.vehicle.length_m + obs.ego_length_m)
             rears.append(s_hat - half - origin)
             speeds.append(v_hat)
-            margins.append(margin)
             if sv.situation.state is DrivingState.AIA:
                 actives.append(t_k >= sv.situation.t_merge_s - 1e-9)
+                # room for a slow merger (yield_gap_m), on the headway row only
+                room.append(np.maximum(cfg.yield_gap_m - standstill - p.ds_coef_s * v_hat, 0.0))
             else:
                 actives.append(np.ones_like(t_k, bool))
+                room.append(np.zeros_like(t_k))
+            margins.append(margin)
         # references: follow the vehicle whose target position is the lowest at each step (the
         # one that binds); cruise towards v_C when no vehicle calls for more than cruising
         if active_vehicles:
@@ -359,6 +384,7 @@ class MPCPlanner:
         lower[lay.rows_eps] = 0.0
         forced = emergency
         rear_limited = False
+        headway_room = None
         if active_vehicles:
             # the headway row's bound at step k: the lowest over the vehicles active at k (its
             # left-hand side s_k + ∂ v_k − ε_k is the same for all, so the minimum is exact);
@@ -367,9 +393,13 @@ class MPCPlanner:
             rear_a = rears[0] if one else np.stack(rears)
             margin_a = margins[0] if one else np.stack(margins)
             active_a = actives[0] if one else np.stack(actives)
-            bound = np.where(active_a, rear_a - p.d_s0_m - cfg.headway_buffer_m - margin_a, BIG)
+            room_a = room[0] if one else np.stack(room)
+            bound = np.where(active_a, rear_a - standstill - room_a - margin_a, BIG)
             active = active_a if one else active_a.any(axis=0)
             upper[lay.rows_headway] = bound if one else bound.min(axis=0)
+            if np.any(room_a > 0):
+                headway_room = room_a if one else room_a[bound.argmin(axis=0), np.arange(lay.n_steps)]
+                headway_room = np.where(active, headway_room, 0.0)
             if lay.with_ttc_row:
                 speed_a = speeds[0] if one else np.stack(speeds)
                 ttc_bound = np.where(active_a, rear_a + cfg.ttc_time_s * speed_a - margin_a, BIG)
@@ -425,6 +455,7 @@ class MPCPlanner:
             max_braking=rta,
             rear_limited=rear_limited,
             scene=scene,
+            headway_room_m=headway_room,
         )
 
     def _future(self, sv: SceneVehicle, t_k: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

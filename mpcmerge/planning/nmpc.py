@@ -325,13 +325,15 @@ class NMPCReference:
         """Predicted gaps and HDV speeds of the TTC constraint for the step of ``data``.
 
         The active steps are those of the QP's headway row; the gap is read back from its bound
-        (``ŝ − L − m = ub + D_s0 + buffer``), the HDV speed as :meth:`MPCPlanner.qp_data` forms it.
+        (``ŝ − L − m = ub + D_s0 + buffer + room``, :attr:`QPData.headway_room_m`), the HDV speed
+        as :meth:`MPCPlanner.qp_data` forms it.
         """
         cfg = self.config.mpc
         lay = self.layout
         ub = data.upper[lay.rows_headway]
         active = ub < _INF_BOUND
-        gap = np.where(active, ub + cfg.strategy.d_s0_m + cfg.headway_buffer_m, 0.0)
+        room = data.headway_room_m if data.headway_room_m is not None else 0.0
+        gap = np.where(active, ub + cfg.strategy.d_s0_m + cfg.headway_buffer_m + room, 0.0)
         # the speed of the vehicle that decided the state (a scene's critical vehicle; this
         # reference has one TTC row, so other vehicles enter through the headway bound only)
         critical = data.scene.critical if data.scene is not None else None

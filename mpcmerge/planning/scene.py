@@ -289,6 +289,8 @@ def assess_scene(
     predictions: Mapping[int, Prediction],
     params: StrategyParams,
     previous: Mapping[int, DrivingState],
+    *,
+    yield_gap_m: float = 0.0,
 ) -> Scene:
     """Roles, each relevant vehicle's state and the scene's state (module docstring).
 
@@ -302,6 +304,9 @@ def assess_scene(
         The four-state logic's distances and t_p.
     previous
         Each vehicle's state at the last step (AIA's hysteresis).
+    yield_gap_m
+        The gap a slow merger needs in front of the ADS (:func:`assess_entry`; 0: the paper's
+        ``D_S`` alone, as the rule planner).
     """
     ego = observation.ego
     relevant: list[tuple[int, SceneVehicle]] = []  # (position in others, vehicle)
@@ -335,7 +340,9 @@ def assess_scene(
         if index < 0:
             continue
         vid = vehicle.vehicle_id
-        sit = assess_entry(observation, vehicle, pred, index, params, previous.get(vid))
+        sit = assess_entry(
+            observation, vehicle, pred, index, params, previous.get(vid), yield_gap_m=yield_gap_m
+        )
         if sit.predicted_gap_at_merge_m > -(vehicle.length_m + observation.ego_length_m):
             roles[vid] = Role.MERGER  # not wholly behind the ADS when it enters
             relevant.append((pos, SceneVehicle(vehicle, Role.MERGER, sit, pred)))

@@ -175,11 +175,16 @@ def assess_entry(
     index: int,
     params: StrategyParams,
     previous: DrivingState | None,
+    *,
+    yield_gap_m: float = 0.0,
 ) -> Situation:
     """The decision for a vehicle outside the lane whose forecast enters it at step ``index``.
 
     ``index`` is :func:`merge_index` of the forecast (-1: it does not enter within t_p: CRUISE);
-    the rest as :func:`assess_vehicle`.
+    the rest as :func:`assess_vehicle`. With ``yield_gap_m`` (the MPC's
+    :attr:`~mpcmerge.planning.mpc.MPCConfig.yield_gap_m`) a merge is a conflict also when the
+    predicted gap is below ``yield_gap_m − ∂ v̂`` (``v̂`` the forecast speed at the merge): a slow
+    merger needs more room than ``D_S`` in front of the ADS; 0 (the rule planner): ``D_S`` alone.
     """
     inf = float("inf")
     v = obs.ego.v_mps
@@ -196,6 +201,8 @@ def assess_entry(
     # predicted distance grows beyond D_C (hysteresis: braking in advance raises the predicted
     # distance, and leaving at D_S would make the state chatter)
     threshold = params.d_c(v) if previous is DrivingState.AIA else params.d_s(v)
+    if yield_gap_m > 0:
+        threshold = max(threshold, yield_gap_m - params.ds_coef_s * float(prediction.v_mps[i]))
     conflict = behind < gap_at_merge < threshold  # an HDV merging wholly behind is no conflict
     state = DrivingState.AIA if conflict else DrivingState.CRUISE
     return Situation(state, gap, False, t_m, gap_at_merge)

@@ -233,12 +233,15 @@ def test_comfort_braking_escalates_when_it_cannot_keep_the_headway():
     # the decision is made before the solve: one solve, at the maximum-braking bounds
     assert planner.qp_data(obs, pred).emergency_braking
     # never escalating leaves the comfort problem: OSQP runs to its iteration budgets, and the
-    # last iterate (which passes the check: the headway row is soft) brakes far less
-    never = MPCPlanner(MPCConfig(escalate_slack_m=float("inf"))).plan(obs, pred)
+    # last iterate (which passes the check: the headway row is soft) brakes far less (without
+    # yield_gap_m, whose larger gap changes how many iterations that takes)
+    never = MPCPlanner(MPCConfig(escalate_slack_m=float("inf"), yield_gap_m=0.0)).plan(obs, pred)
     assert not never.braking_escalated and never.status is PlanStatus.INACCURATE
     assert never.iterations == 2 * MPCConfig().max_iter
     assert res.accel_mps2 < never.accel_mps2 - 0.5
     # an iterate at the budget that fails the check, refined within too small a budget: the fallback
     with pytest.warns(SolverFallbackWarning, match="maximum iterations"):
-        failed = MPCPlanner(MPCConfig(escalate_slack_m=float("inf"), refine_max_iter=50)).plan(obs, pred)
+        failed = MPCPlanner(
+            MPCConfig(escalate_slack_m=float("inf"), refine_max_iter=50, yield_gap_m=0.0)
+        ).plan(obs, pred)
     assert failed.status is PlanStatus.FALLBACK and failed.accel_mps2 == pytest.approx(-1.5)

@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mpcmerge.exceptions import ConfigError
-from mpcmerge.planning.base import DrivingState, Observation, SurroundingVehicle, VehicleState
+from mpcmerge.planning.base import DrivingState, Observation, PlanStatus, SurroundingVehicle, VehicleState
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.qp import BIG
@@ -26,7 +26,7 @@ from mpcmerge.prediction.base import Prediction
 from tests.planning.golden.make_one_vehicle import OUT as GOLDEN
 from tests.planning.golden.make_one_vehicle import replay
 from tests.planning.golden.make_qp_digest import OUT as QP_DIGEST
-from tests.planning.golden.make_qp_digest import digest, qp_vectors
+from tests.planning.golden.make_qp_digest import digest, qp_vectors, step_inputs
 from tests.planning.golden.make_qp_digest import sequences as qp_sequences
 
 L = 4.6
@@ -75,9 +75,10 @@ def _sequences():
 def test_one_vehicle_scenes_give_the_stored_qp_data():
     """Every step of the 10 sequences: the QP (q, l, u) equals that of the planners of c63de1f.
 
-    ``tests/planning/golden/make_qp_digest.py``; a direct computation, so it holds on any CPU."""
+    ``tests/planning/golden/make_qp_digest.py``; a direct computation, so it holds on any CPU.
+    Those planners had no ``yield_gap_m`` (it changes the steps with a slow merger: below)."""
     z = np.load(QP_DIGEST)
-    planner = MPCPlanner()
+    planner = MPCPlanner(MPCConfig(yield_gap_m=0.0))
     n_steps = 0
     for k, seq in enumerate(qp_sequences()):
         proj, norm = digest(qp_vectors(planner, seq))
@@ -86,6 +87,28 @@ def test_one_vehicle_scenes_give_the_stored_qp_data():
         assert np.max(np.abs(proj - z[f"s{k}_proj"]) / scale) <= 1e-9, k
         n_steps += len(norm)
     assert n_steps == 1200
+
+
+def test_the_yield_gap_changes_only_the_steps_with_a_slow_merger():
+    """The default MPCPlanner (yield_gap_m = 4 m) on the stored steps: where it keeps no extra
+    room its QP data are those without the yield gap; 32 of the 1200 steps keep some."""
+    default, plain = MPCPlanner(), MPCPlanner(MPCConfig(yield_gap_m=0.0))
+    n_room = 0
+    for seq in qp_sequences():
+        for i in range(len(seq["t"])):
+            default.reset()
+            plain.reset()
+            inputs = step_inputs(seq, i)
+            a, b = default.qp_data(*inputs), plain.qp_data(*inputs)
+            if a.headway_room_m is None:
+                assert a.situation.state == b.situation.state
+                np.testing.assert_array_equal(a.upper, b.upper)
+                np.testing.assert_array_equal(a.q, b.q)
+            else:
+                n_room += 1
+                assert a.situation.state is DrivingState.AIA
+                assert np.all(a.upper <= b.upper)
+    assert n_room == 32
 
 
 def test_one_vehicle_scenes_give_the_stored_commands():
@@ -487,3 +510,44 @@ def test_a_likely_merge_counts_before_the_mean_trajectory_enters():
     assert two.roles[7] is Role.MERGER and two.roles[8] is Role.OTHER
     with pytest.raises(ConfigError, match="merge_probability_threshold"):
         StrategyParams(merge_probability_threshold=1.5)
+
+
+def test_a_slow_merger_gets_the_yield_gap_and_a_fast_one_the_plain_bound():
+    """MPCConfig.yield_gap_m: toward a slow merger the ADS keeps D_s0 + buffer + ∂ v̂ ≥ yield_gap_m."""
+    planner = MPCPlanner()
+    plain = MPCPlanner(MPCConfig(yield_gap_m=0.0))
+    cfg = planner.config
+    lay = planner.layout
+    # a driver waiting at the end of the acceleration lane, forecast to enter at 0.8 s, 3.8 m
+    # ahead of the ADS's front then: inside the yield gap (4 m), outside D_S (2.4 m at 2 m/s)
+    waiting = car(2, 10.0, 0.0, d=-1.6, in_lane=False)
+    fc = {2: line(0.0, 10.0, 0.0, -1.6, 2.0)}
+    obs = scene_obs(waiting, v_ego=2.0)
+    data, ref = planner.qp_data(obs, fc), plain.qp_data(obs, fc)
+    assert data.situation.state is DrivingState.AIA
+    assert ref.situation.state is DrivingState.CRUISE and ref.headway_room_m is None
+    head = data.upper[lay.rows_headway]
+    on = head < BIG
+    assert on.any() and not on[0]
+    np.testing.assert_allclose(head[on], 10.0 - HALF - cfg.yield_gap_m, atol=1e-9)
+    np.testing.assert_allclose(
+        data.headway_room_m[on], cfg.yield_gap_m - P.d_s0_m - cfg.headway_buffer_m, atol=1e-12
+    )
+    # the plan stops with the yield gap left in front of the ADS; the rule planner's logic does not yield
+    res = planner.plan(obs, fc)
+    assert res.status is PlanStatus.OK and res.state is DrivingState.AIA
+    assert res.planned_s_m[-1] <= 10.0 - HALF - cfg.yield_gap_m + 0.05
+    assert RuleBasedPlanner().plan(obs, fc).state is DrivingState.CRUISE
+    # a vehicle merging at speed, and a stopped leader in the lane, keep the plain bound
+    fast = car(2, 12.0, 12.0, d=-1.6, in_lane=False)
+    fc_fast = {2: line(0.0, 12.0, 12.0, -1.6, 2.0)}
+    np.testing.assert_array_equal(
+        planner.qp_data(scene_obs(fast), fc_fast).upper, plain.qp_data(scene_obs(fast), fc_fast).upper
+    )
+    leader = car(1, 12.0, 0.0)
+    np.testing.assert_array_equal(
+        planner.qp_data(scene_obs(leader, v_ego=2.0), None).upper,
+        plain.qp_data(scene_obs(leader, v_ego=2.0), None).upper,
+    )
+    with pytest.raises(ConfigError, match="yield_gap_m"):
+        MPCConfig(yield_gap_m=float("nan"))
