@@ -94,6 +94,90 @@ class Prediction:
                 raise ConfigError(f"Prediction.p_merge must have shape {h} with values in [0, 1]")
             object.__setattr__(self, "p_merge", pm)
 
+    @classmethod
+    def batch(
+        cls,
+        t_s: np.ndarray,
+        paths: np.ndarray,
+        s_margin_m: np.ndarray,
+        d_margin_m: np.ndarray,
+        *,
+        predictor: str,
+        p_aggressive: list[float | None],
+        quantile: float | None = None,
+        modes: np.ndarray | None = None,
+        mode_probs: np.ndarray | None = None,
+        p_merge: np.ndarray | None = None,
+    ) -> list[Prediction]:
+        """The forecasts of ``N`` vehicles on one grid, checked together.
+
+        The arrays are stacked over vehicles: ``t_s`` ``(N, H)``, ``paths`` ``(N, H, 3)`` (the
+        means' ``s, d, v``), margins ``(N, H)``, ``modes`` ``(N, K, H, 3)``, ``mode_probs``
+        ``(N, K)``, ``p_merge`` ``(N, H)``. The same checks as one ``Prediction`` each, made once on
+        the stacks (a batched predictor builds its forecasts every control step); if one fails, the
+        forecast that fails it is built alone to raise its error.
+        """
+        n = len(paths)
+        arrays = [np.asarray(a, dtype=float) for a in (t_s, paths, s_margin_m, d_margin_m)]
+        optional = [None if a is None else np.asarray(a, dtype=float) for a in (modes, mode_probs, p_merge)]
+        shape = arrays[0].shape
+        if (
+            len(p_aggressive) != n
+            or arrays[0].ndim != 2
+            or arrays[1].shape != (*shape, 3)
+            or arrays[2].shape != shape
+            or arrays[3].shape != shape
+        ):
+            raise ConfigError(
+                f"Prediction.batch: t_s {shape}, paths {arrays[1].shape}, margins {arrays[2].shape} "
+                f"and {arrays[3].shape}, {len(p_aggressive)} style probabilities: expected (N, H), "
+                "(N, H, 3), (N, H), (N, H) and N"
+            )
+        ok = (
+            all(np.isfinite(a).all() for a in arrays)
+            and (shape[1] < 2 or bool((np.diff(arrays[0], axis=1) > 0).all()))
+            and bool((arrays[2] >= 0).all() and (arrays[3] >= 0).all())
+        )
+        m, pr, pm = optional
+        if ok and (m is not None or pr is not None):
+            ok = (
+                m is not None
+                and pr is not None
+                and m.ndim == 4
+                and m.shape[0] == n
+                and m.shape[2:] == (shape[1], 3)
+                and pr.shape == m.shape[:2]
+                and bool(np.isfinite(m).all() and np.isfinite(pr).all())
+                and bool((np.abs(pr.sum(axis=1) - 1) <= 1e-6).all())
+            )
+        if ok and pm is not None:
+            ok = pm.shape == shape and bool(np.isfinite(pm).all() and (pm >= 0).all() and (pm <= 1).all())
+
+        def one(i: int, checked: bool) -> Prediction:
+            values: dict[str, object] = {
+                "t_s": arrays[0][i],
+                "s_m": arrays[1][i, :, 0],
+                "d_m": arrays[1][i, :, 1],
+                "v_mps": arrays[1][i, :, 2],
+                "s_margin_m": arrays[2][i],
+                "d_margin_m": arrays[3][i],
+                "predictor": predictor,
+                "p_aggressive": p_aggressive[i],
+                "quantile": quantile,
+                "extra": {},
+                "modes": None if m is None or m.ndim < 1 else m[i],
+                "mode_probs": None if pr is None or pr.ndim < 1 else pr[i],
+                "p_merge": None if pm is None or pm.ndim < 1 else pm[i],
+            }
+            if not checked:
+                return cls(**values)  # type: ignore[arg-type]
+            obj = cls.__new__(cls)
+            for key, value in values.items():
+                object.__setattr__(obj, key, value)
+            return obj
+
+        return [one(i, ok) for i in range(n)]
+
     @property
     def horizon_s(self) -> float:
         """Time from the first to the last predicted step [s] (0 for one step)."""

@@ -30,7 +30,7 @@ the features mean the same in both.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +44,7 @@ __all__ = [
     "SceneContext",
     "SiteGeometry",
     "context_features",
+    "context_features_batch",
     "empty_context_features",
     "window_contexts",
 ]
@@ -169,12 +170,15 @@ class SceneContext:
         return cls(z, z, z, z, target_length_m)
 
 
-def _neighbour(gaps: np.ndarray, dv: np.ndarray, sel: np.ndarray, out: np.ndarray, col: int) -> None:
-    if not sel.any():
-        out[col : col + 3] = (0.0, SEARCH_RANGE_M, 0.0)
-        return
-    j = int(np.argmin(np.where(sel, gaps, np.inf)))
-    out[col : col + 3] = (1.0, min(max(gaps[j], _MIN_GAP_M), SEARCH_RANGE_M), dv[j])
+def _neighbours(gaps: np.ndarray, dv: np.ndarray, sel: np.ndarray, out: np.ndarray, col: int) -> None:
+    """``present, gap, dv`` of the nearest selected vehicle of each row (``(N, M)`` arrays)."""
+    g = np.where(sel, gaps, np.inf)
+    j = np.argmin(g, axis=1)
+    rows = np.arange(len(g))
+    present = sel[rows, j]
+    out[:, col] = present
+    out[:, col + 1] = np.where(present, np.clip(gaps[rows, j], _MIN_GAP_M, SEARCH_RANGE_M), SEARCH_RANGE_M)
+    out[:, col + 2] = np.where(present, dv[rows, j], 0.0)
 
 
 def context_features(
@@ -184,21 +188,57 @@ def context_features(
 
     Non-finite neighbours (e.g. a vehicle not on the road at this time) are ignored.
     """
-    out = np.empty(len(CONTEXT_FEATURES))
-    end = site.accel_end_s_m
-    out[0] = float(np.clip(end - s_m, -100.0, 500.0)) if np.isfinite(end) else 0.0
-    ds = scene.s_m - s_m
-    ok = np.isfinite(ds) & np.isfinite(scene.d_m) & np.isfinite(scene.v_mps) & (np.abs(ds) <= SEARCH_RANGE_M)
-    half = 0.5 * (scene.length_m + scene.target_length_m)
-    dv = scene.v_mps - v_mps
-    ahead_gap = ds - half
-    behind_gap = -ds - half
-    in_target = ok & (scene.d_m >= site.right_d_m) & (scene.d_m < site.right_d_m + site.lane_width_m)
-    ahead = ds > 0
-    _neighbour(ahead_gap, dv, in_target & ahead, out, 1)
-    _neighbour(behind_gap, dv, in_target & ~ahead, out, 4)
-    own = ok & (np.abs(scene.d_m - d_m) < 0.5 * site.lane_width_m) & ahead
-    _neighbour(ahead_gap, dv, own, out, 7)
+    return context_features_batch(np.array([[s_m, d_m, v_mps]], dtype=float), [scene], site)[0]
+
+
+def context_features_batch(
+    states: np.ndarray, scenes: Sequence[SceneContext | None], site: SiteGeometry
+) -> np.ndarray:
+    """:func:`context_features` of ``N`` vehicles at once, shape ``(N, 10)``.
+
+    Parameters
+    ----------
+    states
+        ``(N, 3)`` or more columns: ``s_m, d_m, v_mps`` of each predicted vehicle.
+    scenes
+        Its :class:`SceneContext` each (``None``: nobody around).
+    site
+        The site geometry.
+    """
+    x = np.asarray(states, dtype=float)
+    n = len(scenes)
+    if x.ndim != 2 or x.shape[0] != n or x.shape[1] < 3:
+        raise ConfigError(f"context_features_batch: states must have shape ({n}, >=3), got {x.shape}")
+    out = empty_context_features(x[:, 0], site)
+    sizes = [0 if sc is None else len(sc.s_m) for sc in scenes]
+    m = max(sizes, default=0)
+    if m == 0:
+        return out
+    # the scenes side by side, padded with NaN (ignored as non-finite neighbours)
+    cols = np.full((4, n, m), np.nan)
+    target_len = np.full(n, 4.5)
+    for i, sc in enumerate(scenes):
+        if sc is not None and sizes[i]:
+            k = sizes[i]
+            cols[0, i, :k] = sc.s_m
+            cols[1, i, :k] = sc.d_m
+            cols[2, i, :k] = sc.v_mps
+            cols[3, i, :k] = sc.length_m
+            target_len[i] = sc.target_length_m
+    s0, d0, v0 = x[:, 0:1], x[:, 1:2], x[:, 2:3]
+    ds = cols[0] - s0
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(ds) & np.isfinite(cols[1]) & np.isfinite(cols[2]) & (np.abs(ds) <= SEARCH_RANGE_M)
+        half = 0.5 * (cols[3] + target_len[:, None])
+        dv = cols[2] - v0
+        ahead_gap = ds - half
+        behind_gap = -ds - half
+        in_target = ok & (cols[1] >= site.right_d_m) & (cols[1] < site.right_d_m + site.lane_width_m)
+        ahead = ds > 0
+        own = ok & (np.abs(cols[1] - d0) < 0.5 * site.lane_width_m) & ahead
+    _neighbours(ahead_gap, dv, in_target & ahead, out, 1)
+    _neighbours(behind_gap, dv, in_target & ~ahead, out, 4)
+    _neighbours(ahead_gap, dv, own, out, 7)
     return out
 
 
@@ -254,16 +294,21 @@ def window_contexts(
     anchor_frame = np.rint(np.asarray(t_anchor_s, dtype=float) / dt).astype(np.int64)
     lo = np.searchsorted(frame_sorted, anchor_frame, side="left")
     hi = np.searchsorted(frame_sorted, anchor_frame, side="right")
-    for i in range(len(vehicle_id)):
-        a, b = lo[i], hi[i]
-        keep = vid_sorted[a:b] != vehicle_id[i]
-        scene = SceneContext(
-            cols["s_m"][a:b][keep],
-            cols["d_m"][a:b][keep],
-            cols["vs_mps"][a:b][keep],
-            cols["length_m"][a:b][keep],
-            float(own_len.get(int(vehicle_id[i]), 4.5)),
-        )
-        s0, d0, vs0, _ = anchor_states[i]
-        out[i] = context_features(float(s0), float(d0), float(vs0), scene, site)
+    chunk = 2048
+    for c0 in range(0, len(vehicle_id), chunk):
+        scenes = []
+        for i in range(c0, min(c0 + chunk, len(vehicle_id))):
+            a, b = lo[i], hi[i]
+            keep = vid_sorted[a:b] != vehicle_id[i]
+            scenes.append(
+                SceneContext(
+                    cols["s_m"][a:b][keep],
+                    cols["d_m"][a:b][keep],
+                    cols["vs_mps"][a:b][keep],
+                    cols["length_m"][a:b][keep],
+                    float(own_len.get(int(vehicle_id[i]), 4.5)),
+                )
+            )
+        rows = slice(c0, c0 + len(scenes))
+        out[rows] = context_features_batch(np.asarray(anchor_states, float)[rows, :3], scenes, site)
     return out

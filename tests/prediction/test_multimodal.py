@@ -17,6 +17,7 @@ from mpcmerge.prediction.context import (  # noqa: E402
     SceneContext,
     SiteGeometry,
     context_features,
+    context_features_batch,
     window_contexts,
 )
 from mpcmerge.prediction.models.multimodal import CONTEXT_KEY, InteractionPredictor  # noqa: E402
@@ -49,6 +50,57 @@ def test_context_finds_the_target_lane_leader_and_follower_and_the_queue_ahead()
     assert _feat("tf_dv_mps", f) == pytest.approx(2.0)
     assert _feat("ol_present", f) == 1 and _feat("ol_gap_m", f) == pytest.approx(5.0)
     assert _feat("ol_dv_mps", f) == pytest.approx(-7.0)
+
+
+def _one_vehicle_reference(s0, d0, v0, scene, site):
+    """context_features written out for one vehicle, one neighbour role at a time."""
+    out = np.zeros(len(CONTEXT_FEATURES))
+    out[0] = np.clip(site.accel_end_s_m - s0, -100.0, 500.0)
+    ds = scene.s_m - s0
+    ok = np.isfinite(ds) & np.isfinite(scene.d_m) & np.isfinite(scene.v_mps) & (np.abs(ds) <= SEARCH_RANGE_M)
+    half = 0.5 * (scene.length_m + scene.target_length_m)
+    lane = ok & (scene.d_m >= site.right_d_m) & (scene.d_m < site.right_d_m + site.lane_width_m)
+    own = ok & (np.abs(scene.d_m - d0) < 0.5 * site.lane_width_m) & (ds > 0)
+    for col, sel, gaps in (
+        (1, lane & (ds > 0), ds - half),
+        (4, lane & (ds <= 0), -ds - half),
+        (7, own, ds - half),
+    ):
+        if not sel.any():
+            out[col : col + 3] = (0.0, SEARCH_RANGE_M, 0.0)
+        else:
+            j = int(np.argmin(np.where(sel, gaps, np.inf)))
+            out[col : col + 3] = (1.0, min(max(gaps[j], -10.0), SEARCH_RANGE_M), scene.v_mps[j] - v0)
+    return out
+
+
+def test_the_batched_context_is_the_one_vehicle_context_of_each():
+    rng = np.random.default_rng(3)
+    states, scenes = [], []
+    for i in range(40):
+        n = int(rng.integers(0, 30))
+        s = rng.uniform(300.0, 800.0, n)
+        s[rng.random(n) < 0.1] = np.nan  # not on the road
+        scenes.append(
+            None
+            if i % 7 == 3
+            else SceneContext(
+                s,
+                rng.uniform(-3.0, 6.0, n),
+                rng.uniform(0.0, 25.0, n),
+                rng.uniform(4.0, 12.0, n),
+                float(rng.uniform(4.0, 6.0)),
+            )
+        )
+        states.append((rng.uniform(400.0, 700.0), rng.uniform(-2.5, 2.0), rng.uniform(0.0, 20.0)))
+    x = np.array(states)
+    got = context_features_batch(x, scenes, SITE)
+    for i, sc in enumerate(scenes):
+        ref = _one_vehicle_reference(*x[i], sc if sc is not None else SceneContext.empty(), SITE)
+        np.testing.assert_array_equal(got[i], ref)
+        np.testing.assert_array_equal(context_features(*x[i], sc or SceneContext.empty(), SITE), ref)
+    with pytest.raises(ConfigError, match="shape"):
+        context_features_batch(x[:3], scenes, SITE)
 
 
 def test_an_empty_road_has_no_neighbours_and_far_gaps():
@@ -232,6 +284,57 @@ def test_prediction_checks_modes_and_merge_probability():
         Prediction(**base, modes=np.zeros((2, 2, 3)), mode_probs=np.array([0.5, 0.6]))
     with pytest.raises(ConfigError, match="p_merge"):
         Prediction(**base, p_merge=np.array([0.1, 1.2]))
+
+
+def test_a_batch_of_predictions_is_checked_as_each_one():
+    rng = np.random.default_rng(0)
+    n, h, k = 4, 5, 3
+    t = 10.0 + 0.1 * np.arange(1, h + 1) + np.arange(n)[:, None]
+    paths = rng.normal(size=(n, h, 3))
+    margins = rng.uniform(0, 2, size=(n, h))
+    modes = rng.normal(size=(n, k, h, 3))
+    probs = rng.dirichlet(np.ones(k), size=n)
+    pm = np.sort(rng.uniform(size=(n, h)), axis=1)
+    kw = {"predictor": "x", "p_aggressive": [0.1, None, 0.5, 0.9], "quantile": 0.95}
+    got = Prediction.batch(t, paths, margins, 2 * margins, modes=modes, mode_probs=probs, p_merge=pm, **kw)
+    for i, p in enumerate(got):
+        one = Prediction(
+            t[i],
+            *paths[i].T,
+            margins[i],
+            2 * margins[i],
+            "x",
+            kw["p_aggressive"][i],
+            0.95,
+            modes=modes[i],
+            mode_probs=probs[i],
+            p_merge=pm[i],
+        )
+        for name in (
+            "t_s",
+            "s_m",
+            "d_m",
+            "v_mps",
+            "s_margin_m",
+            "d_margin_m",
+            "modes",
+            "mode_probs",
+            "p_merge",
+        ):
+            np.testing.assert_array_equal(getattr(p, name), getattr(one, name))
+        assert (p.predictor, p.p_aggressive, p.quantile, p.extra) == ("x", kw["p_aggressive"][i], 0.95, {})
+    plain = Prediction.batch(t, paths, margins, margins, predictor="x", p_aggressive=[None] * n)
+    assert plain[0].modes is None and plain[0].p_merge is None
+    bad = paths.copy()
+    bad[2, 1, 1] = np.nan
+    with pytest.raises(ConfigError, match="d_m holds non-finite"):
+        Prediction.batch(t, bad, margins, margins, predictor="x", p_aggressive=[None] * n)
+    with pytest.raises(ConfigError, match="summing to 1"):
+        Prediction.batch(t, paths, margins, margins, modes=modes, mode_probs=2 * probs, **kw)
+    with pytest.raises(ConfigError, match=r"p_merge"):
+        Prediction.batch(t, paths, margins, margins, modes=modes, mode_probs=probs, p_merge=pm + 1, **kw)
+    with pytest.raises(ConfigError, match="expected"):
+        Prediction.batch(t, paths[:, :, :2], margins, margins, predictor="x", p_aggressive=[None] * n)
 
 
 def test_another_output_grid_interpolates_the_mean_and_every_mode(fitted):

@@ -44,7 +44,7 @@ from mpcmerge.prediction.context import (
     CONTEXT_FEATURES,
     SceneContext,
     SiteGeometry,
-    context_features,
+    context_features_batch,
     empty_context_features,
 )
 from mpcmerge.prediction.features import (
@@ -318,11 +318,7 @@ class InteractionPredictor(WindowPredictor):
         n_steps = int(np.ceil(tau[-1] / self.step_s - 1e-6))
         offsets = self.input_step_s * np.arange(-(self.window_steps - 1), 1)
         states = np.stack([resample_states(t, x, t[-1] + offsets) for t, x in arrays])
-        ctx = empty_context_features(states[:, -1, 0], self.site)
-        for i, scene in enumerate(scenes):
-            if scene is not None:
-                s0, d0, vs0, _ = states[i, -1]
-                ctx[i] = context_features(float(s0), float(d0), float(vs0), scene, self.site)
+        ctx = context_features_batch(states[:, -1, :3], scenes, self.site)
         p_used = [p if p is not None else self.default_p_aggressive for p in ps]
         p_arr = np.array([0.5 if p is None else p for p in p_used], dtype=float) if self.uses_style else None
         out = self.forecast_windows(states, p_arr, ctx, n_steps)
@@ -348,25 +344,19 @@ class InteractionPredictor(WindowPredictor):
             s_margin, d_margin = self.margins.margins_batch(tau, ps)
         else:
             s_margin = d_margin = np.zeros((n, len(tau)))
-        preds = []
-        for i in range(n):
-            preds.append(
-                Prediction(
-                    t_s=float(arrays[i][0][-1]) + tau,
-                    s_m=on_tau[i, 0, :, 0],
-                    d_m=on_tau[i, 0, :, 1],
-                    v_mps=on_tau[i, 0, :, 2],
-                    s_margin_m=s_margin[i],
-                    d_margin_m=d_margin[i],
-                    predictor=self.name,
-                    p_aggressive=p_used[i] if self.uses_style else ps[i],
-                    quantile=self.margin_quantile if self.margins is not None else None,
-                    modes=on_tau[i, 1:],
-                    mode_probs=probs[i],
-                    p_merge=pm[i],
-                )
-            )
-        return preds
+        t0 = np.array([float(a[0][-1]) for a in arrays])
+        return Prediction.batch(
+            t0[:, None] + tau,
+            on_tau[:, 0],
+            s_margin,
+            d_margin,
+            predictor=self.name,
+            p_aggressive=[p_used[i] if self.uses_style else ps[i] for i in range(n)],
+            quantile=self.margin_quantile if self.margins is not None else None,
+            modes=on_tau[:, 1:],
+            mode_probs=probs,
+            p_merge=pm,
+        )
 
     # -- fitting ------------------------------------------------------------------------------
 
