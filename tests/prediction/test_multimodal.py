@@ -22,6 +22,7 @@ from mpcmerge.prediction.context import (  # noqa: E402
 )
 from mpcmerge.prediction.models.multimodal import CONTEXT_KEY, InteractionPredictor  # noqa: E402
 from mpcmerge.prediction.models.neural import load_predictor  # noqa: E402
+from mpcmerge.prediction.windows import resample_states  # noqa: E402
 from tests.prediction import TINY_WINDOWS, synthetic_tracks  # noqa: E402
 
 SITE = SiteGeometry(right_d_m=0.0, lane_width_m=3.5, accel_end_s_m=700.0)
@@ -242,6 +243,28 @@ def test_forecast_carries_mean_modes_margins_and_merge_probability(fitted):
     # the protocol's one-vehicle form (no scene) is the empty road
     single = pred.predict_arrays(t, x, 3.0, dt_s=0.1, p_aggressive=0.2)
     np.testing.assert_allclose(single.s_m, empty.s_m)
+
+
+def test_a_vehicle_left_of_the_lane_gets_the_modes_share_not_the_merge_head(fitted):
+    """The merge head learnt vehicles right of the lane; one in the next lane left has crossed the
+    right boundary already (the head says ~1). Its p_merge is the modes' share in the lane."""
+    pred, tracks = fitted
+    site = pred.site
+    t, x = _history(tracks, 1, 38.0)
+    left = x.copy()
+    left[:, 1] = site.right_d_m + 1.5 * site.lane_width_m  # the centre of the lane to the left
+    in_lane = left - [0.0, site.lane_width_m, 0.0, 0.0]
+    ramp, lane, other = pred.predict_arrays_batch([(t, x), (t, in_lane), (t, left)], 3.0)
+    assert ramp.p_merge is not None and lane.p_merge is not None and other.p_merge is not None
+    assert np.all(lane.p_merge == 1.0)  # in the lane now
+    d = other.modes[:, :, 1]
+    inside = (d >= site.right_d_m) & (d < site.right_d_m + site.lane_width_m)
+    share = (other.mode_probs[:, None] * np.maximum.accumulate(inside, axis=1)).sum(axis=0)
+    np.testing.assert_allclose(other.p_merge, share, atol=1e-12)
+    offsets = pred.input_step_s * np.arange(-(pred.window_steps - 1), 1)
+    window = resample_states(t, left, t[-1] + offsets)[None]
+    head = pred.forecast_windows(window, np.array([0.5]), None, 30)["p_merge"]
+    assert head.shape[1] == len(pred.merge_tau_s)  # what the head says instead (not used)
 
 
 def test_checkpoint_round_trip_and_corruption(fitted, tmp_path):

@@ -10,7 +10,10 @@ returns a :class:`~mpcmerge.prediction.base.Prediction` with
   ``PipelineConfig.margin_quantile``; :class:`~mpcmerge.prediction.conformal.ConformalMargins`,
   fitted on calibration vehicles),
 * the calibrated probability of having entered the target lane by each time (``p_merge``;
-  :class:`~mpcmerge.prediction.conformal.MergeCalibration`).
+  :class:`~mpcmerge.prediction.conformal.MergeCalibration`). The merge head is trained and
+  calibrated on vehicles right of the target lane (the acceleration lane); a vehicle in the lane
+  has ``p_merge = 1``, and one left of it (the next lane over) gets the modes' probability share
+  whose path is in the lane by each time, not the head's output.
 
 Without a scene (``context=None``, or :meth:`predict` of the protocol) it sees an empty road
 around the vehicle: give it the scene wherever there is one (every closed loop of
@@ -340,6 +343,16 @@ class InteractionPredictor(WindowPredictor):
         pm = np.concatenate([inside_now[:, None].astype(float), out["p_merge"]], axis=1) @ w_m.T
         pm = np.where(inside_now[:, None], 1.0, np.maximum.accumulate(np.clip(pm, 0.0, 1.0), axis=1))
         probs = out["probs"] / out["probs"].sum(axis=1, keepdims=True)
+        left_now = d_now >= self.site.right_d_m + self.site.lane_width_m
+        if left_now.any():
+            # the merge head learnt (and was calibrated on) vehicles right of the target lane:
+            # "entered" is its centre crossing the right boundary, which a vehicle in the lane to
+            # the left has done already (the head says 1 for it). For such a vehicle the
+            # probability is the modes' share whose path is in the lane by each step.
+            d_modes = on_tau[left_now, 1:, :, 1]  # (n_left, K, len(tau))
+            lane = (d_modes >= self.site.right_d_m) & (d_modes < self.site.right_d_m + self.site.lane_width_m)
+            entered = np.maximum.accumulate(lane, axis=2)
+            pm[left_now] = np.clip((probs[left_now, :, None] * entered).sum(axis=1), 0.0, 1.0)
         if self.margins is not None:
             s_margin, d_margin = self.margins.margins_batch(tau, ps)
         else:
