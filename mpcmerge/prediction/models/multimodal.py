@@ -338,20 +338,20 @@ class InteractionPredictor(WindowPredictor):
             full = np.concatenate([anchor, paths], axis=2).transpose(0, 1, 3, 2)  # (N, 1 + K, 3, n + 1)
             on_tau = (full @ _interp_matrix(tau, grid).T).transpose(0, 1, 3, 2)  # (N, 1 + K, len(tau), 3)
         d_now = states[:, -1, 1]
-        inside_now = (d_now >= self.site.right_d_m) & (d_now < self.site.right_d_m + self.site.lane_width_m)
+        right, left = self.site.right_d_m, self.site.right_d_m + self.site.lane_width_m  # the lane's edges
+        inside_now = (d_now >= right) & (d_now < left)
         w_m = _interp_matrix(tau, np.r_[0.0, self.merge_tau_s])
         pm = np.concatenate([inside_now[:, None].astype(float), out["p_merge"]], axis=1) @ w_m.T
         pm = np.where(inside_now[:, None], 1.0, np.maximum.accumulate(np.clip(pm, 0.0, 1.0), axis=1))
         probs = out["probs"] / out["probs"].sum(axis=1, keepdims=True)
-        left_now = d_now >= self.site.right_d_m + self.site.lane_width_m
+        left_now = d_now >= left
         if left_now.any():
             # the merge head learnt (and was calibrated on) vehicles right of the target lane:
             # "entered" is its centre crossing the right boundary, which a vehicle in the lane to
             # the left has done already (the head says 1 for it). For such a vehicle the
             # probability is the modes' share whose path is in the lane by each step.
             d_modes = on_tau[left_now, 1:, :, 1]  # (n_left, K, len(tau))
-            lane = (d_modes >= self.site.right_d_m) & (d_modes < self.site.right_d_m + self.site.lane_width_m)
-            entered = np.maximum.accumulate(lane, axis=2)
+            entered = np.maximum.accumulate((d_modes >= right) & (d_modes < left), axis=2)
             pm[left_now] = np.clip((probs[left_now, :, None] * entered).sum(axis=1), 0.0, 1.0)
         if self.margins is not None:
             s_margin, d_margin = self.margins.margins_batch(tau, ps)
