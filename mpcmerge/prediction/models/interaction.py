@@ -20,7 +20,6 @@ context features are standardised with the training windows' statistics.
 from __future__ import annotations
 
 import math
-from typing import cast
 
 import torch
 import torch.nn.functional as F  # noqa: N812 - the usual alias
@@ -127,19 +126,9 @@ class InteractionTransformer(nn.Module):
         for layer in self.encoder:
             h = layer(h)
         memory = self.enc_norm(h)
-        q = self.queries + self.pe[self.dec_pos]  # (Q, C)
-        if self.training:
-            q = self.drop(q.expand(b, -1, -1))
-            for layer in self.decoder:
-                q = layer(q, memory, causal=False)
-        else:
-            # the first layer's self-attention sees only the learned queries: the same for every
-            # vehicle, so it runs once and is broadcast (no dropout at inference)
-            first = cast(_DecoderLayer, self.decoder[0])
-            q = first.attend_self(q.unsqueeze(0), causal=False).expand(b, -1, -1)
-            q = first.attend_memory(q, memory)
-            for layer in self.decoder[1:]:
-                q = layer(q, memory, causal=False)
+        q = self.drop((self.queries + self.pe[self.dec_pos]).expand(b, -1, -1))
+        for layer in self.decoder:
+            q = layer(q, memory, causal=False)
         out = self.head(self.dec_norm(q))  # (B, Q, (1 + K) * patch * 4)
         out = out.view(b, self.n_tokens, 1 + self.n_modes, self.patch, 4).permute(0, 2, 1, 3, 4)
         out = out.reshape(b, 1 + self.n_modes, self.n_tokens * self.patch, 4)[:, :, : self.horizon_steps]

@@ -122,16 +122,8 @@ class _DecoderLayer(nn.Module):
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, *, causal: bool) -> torch.Tensor:
         # x (B, L, C), memory (B, T, C) -> (B, L, C)
-        return self.attend_memory(self.attend_self(x, causal=causal), memory)
-
-    def attend_self(self, x: torch.Tensor, *, causal: bool) -> torch.Tensor:
-        """The self-attention sub-layer (with its residual)."""
         h = self.ln1(x)
-        out: torch.Tensor = x + self.drop(self.self_attn(h, h, causal=causal))
-        return out
-
-    def attend_memory(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        """The cross-attention and feed-forward sub-layers (with their residuals)."""
+        x = x + self.drop(self.self_attn(h, h, causal=causal))
         x = x + self.drop(self.cross_attn(self.ln2(x), memory))
         out: torch.Tensor = x + self.ff(self.ln3(x))
         return out
