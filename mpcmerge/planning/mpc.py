@@ -76,6 +76,30 @@ class MPCConfig:
     vehicles in the ADS's lane. The MPC also enters AIA for a vehicle whose predicted gap at the
     merge is below ``yield_gap − ∂ v̂`` (:func:`~mpcmerge.planning.scene.assess_scene`; the rule
     planner keeps the paper's ``D_S``). 0: the plain ``D_s0 + buffer`` and ``D_S``."""
+    go_first: bool = True
+    """A merge the ADS cannot yield to is left to the merger: no AIA for a vehicle whose predicted
+    merge the ADS could not get behind even braking at ``a_d`` from now, when accelerating would
+    put the vehicle wholly behind it by then (:func:`~mpcmerge.planning.situation.can_yield`).
+    Without it an ADS that came to a stop beside a driver stopped half-way through its lane change
+    stood until SUMO removed it, the driver waiting for the place the ADS occupied (docs/cosim.md).
+    ``False``: the paper's AIA decision (as the rule planner)."""
+    aia_cruise_cap: bool = True
+    """In AIA the references follow the predicted merger, capped at CRUISE's (speed to v_C): the
+    follow references alone, toward a merger far ahead or standing at the end of the acceleration
+    lane, made the ADS speed up to 18 m/s (v_C 13.72) toward the vehicle it was yielding to, and
+    meet it faster when it pulled out (event 0 of seed 42, docs/planning.md). FOLLOW keeps the
+    paper's follow law. ``False``: the follow references alone."""
+    conflict_probability: float | None = 0.1
+    """AIA for a vehicle outside the lane whose forecast carries a merge probability when the
+    probability that it enters while the ADS, keeping its speed, would be within ``D_S`` of it
+    (``D_C`` in AIA) plus the distance to come down to its speed at the comfort deceleration
+    reaches this, summed over the entry times within t_p
+    (:func:`~mpcmerge.planning.situation.conflict_entry`; ``p_merge`` is the entry time's
+    distribution function). It replaces the first step with ``p_merge ≥ p*``
+    (``StrategyParams.merge_probability_threshold``), which looks at when the vehicle may enter but
+    not at where the ADS will be then: a driver waiting at the end of the acceleration lane whose
+    merge probability rises slowly reached p* while the ADS was still far, and pulled out when it
+    was close (docs/planning.md). ``None``: the p* rule, as the rule planner."""
     escalate_slack_m: float = 0.5
     """When the plan at comfort braking (CRUISE, FOLLOW, AIA) violates the headway row by more than
     this anywhere on the horizon (its slack), or that solve fails, the step is solved again with
@@ -158,6 +182,12 @@ class MPCConfig:
             value = getattr(self, name)
             if not np.isfinite(value) or value <= 0:
                 raise ConfigError(f"MPCConfig.{name} must be a positive finite number, got {value!r}")
+        if self.conflict_probability is not None and not (
+            isinstance(self.conflict_probability, int | float) and 0 < self.conflict_probability <= 1
+        ):
+            raise ConfigError(
+                f"MPCConfig.conflict_probability must be in (0, 1] or None, got {self.conflict_probability!r}"
+            )
         if not isinstance(self.yield_gap_m, int | float) or not (
             np.isfinite(self.yield_gap_m) and self.yield_gap_m >= 0
         ):
@@ -326,7 +356,13 @@ class MPCPlanner:
         p = cfg.strategy
         lay = self.layout
         scene = assess_scene(
-            obs, predictions_by_id(obs, prediction), p, self._vehicle_states, yield_gap_m=cfg.yield_gap_m
+            obs,
+            predictions_by_id(obs, prediction),
+            p,
+            self._vehicle_states,
+            yield_gap_m=cfg.yield_gap_m,
+            go_first=cfg.go_first,
+            conflict_probability=cfg.conflict_probability,
         )
         sit = scene.situation
         t_k = obs.t_s + self._t_rel
@@ -353,21 +389,25 @@ class MPCPlanner:
         # references: follow the vehicle whose target position is the lowest at each step (the
         # one that binds); cruise towards v_C when no vehicle calls for more than cruising
         if active_vehicles:
+            aia = [sv.situation.state is DrivingState.AIA for sv in active_vehicles]
             if len(rears) == 1:  # the arithmetic of the one-vehicle planner, exactly
                 y_ref = rears[0] - p.d_f0_m
                 v_ref = np.clip(speeds[0], 0.0, p.v_max_mps)
+                capped = np.full(lay.n_steps, aia[0])
             else:
                 targets = np.stack(rears) - p.d_f0_m  # (n_vehicles, N)
                 binding = np.argmin(targets, axis=0)
                 cols = np.arange(lay.n_steps)
                 y_ref = targets[binding, cols]
                 v_ref = np.clip(np.stack(speeds)[binding, cols], 0.0, p.v_max_mps)
+                capped = np.asarray(aia)[binding]
+            if cfg.aia_cruise_cap and capped.any():
+                # yielding never means speeding up: no reference beyond cruising's
+                y_c, v_c = self._cruise_references(ego.v_mps)
+                y_ref = np.where(capped, np.minimum(y_ref, y_c), y_ref)
+                v_ref = np.where(capped, np.minimum(v_ref, v_c), v_ref)
         else:
-            tc = cfg.cruise_time_constant_s
-            decay = np.exp(-self._t_rel / tc)
-            v_ref = p.v_cruise_mps + (ego.v_mps - p.v_cruise_mps) * decay
-            s_ref = p.v_cruise_mps * self._t_rel + (ego.v_mps - p.v_cruise_mps) * tc * (1 - decay)
-            y_ref = s_ref + cfg.weights.tau_s * v_ref
+            y_ref, v_ref = self._cruise_references(ego.v_mps)
         q = cost_vector(lay, cfg.weights, v_ref, y_ref)
         lower = np.full(lay.n_con, -BIG)
         upper = np.full(lay.n_con, BIG)
@@ -457,6 +497,16 @@ class MPCPlanner:
             scene=scene,
             headway_room_m=headway_room,
         )
+
+    def _cruise_references(self, v0_mps: float) -> tuple[np.ndarray, np.ndarray]:
+        """CRUISE's references ``(y_ref, v_ref)`` over the horizon: from ``v0_mps`` to v_C, first order."""
+        cfg = self.config
+        p = cfg.strategy
+        tc = cfg.cruise_time_constant_s
+        decay = np.exp(-self._t_rel / tc)
+        v_ref = p.v_cruise_mps + (v0_mps - p.v_cruise_mps) * decay
+        s_ref = p.v_cruise_mps * self._t_rel + (v0_mps - p.v_cruise_mps) * tc * (1 - decay)
+        return s_ref + cfg.weights.tau_s * v_ref, v_ref
 
     def _future(self, sv: SceneVehicle, t_k: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A vehicle's predicted station, speed and station margin on the QP's steps.

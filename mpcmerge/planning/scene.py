@@ -250,6 +250,8 @@ def _entry_steps(
     observation: Observation,
     outside: list[tuple[int, SurroundingVehicle, Prediction]],
     params: StrategyParams,
+    *,
+    p_star: float | None,
 ) -> list[int]:
     """For each vehicle outside the lane, the first forecast step within t_p in the lane (-1: none).
 
@@ -258,7 +260,6 @@ def _entry_steps(
     vehicle.
     """
     right, left = observation.lane_boundary_d_m, observation.lane_left_boundary_d_m
-    p_star = params.merge_probability_threshold
     if len(outside) == 1:
         pred = outside[0][2]
         return [merge_index(pred, right, observation.t_s, params.prediction_horizon_s, left, p_star)]
@@ -291,6 +292,8 @@ def assess_scene(
     previous: Mapping[int, DrivingState],
     *,
     yield_gap_m: float = 0.0,
+    go_first: bool = False,
+    conflict_probability: float | None = None,
 ) -> Scene:
     """Roles, each relevant vehicle's state and the scene's state (module docstring).
 
@@ -307,6 +310,13 @@ def assess_scene(
     yield_gap_m
         The gap a slow merger needs in front of the ADS (:func:`assess_entry`; 0: the paper's
         ``D_S`` alone, as the rule planner).
+    go_first
+        Leave a merge the ADS cannot yield to to the merger (:func:`assess_entry`; ``False``: the
+        paper's logic, as the rule planner).
+    conflict_probability
+        AIA when the probability of an entry while the ADS would be too close reaches this
+        (:func:`~mpcmerge.planning.situation.conflict_entry`), in place of the first step with
+        ``p_merge ≥ p*`` (``None``: that rule, as the rule planner).
     """
     ego = observation.ego
     relevant: list[tuple[int, SceneVehicle]] = []  # (position in others, vehicle)
@@ -336,13 +346,27 @@ def assess_scene(
             roles[vid] = Role.OTHER  # until its forecast says otherwise
             outside.append((pos, vehicle, pred))
     n_leaders = len(relevant)
-    for (pos, vehicle, pred), index in zip(outside, _entry_steps(observation, outside, params), strict=True):
-        if index < 0:
+    mass = conflict_probability is not None
+    entries = _entry_steps(
+        observation, outside, params, p_star=None if mass else params.merge_probability_threshold
+    )
+    for (pos, vehicle, pred), index in zip(outside, entries, strict=True):
+        if index < 0 and not (mass and pred.p_merge is not None):
             continue
         vid = vehicle.vehicle_id
         sit = assess_entry(
-            observation, vehicle, pred, index, params, previous.get(vid), yield_gap_m=yield_gap_m
+            observation,
+            vehicle,
+            pred,
+            index,
+            params,
+            previous.get(vid),
+            yield_gap_m=yield_gap_m,
+            go_first=go_first,
+            conflict_probability=conflict_probability,
         )
+        if sit.t_merge_s == float("inf"):
+            continue  # neither its mean nor its merge probability enters within t_p
         if sit.predicted_gap_at_merge_m > -(vehicle.length_m + observation.ego_length_m):
             roles[vid] = Role.MERGER  # not wholly behind the ADS when it enters
             relevant.append((pos, SceneVehicle(vehicle, Role.MERGER, sit, pred)))

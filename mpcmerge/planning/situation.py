@@ -15,6 +15,8 @@ __all__ = [
     "assess",
     "assess_entry",
     "assess_vehicle",
+    "can_yield",
+    "conflict_entry",
     "gap_m",
     "merge_index",
     "predicted_merge_time",
@@ -177,6 +179,8 @@ def assess_entry(
     previous: DrivingState | None,
     *,
     yield_gap_m: float = 0.0,
+    go_first: bool = False,
+    conflict_probability: float | None = None,
 ) -> Situation:
     """The decision for a vehicle outside the lane whose forecast enters it at step ``index``.
 
@@ -185,24 +189,137 @@ def assess_entry(
     :attr:`~mpcmerge.planning.mpc.MPCConfig.yield_gap_m`) a merge is a conflict also when the
     predicted gap is below ``yield_gap_m − ∂ v̂`` (``v̂`` the forecast speed at the merge): a slow
     merger needs more room than ``D_S`` in front of the ADS; 0 (the rule planner): ``D_S`` alone.
+
+    With ``go_first`` (the MPC's :attr:`~mpcmerge.planning.mpc.MPCConfig.go_first`) a conflict the
+    ADS cannot yield to is left to the merger: when even braking at ``a_d`` from now the ADS's
+    front would not be behind the vehicle's rear at the predicted merge (:func:`can_yield`), and
+    accelerating at ``a_max`` up to ``max(v, v_C)`` would put the vehicle wholly behind it by then,
+    the state is CRUISE (the ADS goes first; the merger enters behind it). Yielding then only
+    blocks both: a merger stopped beside a standing ADS waits for room the ADS cannot give
+    (docs/cosim.md, "What holds the teleported ADSs").
+
+    With ``conflict_probability`` (the MPC's
+    :attr:`~mpcmerge.planning.mpc.MPCConfig.conflict_probability`) and a forecast carrying
+    ``p_merge``, a merge is a conflict also when the probability that the vehicle enters while the
+    ADS would be too close reaches it (:func:`conflict_entry`), whether or not the mean enters; the
+    merge then counts from the first such step (the earlier of the two when the mean's entry is a
+    conflict too). ``index`` is then best the mean's own entry (no ``p*``).
     """
     inf = float("inf")
     v = obs.ego.v_mps
     gap = gap_m(hdv.state.s_m, obs.ego.s_m, hdv.length_m, obs.ego_length_m)
-    if index < 0:
-        return Situation(DrivingState.CRUISE, gap, False, inf, inf)
     behind = -(hdv.length_m + obs.ego_length_m)
-    i = index
+    # enter AIA when the merge would be inside D_S; once in AIA, stay until the merge unless the
+    # predicted distance grows beyond D_C (hysteresis: braking in advance raises the predicted
+    # distance, and leaving at D_S would make the state chatter)
+    base = params.d_c(v) if previous is DrivingState.AIA else params.d_s(v)
+    candidates: list[int] = []
+    if index >= 0:
+        threshold = base
+        if yield_gap_m > 0:
+            threshold = max(threshold, yield_gap_m - params.ds_coef_s * float(prediction.v_mps[index]))
+        gap_i = gap_m(
+            float(prediction.s_m[index]),
+            obs.ego.s_m + v * (float(prediction.t_s[index]) - obs.t_s),
+            hdv.length_m,
+            obs.ego_length_m,
+        )
+        if behind < gap_i < threshold:  # an HDV merging wholly behind is no conflict
+            candidates.append(index)
+    if conflict_probability is not None and prediction.p_merge is not None:
+        k = conflict_entry(obs, hdv, prediction, params, base, yield_gap_m, conflict_probability)
+        if k >= 0:
+            candidates.append(k)
+    if not candidates:
+        if index < 0:
+            return Situation(DrivingState.CRUISE, gap, False, inf, inf)
+        t_m = float(prediction.t_s[index])
+        s_ego_m = obs.ego.s_m + v * (t_m - obs.t_s)
+        gap_at_merge = gap_m(float(prediction.s_m[index]), s_ego_m, hdv.length_m, obs.ego_length_m)
+        return Situation(DrivingState.CRUISE, gap, False, t_m, gap_at_merge)
+    i = min(candidates)
     t_m = float(prediction.t_s[i])
     s_hdv_m = float(prediction.s_m[i])  # the forecast at its own step t_m
     s_ego_m = obs.ego.s_m + v * (t_m - obs.t_s)
     gap_at_merge = gap_m(s_hdv_m, s_ego_m, hdv.length_m, obs.ego_length_m)
-    # enter AIA when the merge would be inside D_S; once in AIA, stay until the merge unless the
-    # predicted distance grows beyond D_C (hysteresis: braking in advance raises the predicted
-    # distance, and leaving at D_S would make the state chatter)
-    threshold = params.d_c(v) if previous is DrivingState.AIA else params.d_s(v)
-    if yield_gap_m > 0:
-        threshold = max(threshold, yield_gap_m - params.ds_coef_s * float(prediction.v_mps[i]))
-    conflict = behind < gap_at_merge < threshold  # an HDV merging wholly behind is no conflict
+    conflict = True
+    if go_first and not can_yield(obs, hdv, s_hdv_m, t_m, params):
+        conflict = False  # the ADS goes first (docstring)
     state = DrivingState.AIA if conflict else DrivingState.CRUISE
     return Situation(state, gap, False, t_m, gap_at_merge)
+
+
+def conflict_entry(
+    obs: Observation,
+    hdv: SurroundingVehicle,
+    prediction: Prediction,
+    params: StrategyParams,
+    threshold_m: float,
+    yield_gap_m: float,
+    probability: float,
+) -> int:
+    """First forecast step of a probable conflicting entry (-1: none), from the merge probability.
+
+    ``p_merge`` is the distribution function of the entry time: ``p_merge[k] − p_merge[k−1]`` is
+    the probability that the vehicle enters at step ``k``. An entry at ``k`` is a conflict when
+    the forecast gap at ``k`` with the ADS keeping its speed lies between wholly behind and
+    ``threshold_m`` (``D_S``, or ``D_C`` in AIA; with ``yield_gap_m`` at least
+    ``yield_gap_m − ∂ v̂_k``) plus the distance the ADS needs to come down to the vehicle's forecast
+    speed at the comfort deceleration, ``max(v² − v̂_k², 0) / (2 a_comfort)``: ``D_S`` alone lets a
+    driver pulling out from a standstill 11 m ahead of an ADS at 14 m/s count as no conflict,
+    though the ADS then needs 16 m to stop even at ``a_d``. When the probability of a conflicting
+    entry within t_p, summed over the steps, reaches ``probability``, the result is the first
+    conflicting step with some of it.
+    """
+    pm = prediction.p_merge
+    assert pm is not None
+    t = prediction.t_s
+    n = int(np.searchsorted(t, obs.t_s + params.prediction_horizon_s + 1e-9, side="right"))
+    if n == 0:
+        return -1
+    v = obs.ego.v_mps
+    s_ego = obs.ego.s_m + v * (t[:n] - obs.t_s)
+    gaps = prediction.s_m[:n] - s_ego - 0.5 * (hdv.length_m + obs.ego_length_m)
+    v_hat = prediction.v_mps[:n]
+    thr = np.full(n, threshold_m)
+    if yield_gap_m > 0:
+        thr = np.maximum(thr, yield_gap_m - params.ds_coef_s * v_hat)
+    # a slower vehicle entering needs the ADS to shed the speed difference behind it as well
+    thr = thr + np.maximum(v * v - v_hat * v_hat, 0.0) / (2.0 * params.a_comfort_mps2)
+    conflict = (gaps > -(hdv.length_m + obs.ego_length_m)) & (gaps < thr)
+    mass = np.diff(pm[:n], prepend=0.0)
+    at = conflict & (mass > 0)
+    if not at.any() or float(mass[at].sum()) < probability:
+        return -1
+    return int(at.argmax())
+
+
+def _travel_m(v0: float, accel: float, v_end: float, dt: float) -> float:
+    """Distance in ``dt`` from speed ``v0`` at constant ``accel`` until speed ``v_end``, then at ``v_end``."""
+    if dt <= 0:
+        return 0.0
+    if accel == 0 or (accel > 0 and v0 >= v_end) or (accel < 0 and v0 <= v_end):
+        return v0 * dt
+    t_reach = (v_end - v0) / accel
+    if t_reach >= dt:
+        return v0 * dt + 0.5 * accel * dt * dt
+    return 0.5 * (v0 + v_end) * t_reach + v_end * (dt - t_reach)
+
+
+def can_yield(
+    obs: Observation, hdv: SurroundingVehicle, s_hdv_m: float, t_m: float, params: StrategyParams
+) -> bool:
+    """Whether the ADS can yield to a vehicle predicted at ``s_hdv_m`` when it enters the lane at ``t_m``.
+
+    ``True`` when braking at ``a_d`` from now (down to a stop) puts the ADS's front behind the
+    vehicle's rear at ``t_m``, or when going first is impossible too: accelerating at ``a_max`` up
+    to ``max(v, v_C)`` does not put the vehicle wholly behind the ADS by then (then yielding, as
+    far as it goes, is still the better of the two). :func:`assess_entry` with ``go_first``.
+    """
+    v = obs.ego.v_mps
+    dt = t_m - obs.t_s
+    s_brake = obs.ego.s_m + _travel_m(v, -params.a_d_mps2, 0.0, dt)
+    if gap_m(s_hdv_m, s_brake, hdv.length_m, obs.ego_length_m) > 0:
+        return True
+    s_go = obs.ego.s_m + _travel_m(v, params.a_max_mps2, max(v, params.v_cruise_mps), dt)
+    return gap_m(s_hdv_m, s_go, hdv.length_m, obs.ego_length_m) > -(hdv.length_m + obs.ego_length_m)

@@ -76,9 +76,10 @@ def test_one_vehicle_scenes_give_the_stored_qp_data():
     """Every step of the 10 sequences: the QP (q, l, u) equals that of the planners of c63de1f.
 
     ``tests/planning/golden/make_qp_digest.py``; a direct computation, so it holds on any CPU.
-    Those planners had no ``yield_gap_m`` (it changes the steps with a slow merger: below)."""
+    Those planners had no ``yield_gap_m`` (it changes the steps with a slow merger: below) and no
+    ``aia_cruise_cap`` (it changes AIA steps whose follow references lie beyond cruising's)."""
     z = np.load(QP_DIGEST)
-    planner = MPCPlanner(MPCConfig(yield_gap_m=0.0))
+    planner = MPCPlanner(MPCConfig(yield_gap_m=0.0, aia_cruise_cap=False))
     n_steps = 0
     for k, seq in enumerate(qp_sequences()):
         proj, norm = digest(qp_vectors(planner, seq))
@@ -92,7 +93,8 @@ def test_one_vehicle_scenes_give_the_stored_qp_data():
 def test_the_yield_gap_changes_only_the_steps_with_a_slow_merger():
     """The default MPCPlanner (yield_gap_m = 4 m) on the stored steps: where it keeps no extra
     room its QP data are those without the yield gap; 32 of the 1200 steps keep some."""
-    default, plain = MPCPlanner(), MPCPlanner(MPCConfig(yield_gap_m=0.0))
+    default = MPCPlanner(MPCConfig(aia_cruise_cap=False))
+    plain = MPCPlanner(MPCConfig(yield_gap_m=0.0, aia_cruise_cap=False))
     n_room = 0
     for seq in qp_sequences():
         for i in range(len(seq["t"])):
@@ -129,7 +131,7 @@ def test_one_vehicle_scenes_give_the_stored_commands():
     states = set()
     deltas = []
     for _, seq in seqs:
-        out = replay(seq, MPCConfig(shift_warm_start=False))
+        out = replay(seq, MPCConfig(shift_warm_start=False, aia_cruise_cap=False))
         deltas.append(np.abs(out["mpc_a"] - seq["mpc_a"]))
         assert np.max(np.abs(out["rule_a"] - seq["rule_a"])) <= 1e-9
         assert (out["mpc_state"] == seq["mpc_state"]).all()
@@ -551,3 +553,89 @@ def test_a_slow_merger_gets_the_yield_gap_and_a_fast_one_the_plain_bound():
     )
     with pytest.raises(ConfigError, match="yield_gap_m"):
         MPCConfig(yield_gap_m=float("nan"))
+
+
+def test_a_merger_the_ads_cannot_get_behind_goes_behind_it():
+    """MPCConfig.go_first: the standoff of docs/cosim.md. A driver stopped half-way through its lane
+    change beside a standing ADS (its rear 7.9 m behind the ADS's front), forecast to stay there and
+    enter the lane in 5 s: the ADS cannot get behind it, so it goes first instead of waiting."""
+    beside = car(2, -3.3, 0.0, d=-0.7, in_lane=False)
+    fc = {2: line(0.0, -3.3, 0.0, -0.7, 0.2)}
+    obs = scene_obs(beside, v_ego=0.0)
+    paper = MPCPlanner(MPCConfig(go_first=False)).plan(obs, fc)
+    assert paper.state is DrivingState.AIA and paper.accel_mps2 <= 1e-6  # waits for room it cannot give
+    res = MPCPlanner().plan(obs, fc)
+    assert res.state is DrivingState.CRUISE and res.accel_mps2 > 0.1
+    # the same driver ahead of the ADS's front, or an ADS fast enough to brake behind it: AIA as before
+    ahead = car(2, 6.0, 0.0, d=-0.7, in_lane=False)
+    assert MPCPlanner().plan(scene_obs(ahead, v_ego=0.0), {2: line(0.0, 6.0, 0.0, -0.7, 0.2)}).state is (
+        DrivingState.AIA
+    )
+    moving = car(2, 20.0, 8.0, d=-0.7, in_lane=False)
+    assert MPCPlanner().plan(scene_obs(moving, v_ego=12.0), {2: line(0.0, 20.0, 8.0, -0.7, 0.2)}).state is (
+        DrivingState.AIA
+    )
+
+
+def test_can_yield_compares_braking_and_going_first():
+    """can_yield: True when braking at a_d puts the ADS behind the merger's rear at the merge, or
+    when even accelerating cannot put the merger wholly behind it; False only in between."""
+    from mpcmerge.planning.situation import can_yield
+
+    obs = scene_obs(v_ego=0.0)
+    hdv = car(2, 0.0, 0.0, d=-0.7, in_lane=False)
+    assert not can_yield(obs, hdv, -3.3, 5.0, P)  # beside: 5 s at 2 m/s² takes the ADS 25 m on
+    assert can_yield(obs, hdv, 6.0, 5.0, P)  # its rear ahead of the standing ADS's front
+    assert can_yield(obs, hdv, -3.3, 0.5, P)  # in 0.5 s the ADS cannot get past it either way
+    fast = scene_obs(v_ego=14.0)
+    assert can_yield(fast, hdv, 20.0, 1.0, P)  # braking from 14 m/s for 1 s: 11 m on, behind its rear
+    assert not can_yield(fast, hdv, 4.0, 3.0, P)  # 3 s: no braking gets behind it, going first does
+
+
+def test_the_conflict_probability_weighs_where_the_ads_is_when_the_vehicle_may_enter():
+    """MPCConfig.conflict_probability: p_merge as the entry time's distribution. A driver waiting at
+    the end of the acceleration lane, 70 m ahead of the ADS (14 m/s): its mean forecast stays out,
+    its merge probability rises by 0.04 per second. p* = 0.3 is reached at 7.5 s, when the ADS
+    would be past it: the p* rule sees no conflict. An entry is a conflict while the gap is below
+    D_S + 14² / (2 a_comfort) = 43.5 m and the ADS not past it (1.6 to 5.3 s): probability about
+    0.15, AIA at 0.1, not at 0.2."""
+    mean = line(0.0, 70.0, 0.0, -1.75, 0.0)
+    with_p = replace(mean, p_merge=np.minimum(0.04 * mean.t_s, 1.0))
+    waiting = car(7, 70.0, 0.0, d=-1.75, in_lane=False)
+    obs = scene_obs(waiting)
+    assert assess_scene(obs, {7: with_p}, P, {}).roles[7] is Role.OTHER  # the p* rule
+    low = assess_scene(obs, {7: with_p}, P, {}, conflict_probability=0.1)
+    assert low.roles[7] is Role.MERGER and low.state is DrivingState.AIA
+    t_in = low.critical.situation.t_merge_s
+    window = P.d_s(14.0) + 14.0**2 / (2 * P.a_comfort_mps2)
+    gap_in = 70.0 - 14.0 * t_in - HALF
+    assert window - 14.0 * 0.1 <= gap_in < window  # the first step of the conflict window
+    assert assess_scene(obs, {7: with_p}, P, {}, conflict_probability=0.2).roles[7] is Role.OTHER
+    # in the planner: with the default (0.1) and a faster-rising probability the plan stops
+    # behind the waiting driver; the p* rule cruises past it
+    fast = replace(mean, p_merge=np.minimum(0.1 * mean.t_s, 1.0))
+    res = MPCPlanner().plan(obs, {7: fast})
+    assert res.state is DrivingState.AIA and res.planned_s_m[-1] <= 70.0 - HALF - P.d_s0_m
+    paper = MPCPlanner(MPCConfig(conflict_probability=None)).plan(obs, {7: fast})
+    assert paper.state is DrivingState.CRUISE and paper.planned_s_m[-1] > 70.0
+    # all of the probability before the ADS arrives (entering far ahead of it): no conflict
+    early = replace(mean, p_merge=np.minimum(mean.t_s, 1.0))  # all of it within 1 s
+    assert assess_scene(obs, {7: early}, P, {}, conflict_probability=0.1).roles[7] is Role.OTHER
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ConfigError, match="conflict_probability"):
+            MPCConfig(conflict_probability=bad)
+
+
+def test_yielding_never_speeds_the_ads_up():
+    """MPCConfig.aia_cruise_cap: in AIA for a driver standing at the end of the acceleration lane
+    100 m ahead, the follow references alone pull the ADS (14 m/s) toward it faster than v_C; capped
+    at cruising's, the plan never exceeds its own speed and slows down."""
+    standing = car(7, 100.0, 0.0, d=-1.75, in_lane=False)
+    fc = replace(line(0.0, 100.0, 0.0, -1.75, 0.0), p_merge=None)
+    fc = replace(fc, p_merge=np.minimum(0.05 * fc.t_s, 1.0))
+    obs = scene_obs(standing, v_ego=14.0)
+    capped = MPCPlanner().plan(obs, {7: fc})
+    free = MPCPlanner(MPCConfig(aia_cruise_cap=False)).plan(obs, {7: fc})
+    assert capped.state is DrivingState.AIA and free.state is DrivingState.AIA
+    assert np.max(free.planned_v_mps) > P.v_cruise_mps + 1.0
+    assert np.max(capped.planned_v_mps) <= 14.0 + 0.05 and capped.accel_mps2 <= free.accel_mps2
