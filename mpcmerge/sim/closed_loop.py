@@ -92,10 +92,18 @@ class Scenario:
     t_a_s: float = float("nan")
     """The HDV's recorded point A (start of its lateral manoeuvre), where online style estimation
     starts [s] (NaN: unknown, no style estimate)."""
+    lane_left_d_m: float = float("inf")
+    """The left boundary of the ADS's lane (``inf``: everything left of the merge boundary is the
+    ADS's lane, as before 2026-12-18; an HDV that went on into the next lane then counted as in
+    the ADS's lane, and overtaking it there as a collision)."""
 
 
 def make_scenario(
-    event: MergeEvent, hdv_track: pd.DataFrame, config: ScenarioConfig | None = None
+    event: MergeEvent,
+    hdv_track: pd.DataFrame,
+    config: ScenarioConfig | None = None,
+    *,
+    lane_left_d_m: float = float("inf"),
 ) -> Scenario:
     """Place an ADS behind a recorded merge (see :class:`ScenarioConfig`).
 
@@ -107,6 +115,9 @@ def make_scenario(
         The HDV's full canonical track (all its rows), increasing time.
     config
         Placement and timing.
+    lane_left_d_m
+        The left boundary of the ADS's lane, the event's target lane
+        (:func:`~mpcmerge.sim.traffic.lane_left_boundary_d_m`; ``inf``: none).
     """
     cfg = config or ScenarioConfig()
     f = event.features
@@ -129,6 +140,7 @@ def make_scenario(
         ego0=VehicleState(s_m=s0, v_mps=cfg.v0_mps, a_mps2=0.0),
         config=cfg,
         t_a_s=float(f.get("t_A_s", float("nan"))),
+        lane_left_d_m=float(lane_left_d_m),
     )
 
 
@@ -402,7 +414,12 @@ def run_episode(
     times = scenario.t0_s + dt * np.arange(n)
     if traffic is None:
         traffic = hdv_traffic(
-            scenario.hdv, scenario.hdv_length_m, scenario.boundary_d_m, times, scenario.t_a_s
+            scenario.hdv,
+            scenario.hdv_length_m,
+            scenario.boundary_d_m,
+            times,
+            scenario.t_a_s,
+            left_d_m=scenario.lane_left_d_m,
         )
     if traffic.s_m.shape[1] != n:
         raise ConfigError(

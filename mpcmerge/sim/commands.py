@@ -52,6 +52,7 @@ def _spec(args: argparse.Namespace, **kw: Any) -> Any:
         traffic=args.traffic,
         sensor_range_m=args.sensor_range,
         rear_guard=not args.no_rear_guard,
+        bounded_lane=not args.unbounded_lane,
         workers=args.workers,
         n_boot=args.n_boot,
         seed=args.seed,
@@ -175,6 +176,12 @@ def add_commands(groups: Any) -> None:
             action="store_true",
             help="MPC: brake as hard as RTA allows even with a follower close behind (default: comfort "
             "braking when it keeps clear of the vehicles ahead)",
+        )
+        p.add_argument(
+            "--unbounded-lane",
+            action="store_true",
+            help="two-body replay: everything left of the merge boundary is the ADS's lane, as before "
+            "2026-12-18 (default: the target lane, so an HDV that goes on into the next lane leaves it)",
         )
         add_model_arguments(p)
         p.add_argument("--workers", type=int, default=2, help="processes (default 2; 1 = sequential)")

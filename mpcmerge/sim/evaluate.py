@@ -41,6 +41,8 @@ from mpcmerge.sim.traffic import (
     TrafficIndex,
     context_traffic,
     hdv_traffic,
+    lane_left_boundary_d_m,
+    mainline_lane_centres,
     recorded_traffic,
 )
 from mpcmerge.style.classifier import StyleClassifier
@@ -133,6 +135,9 @@ class EpisodeTask:
     rear_guard: bool = True
     """The MPC's :attr:`~mpcmerge.planning.mpc.MPCConfig.rear_guard` (comfort braking for a close
     follower when it keeps clear of the vehicles ahead)."""
+    lane_left_d_m: float = math.inf
+    """The two-body replay's left boundary of the ADS's lane, the event's target lane
+    (:func:`build_tasks`; ``inf``: everything left of the merge boundary)."""
 
     def __post_init__(self) -> None:
         dt = self.prediction_interval_s
@@ -163,7 +168,9 @@ def _cached_style(path: str) -> StyleClassifier:
 
 def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     """Run one episode; return its tidy metrics row (and the episode if ``keep_series``)."""
-    scenario = make_scenario(task.event, task.hdv_track, task.scenario_config)
+    scenario = make_scenario(
+        task.event, task.hdv_track, task.scenario_config, lane_left_d_m=task.lane_left_d_m
+    )
     planner = make_planner(task.planner, task.horizon_s, scenario.config.dt_s, rear_guard=task.rear_guard)
     traffic = None
     cfg = scenario.config
@@ -196,7 +203,13 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
             ego_length_m=cfg.ego_length_m,
         )
         traffic = hdv_traffic(
-            scenario.hdv, scenario.hdv_length_m, scenario.boundary_d_m, times, scenario.t_a_s, context=scene
+            scenario.hdv,
+            scenario.hdv_length_m,
+            scenario.boundary_d_m,
+            times,
+            scenario.t_a_s,
+            context=scene,
+            left_d_m=scenario.lane_left_d_m,
         )
     style = None if task.style_model_path is None else _cached_style(str(task.style_model_path))
     if predictor is not None and task.prediction_interval_s is not None:
@@ -272,8 +285,16 @@ def build_tasks(
     traffic: str = "hdv",
     traffic_config: TrafficConfig | None = None,
     rear_guard: bool = True,
+    bounded_lane: bool = True,
 ) -> list[EpisodeTask]:
-    """The tasks of a grid (see :func:`run_grid`)."""
+    """The tasks of a grid (see :func:`run_grid`).
+
+    With ``bounded_lane`` the two-body replay's ADS lane is the event's target lane, its left
+    boundary mirrored about the lane's centre (the median offset of the mainline rows in it,
+    :func:`~mpcmerge.sim.traffic.mainline_lane_centres`): an HDV that goes on into the next lane
+    leaves the ADS's lane (recorded traffic always has it). ``False``: everything left of the merge
+    boundary is the ADS's lane, as the two-body replay had before 2026-12-18.
+    """
     events = dataset.merge_events()
     if event_ids is not None:
         wanted = {int(i) for i in event_ids}
@@ -287,6 +308,15 @@ def build_tasks(
     }
     settings = _settings(planners, predictors, horizons_s)
     model = None if model_path is None else str(model_path)
+    centres = mainline_lane_centres(dataset.tracks) if bounded_lane else {}
+    left = {
+        int(e.features["event_id"]): lane_left_boundary_d_m(
+            centres, int(e.features["target_lane"]), float(e.features["boundary_d_m"])
+        )
+        if bounded_lane
+        else math.inf
+        for e in events
+    }
     return [
         EpisodeTask(
             event=e,
@@ -303,6 +333,7 @@ def build_tasks(
             data_folder=str(dataset.folder),  # the two-body replay's scene context reads it too
             traffic_config=traffic_config,
             rear_guard=rear_guard,
+            lane_left_d_m=left[int(e.features["event_id"])],
         )
         for (p, q, h) in settings
         for e in events
@@ -374,6 +405,7 @@ def run_grid(
     traffic: str = "hdv",
     traffic_config: TrafficConfig | None = None,
     rear_guard: bool = True,
+    bounded_lane: bool = True,
 ) -> pd.DataFrame:
     """Run every planner × predictor × horizon on every selected event; one row per episode.
 
@@ -411,6 +443,8 @@ def run_grid(
         Sensor range of recorded traffic.
     rear_guard
         The MPC's rear guard (:attr:`~mpcmerge.planning.mpc.MPCConfig.rear_guard`).
+    bounded_lane
+        The two-body replay's ADS lane has the target lane's left boundary (:func:`build_tasks`).
 
     Returns
     -------
@@ -433,6 +467,7 @@ def run_grid(
         traffic=traffic,
         traffic_config=traffic_config,
         rear_guard=rear_guard,
+        bounded_lane=bounded_lane,
     )
     rows, _ = run_tasks(tasks, workers=workers, progress=progress)
     return rows

@@ -52,6 +52,9 @@ class GridSpec:
     """Recorded traffic's perception range [m]."""
     rear_guard: bool = True
     """The MPC's rear guard."""
+    bounded_lane: bool = True
+    """The two-body replay's ADS lane ends at the target lane's left boundary
+    (:func:`~mpcmerge.sim.evaluate.build_tasks`; ``False``: everything left of the merge boundary)."""
     workers: int = 2
     """Processes (1: sequential)."""
     n_boot: int = 1000
@@ -93,6 +96,7 @@ class GridSpec:
             traffic=self.traffic,
             traffic_config=TrafficConfig(sensor_range_m=self.sensor_range_m),
             rear_guard=self.rear_guard,
+            bounded_lane=self.bounded_lane,
         )
 
 

@@ -28,6 +28,7 @@ target lane's rows of the data set).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -180,6 +181,7 @@ def hdv_traffic(
     t_a_s: float = math.nan,
     *,
     context: ContextTraffic | None = None,
+    left_d_m: float = math.inf,
 ) -> Traffic:
     """The two-body replay: the HDV's record alone, always perceived.
 
@@ -197,6 +199,9 @@ def hdv_traffic(
         Its point A (the online style estimate starts there; ``NaN``: no estimate).
     context
         The recorded vehicles around it, for the predictor's scene only (:func:`context_traffic`).
+    left_d_m
+        The left boundary of the ADS's lane (:func:`lane_left_boundary_d_m`; ``inf``: everything
+        left of the merge boundary).
     """
     th = hdv["t_s"].to_numpy(dtype=float)
     vid = int(hdv["vehicle_id"].iloc[0])
@@ -213,6 +218,7 @@ def hdv_traffic(
         d_m=d[None, :],
         series={vid: (th, states)},
         right_d_m=float(boundary_d_m),
+        left_d_m=float(left_d_m),
         merge_points=points,
         source=hdv,
         context=context,
@@ -262,9 +268,7 @@ class TrafficIndex:
                 for k, w in zip(keys, first["width_m"].to_numpy(dtype=float).tolist(), strict=True)
                 if math.isfinite(w) and w > 0
             }
-        main = tracks[tracks["lane_role"] == LaneRole.MAINLINE.value]
-        med = main.groupby("lane")["d_m"].median()
-        centres = dict(zip(med.index.to_numpy().tolist(), med.to_numpy(dtype=float).tolist(), strict=True))
+        centres = mainline_lane_centres(tracks)
         points: dict[int, tuple[float, float, float]] = {}
         if events is not None and len(events):
             for vid, t_a, boundary in zip(
@@ -291,6 +295,25 @@ class TrafficIndex:
                 f"d = {right_d_m} m; cannot tell the ADS's lane"
             )
         return right_d_m + 2.0 * (centre - right_d_m)
+
+
+def mainline_lane_centres(tracks: pd.DataFrame) -> dict[int, float]:
+    """Each mainline lane's centre: the median offset ``d`` of the tracks' rows in it [m]."""
+    main = tracks[tracks["lane_role"] == LaneRole.MAINLINE.value]
+    med = main.groupby("lane")["d_m"].median()
+    return dict(zip(med.index.to_numpy().tolist(), med.to_numpy(dtype=float).tolist(), strict=True))
+
+
+def lane_left_boundary_d_m(centres: Mapping[int, float], lane: int, right_d_m: float) -> float:
+    """Left boundary of mainline ``lane`` with right boundary ``right_d_m``: mirrored about its centre.
+
+    ``inf`` when its centre is unknown or not left of ``right_d_m`` (the two-body replay then
+    keeps everything left of the boundary as the ADS's lane).
+    """
+    centre = centres.get(int(lane))
+    if centre is None or not centre > right_d_m:
+        return math.inf
+    return right_d_m + 2.0 * (centre - right_d_m)
 
 
 def recorded_traffic(

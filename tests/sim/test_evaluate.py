@@ -197,3 +197,34 @@ def test_prediction_interval_runs_the_predictor_less_often(data_dir, rows):
         ["plan", "simulate", "--data", "d", "--planner", "mpc", "--prediction-interval", "0.5", "--out", "x"]
     )
     assert args.prediction_interval == 0.5
+
+
+def test_the_two_body_lane_ends_at_the_target_lanes_left_boundary(data_dir):
+    """build_tasks: the ADS's lane is the event's target lane (centre 1.75 m, boundary 0: left
+    boundary 3.5 m), so an HDV that goes on into the next lane leaves it; ``bounded_lane=False``
+    keeps everything left of the boundary, as before."""
+    from mpcmerge.sim.evaluate import build_tasks, run_task
+    from mpcmerge.sim.traffic import lane_left_boundary_d_m, mainline_lane_centres
+
+    ds = load_dataset(data_dir)
+    centres = mainline_lane_centres(ds.tracks)
+    assert centres[1] == pytest.approx(1.75)
+    assert lane_left_boundary_d_m(centres, 1, 0.0) == pytest.approx(3.5)
+    assert lane_left_boundary_d_m(centres, 7, 0.0) == math.inf  # unknown lane: unbounded
+    assert lane_left_boundary_d_m(centres, 1, 2.0) == math.inf  # centre not left of the boundary
+    bounded = build_tasks(ds, ["rule"], ["none"], event_ids=[0])
+    unbounded = build_tasks(ds, ["rule"], ["none"], event_ids=[0], bounded_lane=False)
+    assert bounded[0].lane_left_d_m == pytest.approx(3.5) and unbounded[0].lane_left_d_m == math.inf
+    # the HDV's record moved on into the next lane 2 s after its merge: out of the ADS's lane there
+    from dataclasses import replace
+
+    track = bounded[0].hdv_track.copy()
+    later = track["t_s"] > float(bounded[0].event.features["t_B_s"]) + 2.0
+    track.loc[later, "d_m"] = 5.25
+    in_lane = {}
+    for name, task in (("bounded", bounded[0]), ("unbounded", unbounded[0])):
+        _, episode = run_task(replace(task, hdv_track=track, keep_series=True))
+        s = episode.series
+        in_lane[name] = s.loc[s["d_hdv_m"] > 5.0, "in_lane"]
+    assert len(in_lane["bounded"]) and not in_lane["bounded"].any()
+    assert in_lane["unbounded"].all()
