@@ -89,7 +89,7 @@ class MPCConfig:
     lane, made the ADS speed up to 18 m/s (v_C 13.72) toward the vehicle it was yielding to, and
     meet it faster when it pulled out (event 0 of seed 42, docs/planning.md). FOLLOW keeps the
     paper's follow law. ``False``: the follow references alone."""
-    conflict_probability: float | None = 0.1
+    conflict_probability: float | None = 0.2
     """AIA for a vehicle outside the lane whose forecast carries a merge probability when the
     probability that it enters while the ADS, keeping its speed, would be within ``D_S`` of it
     (``D_C`` in AIA) plus the distance to come down to its speed at the comfort deceleration
@@ -99,7 +99,9 @@ class MPCConfig:
     (``StrategyParams.merge_probability_threshold``), which looks at when the vehicle may enter but
     not at where the ADS will be then: a driver waiting at the end of the acceleration lane whose
     merge probability rises slowly reached p* while the ADS was still far, and pulled out when it
-    was close (docs/planning.md). ``None``: the p* rule, as the rule planner."""
+    was close (docs/planning.md). 0.2 rather than 0.1: both gave no two-body collision on seed 42,
+    and 0.1 jammed the co-simulation (yielding to drivers who did not go). ``None``: the p* rule,
+    as the rule planner."""
     escalate_slack_m: float = 0.5
     """When the plan at comfort braking (CRUISE, FOLLOW, AIA) violates the headway row by more than
     this anywhere on the horizon (its slack), or that solve fails, the step is solved again with

@@ -611,7 +611,7 @@ def test_the_conflict_probability_weighs_where_the_ads_is_when_the_vehicle_may_e
     gap_in = 70.0 - 14.0 * t_in - HALF
     assert window - 14.0 * 0.1 <= gap_in < window  # the first step of the conflict window
     assert assess_scene(obs, {7: with_p}, P, {}, conflict_probability=0.2).roles[7] is Role.OTHER
-    # in the planner: with the default (0.1) and a faster-rising probability the plan stops
+    # in the planner: with the default (0.2) and a faster-rising probability the plan stops
     # behind the waiting driver; the p* rule cruises past it
     fast = replace(mean, p_merge=np.minimum(0.1 * mean.t_s, 1.0))
     res = MPCPlanner().plan(obs, {7: fast})
@@ -632,7 +632,7 @@ def test_yielding_never_speeds_the_ads_up():
     at cruising's, the plan never exceeds its own speed and slows down."""
     standing = car(7, 100.0, 0.0, d=-1.75, in_lane=False)
     fc = replace(line(0.0, 100.0, 0.0, -1.75, 0.0), p_merge=None)
-    fc = replace(fc, p_merge=np.minimum(0.05 * fc.t_s, 1.0))
+    fc = replace(fc, p_merge=np.minimum(0.1 * fc.t_s, 1.0))
     obs = scene_obs(standing, v_ego=14.0)
     capped = MPCPlanner().plan(obs, {7: fc})
     free = MPCPlanner(MPCConfig(aia_cruise_cap=False)).plan(obs, {7: fc})
