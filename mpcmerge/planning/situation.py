@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -41,9 +42,14 @@ class Situation:
     """ΔD at ``t_merge_s`` if the ADS kept its speed (``inf`` if no merge is predicted)."""
 
 
-def gap_m(s_lead: float, s_ego: float, length_lead: float, length_ego: float) -> float:
-    """Bumper-to-bumper gap between centres ``s_lead`` ahead and ``s_ego`` [m]."""
+def gap_m(s_lead: Any, s_ego: Any, length_lead: float, length_ego: float) -> Any:
+    """Bumper-to-bumper gap between centres ``s_lead`` ahead and ``s_ego`` [m] (floats or arrays)."""
     return s_lead - s_ego - 0.5 * (length_lead + length_ego)
+
+
+def steps_within(prediction: Prediction, t_now: float, horizon_s: float) -> int:
+    """How many of the forecast's steps lie within ``horizon_s`` of ``t_now``."""
+    return int(np.searchsorted(prediction.t_s, t_now + horizon_s + 1e-9, side="right"))
 
 
 def predicted_merge_time(
@@ -77,7 +83,7 @@ def merge_index(
     ``p_merge``, the first step whose merge probability reaches ``p_threshold`` counts too (the
     earlier of the two; :func:`probable_entry`).
     """
-    n = int(np.searchsorted(prediction.t_s, t_now + horizon_s + 1e-9, side="right"))
+    n = steps_within(prediction, t_now, horizon_s)
     if n == 0:
         return -1
     d = prediction.d_m[:n]
@@ -213,40 +219,31 @@ def assess_entry(
     # predicted distance grows beyond D_C (hysteresis: braking in advance raises the predicted
     # distance, and leaving at D_S would make the state chatter)
     base = params.d_c(v) if previous is DrivingState.AIA else params.d_s(v)
+
+    def gap_at(i: int) -> float:  # the forecast gap at step i, the ADS keeping its speed
+        s_ego_m = obs.ego.s_m + v * (float(prediction.t_s[i]) - obs.t_s)
+        return gap_m(float(prediction.s_m[i]), s_ego_m, hdv.length_m, obs.ego_length_m)
+
     candidates: list[int] = []
     if index >= 0:
         threshold = base
         if yield_gap_m > 0:
             threshold = max(threshold, yield_gap_m - params.ds_coef_s * float(prediction.v_mps[index]))
-        gap_i = gap_m(
-            float(prediction.s_m[index]),
-            obs.ego.s_m + v * (float(prediction.t_s[index]) - obs.t_s),
-            hdv.length_m,
-            obs.ego_length_m,
-        )
-        if behind < gap_i < threshold:  # an HDV merging wholly behind is no conflict
+        if behind < gap_at(index) < threshold:  # an HDV merging wholly behind is no conflict
             candidates.append(index)
     if conflict_probability is not None and prediction.p_merge is not None:
         k = conflict_entry(obs, hdv, prediction, params, base, yield_gap_m, conflict_probability)
         if k >= 0:
             candidates.append(k)
-    if not candidates:
-        if index < 0:
-            return Situation(DrivingState.CRUISE, gap, False, inf, inf)
-        t_m = float(prediction.t_s[index])
-        s_ego_m = obs.ego.s_m + v * (t_m - obs.t_s)
-        gap_at_merge = gap_m(float(prediction.s_m[index]), s_ego_m, hdv.length_m, obs.ego_length_m)
-        return Situation(DrivingState.CRUISE, gap, False, t_m, gap_at_merge)
-    i = min(candidates)
+    if not candidates and index < 0:
+        return Situation(DrivingState.CRUISE, gap, False, inf, inf)
+    i = min(candidates) if candidates else index
     t_m = float(prediction.t_s[i])
-    s_hdv_m = float(prediction.s_m[i])  # the forecast at its own step t_m
-    s_ego_m = obs.ego.s_m + v * (t_m - obs.t_s)
-    gap_at_merge = gap_m(s_hdv_m, s_ego_m, hdv.length_m, obs.ego_length_m)
-    conflict = True
-    if go_first and not can_yield(obs, hdv, s_hdv_m, t_m, params):
+    conflict = bool(candidates)
+    if conflict and go_first and not can_yield(obs, hdv, float(prediction.s_m[i]), t_m, params):
         conflict = False  # the ADS goes first (docstring)
     state = DrivingState.AIA if conflict else DrivingState.CRUISE
-    return Situation(state, gap, False, t_m, gap_at_merge)
+    return Situation(state, gap, False, t_m, gap_at(i))
 
 
 def conflict_entry(
@@ -273,13 +270,12 @@ def conflict_entry(
     """
     pm = prediction.p_merge
     assert pm is not None
-    t = prediction.t_s
-    n = int(np.searchsorted(t, obs.t_s + params.prediction_horizon_s + 1e-9, side="right"))
+    n = steps_within(prediction, obs.t_s, params.prediction_horizon_s)
     if n == 0:
         return -1
     v = obs.ego.v_mps
-    s_ego = obs.ego.s_m + v * (t[:n] - obs.t_s)
-    gaps = prediction.s_m[:n] - s_ego - 0.5 * (hdv.length_m + obs.ego_length_m)
+    s_ego = obs.ego.s_m + v * (prediction.t_s[:n] - obs.t_s)
+    gaps = gap_m(prediction.s_m[:n], s_ego, hdv.length_m, obs.ego_length_m)
     v_hat = prediction.v_mps[:n]
     thr = np.full(n, threshold_m)
     if yield_gap_m > 0:
