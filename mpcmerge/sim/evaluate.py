@@ -309,12 +309,10 @@ def build_tasks(
     settings = _settings(planners, predictors, horizons_s)
     model = None if model_path is None else str(model_path)
     centres = mainline_lane_centres(dataset.tracks) if bounded_lane else {}
-    left = {
+    left = {  # no centres (unbounded): inf
         int(e.features["event_id"]): lane_left_boundary_d_m(
             centres, int(e.features["target_lane"]), float(e.features["boundary_d_m"])
         )
-        if bounded_lane
-        else math.inf
         for e in events
     }
     return [

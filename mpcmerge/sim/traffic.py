@@ -288,13 +288,13 @@ class TrafficIndex:
 
     def left_boundary_d_m(self, lane: int, right_d_m: float) -> float:
         """Left boundary of mainline ``lane`` whose right boundary is ``right_d_m`` [m]."""
-        centre = self.lane_centre_d_m.get(int(lane))
-        if centre is None or not centre > right_d_m:
+        left = lane_left_boundary_d_m(self.lane_centre_d_m, lane, right_d_m)
+        if left == math.inf:
             raise ConfigError(
                 f"recorded traffic: lane {lane} has no mainline rows right of its boundary "
                 f"d = {right_d_m} m; cannot tell the ADS's lane"
             )
-        return right_d_m + 2.0 * (centre - right_d_m)
+        return left
 
 
 def mainline_lane_centres(tracks: pd.DataFrame) -> dict[int, float]:
