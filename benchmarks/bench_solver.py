@@ -11,13 +11,20 @@ every control step are recorded first, then each solver strategy solves the same
 * ``nmpc_ipopt_ttc``: the reference itself, the same problem plus the exact TTC constraint
   ``gap ≥ T*·max(0, v − v̂)`` (eq. 24), warm-started.
 
+The contingency MPC (``--contingency-events``, 0: skip): ``cmpc`` + the learned multimodal predictor
+(``--model``, ``--style-model``) runs the two-body replay of those events; at every step an MPC
+beside it plans the same observation and forecasts with its own single-branch QP (its own warm
+start), so that the steps the contingency MPC solves with B branches are timed against the
+single-branch QP on the very same data (``contingency``: medians and their ratio).
+
 The two IPOPT rows replay the first ``--nmpc-events`` sequences only. Then the closed-loop cost gap
 to the reference: MPC + oracle and NMPC + oracle (and the MPC with its linear TTC row) run the first
 ``--nmpc-events`` events; for each, :func:`closed_loop_cost` sums the QP's stage cost over the
 executed trajectory, next to min TTC and TET.
 
     python -m benchmarks.bench_solver [--events 10] [--nmpc-events 10] [--horizon-steps 100] \\
-        [--data runs/demo/data]
+        [--data runs/demo/data] [--contingency-events 20] [--model runs/demo/models] \\
+        [--style-model runs/demo/style/classifier_clusters.json] [--branches 2]
 
 Writes ``bench_solver.json`` and ``bench_solver.md`` into ``--out`` (default benchmarks/results).
 """
@@ -361,6 +368,105 @@ def closed_loop_gap(ds, events: list, horizon_steps: int) -> dict:
     return {"summary": summary, "episodes": episodes}
 
 
+def time_contingency(ds, n_events: int, model: str, style_model: str | None, n_branches: int) -> dict:
+    """Solve times of the contingency MPC's B-branch QP against the single-branch QP, same steps.
+
+    ``cmpc`` + the transformer drives the two-body replay of ``n_events`` events; a shadow
+    :class:`MPCPlanner` plans every step's observation and forecasts too (its QP warm-started the
+    planner's way from its own last solve). On the steps ``cmpc`` solves with branches, both solve
+    times (``PlanResult.solve_time_s``: the QP update, the warm start, the solve, a refinement or
+    an escalation when there is one; for B branches also the update of ``P`` when the weights
+    moved) are collected.
+    """
+    import torch
+
+    from mpcmerge.planning.branches import ContingencyConfig
+    from mpcmerge.planning.contingency import ContingencyMPCPlanner
+    from mpcmerge.sim.evaluate import build_tasks, run_task
+
+    torch.set_num_threads(1)
+    events = choose_events(ds, n_events)
+    ids = [int(e.features["event_id"]) for e in events]
+    tasks = build_tasks(
+        ds,
+        event_ids=ids,
+        planners=["cmpc"],
+        predictors=["transformer"],
+        horizons_s=[10.0],
+        model_path=model,
+        style_model_path=style_model,
+    )
+    branched_ms, single_ms, cmpc_all_ms, mpc_all_ms = [], [], [], []
+    n_steps = n_binding = p_updates = 0
+    import mpcmerge.sim.evaluate as ev
+
+    original = ev.make_planner
+
+    def make(name, horizon_s=10.0, dt_s=0.1, *, rear_guard=True):
+        params = StrategyParams(prediction_horizon_s=float(horizon_s))
+        cfg = MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard)
+        planner = ContingencyMPCPlanner(cfg, ContingencyConfig(n_branches=n_branches))
+        shadow = MPCPlanner(cfg)
+        plan, reset, update = planner.plan, planner.reset, planner._bqp.solver.update
+
+        def counting_update(**kw):
+            nonlocal p_updates
+            p_updates += "Px" in kw
+            return update(**kw)
+
+        planner._bqp.solver.update = counting_update  # type: ignore[method-assign]
+
+        def both(obs, pred=None):
+            nonlocal n_steps, n_binding
+            res = plan(obs, pred)
+            ref = shadow.plan(obs, pred)
+            n_steps += 1
+            cmpc_all_ms.append(1e3 * res.solve_time_s)
+            mpc_all_ms.append(1e3 * ref.solve_time_s)
+            if res.branches > 1:
+                branched_ms.append(1e3 * res.solve_time_s)
+                single_ms.append(1e3 * ref.solve_time_s)
+                n_binding += res.binding_branch > 0
+            return res
+
+        def reset_both():
+            reset()
+            shadow.reset()
+
+        planner.plan = both  # type: ignore[method-assign]
+        planner.reset = reset_both  # type: ignore[method-assign]
+        return planner
+
+    ev.make_planner = make
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", SolverFallbackWarning)
+            for task in tasks:
+                run_task(task)
+    finally:
+        ev.make_planner = original
+    b, s1 = np.asarray(branched_ms), np.asarray(single_ms)
+
+    def q(x: np.ndarray, p: float) -> float | None:
+        return round(float(np.quantile(x, p)), 4) if len(x) else None
+
+    return {
+        "events": len(tasks),
+        "branches": n_branches,
+        "steps": n_steps,
+        "branched_steps": len(b),
+        "binding_steps": n_binding,
+        "p_updates": p_updates,
+        "branched_median_ms": q(b, 0.5),
+        "branched_p99_ms": q(b, 0.99),
+        "single_same_steps_median_ms": q(s1, 0.5),
+        "single_same_steps_p99_ms": q(s1, 0.99),
+        "median_ratio": round(float(np.median(b) / np.median(s1)), 3) if len(b) else None,
+        "cmpc_all_steps_median_ms": q(np.asarray(cmpc_all_ms), 0.5),
+        "mpc_all_steps_median_ms": q(np.asarray(mpc_all_ms), 0.5),
+    }
+
+
 def _stats(times: list[float], iters: list[int], failed: int) -> dict:
     ms = np.asarray(times) * 1e3
     return {
@@ -388,6 +494,15 @@ def main() -> None:
         help="events (of --events) for the IPOPT replay and the closed-loop cost gap; 0: skip them",
     )
     parser.add_argument("--horizon-steps", type=int, default=100)
+    parser.add_argument(
+        "--contingency-events",
+        type=int,
+        default=20,
+        help="events of the contingency MPC's timing; 0: skip it",
+    )
+    parser.add_argument("--model", default="runs/demo/models", help="the transformer (contingency timing)")
+    parser.add_argument("--style-model", default="runs/demo/style/classifier_clusters.json")
+    parser.add_argument("--branches", type=int, default=2, help="B of the contingency timing")
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
     n_nmpc = max(0, min(args.nmpc_events, args.events))
@@ -445,6 +560,11 @@ def main() -> None:
     }
     if closed_loop is not None:
         out["closed_loop_vs_nmpc"] = closed_loop
+    contingency = None
+    if args.contingency_events > 0:
+        style = args.style_model if Path(args.style_model).is_file() else None
+        contingency = time_contingency(ds, args.contingency_events, args.model, style, args.branches)
+        out["contingency"] = contingency
     write_json(jsonable(out), Path(args.out) / "bench_solver.json")
     lines = [
         "# QP solve time on the closed-loop sequence",
@@ -521,6 +641,27 @@ def main() -> None:
             "default QP (no TTC constraint), `mpc_ttc_row` the QP with its linear TTC row (the same "
             "feasible set as the reference while the D_S row holds), `nmpc` the CasADi/IPOPT reference. "
             "min TTC and TET (time with TTC < 3 s) from the executed trajectories (∞: never closing in).",
+        ]
+    if contingency is not None:
+        c = contingency
+        lines += [
+            "",
+            f"## Contingency MPC: B = {c['branches']} branches against the single-branch QP "
+            f"({c['events']} events, cmpc + transformer)",
+            "",
+            "| QP | steps | median [ms] | p99 [ms] |",
+            "|---|---|---|---|",
+            f"| B = {c['branches']} (cmpc, its branched steps) | {c['branched_steps']} "
+            f"| {c['branched_median_ms']} | {c['branched_p99_ms']} |",
+            f"| single branch (MPC beside it, the same steps) | {c['branched_steps']} "
+            f"| {c['single_same_steps_median_ms']} | {c['single_same_steps_p99_ms']} |",
+            "",
+            f"Median ratio {c['median_ratio']}. Of {c['steps']} steps {c['branched_steps']} had a "
+            f"contingency branch ({c['binding_steps']} with a branch binding the first input); the "
+            f"branch weights moved (an update of P's values, a refactorisation) {c['p_updates']} times. "
+            f"Over all steps: cmpc {c['cmpc_all_steps_median_ms']} ms, MPC {c['mpc_all_steps_median_ms']} "
+            "ms (median). Solve time: `PlanResult.solve_time_s` (QP update, warm start, solve, a "
+            "refinement or an escalation when there is one).",
         ]
     with atomic_open(Path(args.out) / "bench_solver.md", "w") as fh:
         fh.write("\n".join(lines) + "\n")

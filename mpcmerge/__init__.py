@@ -14,6 +14,8 @@ __version__ = "0.1.0"
 _LAZY = {
     "MPCConfig": "mpcmerge.planning.mpc",
     "MPCPlanner": "mpcmerge.planning.mpc",
+    "ContingencyMPCPlanner": "mpcmerge.planning.contingency",
+    "ContingencyConfig": "mpcmerge.planning.branches",
     "RuleBasedPlanner": "mpcmerge.planning.rule",
     "StrategyParams": "mpcmerge.planning.params",
     "Observation": "mpcmerge.planning.base",
@@ -29,6 +31,8 @@ _LAZY = {
 __all__ = [
     "CacheError",
     "ConfigError",
+    "ContingencyConfig",
+    "ContingencyMPCPlanner",
     "DataFormatError",
     "DrivingState",
     "LaneRole",

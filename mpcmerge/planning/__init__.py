@@ -1,4 +1,4 @@
-"""The planning stage: the four-state rule planner and the OSQP MPC, on one decision logic."""
+"""The planning stage: the rule planner, the OSQP MPC and the contingency MPC, on one decision logic."""
 
 from mpcmerge.planning.base import (
     DrivingState,
@@ -9,6 +9,8 @@ from mpcmerge.planning.base import (
     SurroundingVehicle,
     VehicleState,
 )
+from mpcmerge.planning.branches import ContingencyConfig
+from mpcmerge.planning.contingency import ContingencyMPCPlanner
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
 from mpcmerge.planning.nmpc import NMPCReference
 from mpcmerge.planning.params import StrategyParams
@@ -16,6 +18,8 @@ from mpcmerge.planning.qp import QPWeights
 from mpcmerge.planning.rule import RuleBasedPlanner
 
 __all__ = [
+    "ContingencyConfig",
+    "ContingencyMPCPlanner",
     "DrivingState",
     "MPCConfig",
     "MPCPlanner",

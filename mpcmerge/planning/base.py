@@ -196,6 +196,15 @@ class PlanResult:
     """Maximum braking was not used although the state (RTA) or an escalation called for it: a
     follower is close behind and braking at comfort limits still avoids the vehicle ahead
     (``MPCConfig.rear_guard``)."""
+    branches: int = 1
+    """How many futures the step planned for: 1, or the contingency MPC's nominal branch plus
+    its contingency branches (:class:`~mpcmerge.planning.contingency.ContingencyMPCPlanner`)."""
+    binding_branch: int = 0
+    """The branch that binds the shared first input: 0 (the nominal future) unless a
+    contingency branch pulls the command below the nominal's own choice
+    (:class:`~mpcmerge.planning.contingency.ContingencyMPCPlanner`)."""
+    branch_states: tuple[DrivingState, ...] = ()
+    """Each contingency branch's driving state (``state`` is the nominal branch's)."""
 
 
 @runtime_checkable

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -18,7 +19,15 @@ from mpcmerge.planning.qp import BIG, QPLayout, QPWeights, build_matrices, cost_
 from mpcmerge.planning.scene import Role, Scene, SceneVehicle, assess_scene, future_on, predictions_by_id
 from mpcmerge.planning.situation import Situation
 
-__all__ = ["MPCConfig", "MPCPlanner", "QPData", "SolverFallbackWarning"]
+__all__ = [
+    "MPCConfig",
+    "MPCPlanner",
+    "OSQPProblem",
+    "QPData",
+    "SolverFallbackWarning",
+    "constraints_hold",
+    "shift_solution",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -227,6 +236,163 @@ class QPData:
     headway_room_m: np.ndarray | None = None
     """Per step, the distance the headway row keeps beyond ``D_s0 + buffer`` for the vehicle whose
     bound it is (:attr:`MPCConfig.yield_gap_m`; ``None``: none anywhere) [m]."""
+    y_ref: np.ndarray | None = None
+    """The position reference of ``s_k + τ v_k`` on steps 1 … N (what ``q`` encodes) [m]."""
+    v_ref: np.ndarray | None = None
+    """The speed reference on steps 1 … N [m/s]."""
+
+
+def constraints_hold(a_mat: Any, z: np.ndarray, lower: np.ndarray, upper: np.ndarray, eps_rel: float) -> bool:
+    """The planner's own check of a QP solution: finite, and ``l ≤ A z ≤ u`` to a loose tolerance.
+
+    OSQP's tolerance holds on its scaled problem; what is physically negligible is accepted.
+    """
+    if not np.all(np.isfinite(z)):
+        return False
+    az = a_mat @ z
+    scale = np.maximum(np.abs(az), np.minimum(np.abs(upper), np.abs(az) + 1.0))
+    tol = 0.05 + 10.0 * eps_rel * scale
+    return bool(np.all(az <= upper + tol) and np.all(az >= lower - tol))
+
+
+def shift_solution(
+    x: np.ndarray, y: np.ndarray, layout: QPLayout, elapsed_s: float, dt_s: float, moved_m: float
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """A solution ``(x, y)`` of :class:`QPLayout` moved forward by ``elapsed_s``.
+
+    :attr:`MPCConfig.shift_warm_start`.
+
+    The states, jerks, slacks and the multipliers of each row block move forward by the whole
+    number of steps elapsed (their tails repeated; stations extended at the last speed), and the
+    stations are re-expressed from the new origin, ``moved_m`` ahead of the old. ``None`` when
+    ``elapsed_s`` is not a whole number of steps in ``1 … N−1``.
+    """
+    lay, n = layout, layout.n_steps
+    ratio = elapsed_s / dt_s
+    m = round(ratio)
+    if not 1 <= m < n or abs(ratio - m) > 1e-6:
+        return None
+    states = x[: 3 * (n + 1)].reshape(n + 1, 3)
+    tail = np.repeat(states[-1:], m, axis=0)
+    tail[:, 0] += states[-1, 1] * dt_s * np.arange(1, m + 1)
+    shifted = np.vstack([states[m:], tail])
+    shifted[:, 0] -= moved_m
+
+    def block(v: np.ndarray, width: int) -> np.ndarray:
+        tail = np.repeat(v[-width:].reshape(1, width), m, axis=0).ravel()
+        return np.concatenate([v[width * m :], tail])
+
+    jerk = x[lay.j(0) : lay.j(n - 1) + 1]
+    slack = x[lay.eps(1) : lay.eps(n) + 1]
+    x_new = np.concatenate([shifted.ravel(), block(jerk, 1), block(slack, 1)])
+    y_new = y.copy()
+    for rows, width in (
+        (lay.rows_dyn, 3),
+        (lay.rows_state, 3),
+        (lay.rows_jerk, 1),
+        (lay.rows_eps, 1),
+        (lay.rows_headway, 1),
+        (lay.rows_ttc, 1),
+    ):
+        if rows.stop > rows.start:
+            y_new[rows] = block(y[rows], width)
+    return x_new, y_new
+
+
+class OSQPProblem:
+    """One OSQP workspace of the MPC: set up once, then ``update(q, l, u)``, warm start, solve, check.
+
+    Solved, solved inaccurately, or stopped at the iteration budget with an iterate (which the
+    check decides on) gives a solution; otherwise the iterate is forgotten (after a failed solve
+    OSQP's iterate is garbage, not NaN). A solution that fails the check is refined once at
+    :attr:`MPCConfig.refine_eps`.
+    """
+
+    def __init__(
+        self, p_mat: Any, a_mat: Any, config: MPCConfig, lower: np.ndarray, upper: np.ndarray
+    ) -> None:
+        import osqp
+
+        self.config = cfg = config
+        self.A = a_mat
+        self.n_var, self.n_con = a_mat.shape[1], a_mat.shape[0]
+        self._status = osqp.SolverStatus
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            p_mat,
+            np.zeros(self.n_var),
+            a_mat,
+            lower,
+            upper,
+            verbose=False,
+            eps_abs=cfg.eps_abs,
+            eps_rel=cfg.eps_rel,
+            max_iter=cfg.max_iter,
+            warm_starting=cfg.warm_start,
+            polishing=False,
+            check_termination=cfg.check_termination,
+            adaptive_rho_interval=cfg.adaptive_rho_interval,
+            check_dualgap=cfg.check_dualgap,
+        )
+        self.last_xy: tuple[np.ndarray, np.ndarray] | None = None
+        """The last usable solution (primal, dual)."""
+
+    def solve(
+        self, q: np.ndarray, lower: np.ndarray, upper: np.ndarray
+    ) -> tuple[np.ndarray | None, str, int]:
+        """Update the vectors and solve: (solution or ``None``, status name, iterations)."""
+        self.solver.update(q=q, l=lower, u=upper)
+        return self.take(self.solver.solve(raise_error=False))
+
+    def solve_checked(
+        self, q: np.ndarray, lower: np.ndarray, upper: np.ndarray
+    ) -> tuple[np.ndarray | None, str, int, bool]:
+        """Solve, check the solution, refine once if OSQP's answer fails the check."""
+        z, status, iters = self.solve(q, lower, upper)
+        feasible = z is not None and self.feasible(z, lower, upper)
+        if z is not None and not feasible:
+            z, status, more = self.refine()
+            iters += more
+            feasible = z is not None and self.feasible(z, lower, upper)
+            if not feasible and z is not None:
+                self.forget()  # a budget iterate that failed twice is no warm start
+        if status == "budget":  # an iterate at the iteration budget
+            status = "inaccurate" if feasible else "maximum iterations reached"
+        return z, status, iters, feasible
+
+    def feasible(self, z: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
+        """:func:`constraints_hold` for this problem."""
+        return constraints_hold(self.A, z, lower, upper, self.config.eps_rel)
+
+    def refine(self) -> tuple[np.ndarray | None, str, int]:
+        """Continue the last solve (warm) at ``refine_eps``, then restore the tolerances."""
+        cfg = self.config
+        self.solver.update_settings(
+            eps_abs=cfg.refine_eps, eps_rel=cfg.refine_eps, max_iter=cfg.refine_max_iter
+        )
+        try:
+            res = self.solver.solve(raise_error=False)
+        finally:
+            self.solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter)
+        return self.take(res)
+
+    def take(self, res: Any) -> tuple[np.ndarray | None, str, int]:
+        """An OSQP result as (solution, status name, iterations); keeps it for the warm start."""
+        ok = self._status
+        status = res.info.status_val
+        if status in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE) or (
+            status == ok.OSQP_MAX_ITER_REACHED and res.x is not None
+        ):
+            self.last_xy = (np.array(res.x), np.array(res.y))
+            name = {ok.OSQP_SOLVED: "solved", ok.OSQP_SOLVED_INACCURATE: "inaccurate"}.get(status, "budget")
+            return self.last_xy[0], name, int(res.info.iter)
+        self.forget()
+        return None, str(res.info.status), int(res.info.iter)
+
+    def forget(self) -> None:
+        """Start the next solve from zero, not from the last iterate."""
+        self.solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
+        self.last_xy = None
 
 
 class MPCPlanner:
@@ -282,34 +448,16 @@ class MPCPlanner:
         )
         self._k = np.arange(1, cfg.horizon_steps + 1)
         self._t_rel = self._k * cfg.dt_s
-        self._solver = None
+        self._solver: Any = None
+        self._qp: OSQPProblem | None = None
         if cfg.backend == "osqp":
-            import osqp
-
-            self._osqp = osqp
-            self._solver = osqp.OSQP()
             n = self.layout
-            q0 = np.zeros(n.n_var)
             lower = np.full(n.n_con, -BIG)
             upper = np.full(n.n_con, BIG)
             lower[n.rows_init] = upper[n.rows_init] = 0.0
             lower[n.rows_dyn] = upper[n.rows_dyn] = 0.0
-            self._solver.setup(
-                self.P,
-                q0,
-                self.A,
-                lower,
-                upper,
-                verbose=False,
-                eps_abs=cfg.eps_abs,
-                eps_rel=cfg.eps_rel,
-                max_iter=cfg.max_iter,
-                warm_starting=cfg.warm_start,
-                polishing=False,
-                check_termination=cfg.check_termination,
-                adaptive_rho_interval=cfg.adaptive_rho_interval,
-                check_dualgap=cfg.check_dualgap,
-            )
+            self._qp = OSQPProblem(self.P, self.A, cfg, lower, upper)
+            self._solver = self._qp.solver
         else:
             import qpsolvers
             import scipy.sparse as sp
@@ -326,8 +474,7 @@ class MPCPlanner:
         self._vehicle_states: dict[int, DrivingState] = {}
         self._warned = False
         self.n_fallbacks = 0
-        # the last usable OSQP solution (x, y) and, after a step, the step's (x, y, origin, time)
-        self._last_xy: tuple[np.ndarray, np.ndarray] | None = None
+        # after a step, the step's OSQP solution, origin and time (x, y, origin, time)
         self._last_step: tuple[np.ndarray, np.ndarray, float, float] | None = None
 
     # -- data of one step ------------------------------------------------------------------------
@@ -337,7 +484,14 @@ class MPCPlanner:
         self._last_step = None
         self._vehicle_states = {}
 
-    def qp_data(self, obs: Observation, prediction: Predictions, *, emergency: bool = False) -> QPData:
+    def qp_data(
+        self,
+        obs: Observation,
+        prediction: Predictions,
+        *,
+        emergency: bool = False,
+        previous: Mapping[int, DrivingState] | None = None,
+    ) -> QPData:
         """The vectors ``q, l, u`` of the QP for this observation (pure: no solver involved).
 
         ``prediction`` is a mapping vehicle id → forecast, one forecast (for ``obs.others[0]``) or
@@ -346,6 +500,8 @@ class MPCPlanner:
 
         ``emergency`` gives the acceleration and jerk lower bounds of maximum braking whatever the
         state (RTA has them anyway); :meth:`plan` uses it to escalate a comfort-limited plan.
+        ``previous``: each vehicle's state at the last step (AIA's hysteresis; default the
+        planner's own, a contingency branch passes its own).
 
         Raises
         ------
@@ -361,7 +517,7 @@ class MPCPlanner:
             obs,
             predictions_by_id(obs, prediction),
             p,
-            self._vehicle_states,
+            self._vehicle_states if previous is None else previous,
             yield_gap_m=cfg.yield_gap_m,
             go_first=cfg.go_first,
             conflict_probability=cfg.conflict_probability,
@@ -498,6 +654,8 @@ class MPCPlanner:
             rear_limited=rear_limited,
             scene=scene,
             headway_room_m=headway_room,
+            y_ref=y_ref,
+            v_ref=v_ref,
         )
 
     def _cruise_references(self, v0_mps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -588,9 +746,8 @@ class MPCPlanner:
 
     def _solve(self, data: QPData) -> tuple[np.ndarray | None, str, int]:
         cfg = self.config
-        if self._solver is not None:
-            self._solver.update(q=data.q, l=data.lower, u=data.upper)
-            return self._take(self._solver.solve(raise_error=False))
+        if self._qp is not None:
+            return self._qp.solve(data.q, data.lower, data.upper)
         import qpsolvers
         import scipy.sparse as sp
 
@@ -621,51 +778,20 @@ class MPCPlanner:
         """Solve, check the solution, refine once if OSQP's answer fails the check."""
         z, status, iters = self._solve(data)
         feasible = z is not None and self._feasible(z, data)
-        if z is not None and not feasible and self._solver is not None:
-            z, status, more = self._refine()
+        if z is not None and not feasible and self._qp is not None:
+            z, status, more = self._qp.refine()
             iters += more
             feasible = z is not None and self._feasible(z, data)
             if not feasible and z is not None:
-                self._forget_iterate()  # a budget iterate that failed twice is no warm start
+                self._qp.forget()  # a budget iterate that failed twice is no warm start
         if status == "budget":  # an iterate at the iteration budget
             status = "inaccurate" if feasible else "maximum iterations reached"
         return z, status, iters, feasible
 
-    def _refine(self) -> tuple[np.ndarray | None, str, int]:
-        """Continue the last OSQP solve (warm) at ``refine_eps``, then restore the tolerances."""
-        cfg = self.config
-        assert self._solver is not None
-        self._solver.update_settings(
-            eps_abs=cfg.refine_eps, eps_rel=cfg.refine_eps, max_iter=cfg.refine_max_iter
-        )
-        try:
-            res = self._solver.solve(raise_error=False)
-        finally:
-            self._solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter)
-        return self._take(res)
-
-    def _take(self, res: Any) -> tuple[np.ndarray | None, str, int]:
-        """An OSQP result as (solution, status name, iterations); keeps it for the shifted warm start.
-
-        Solved, solved inaccurately, or stopped at the iteration budget with an iterate (which the
-        caller checks); otherwise the iterate is forgotten and the solution is ``None``.
-        """
-        ok = self._osqp.SolverStatus
-        status = res.info.status_val
-        if status in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE) or (
-            status == ok.OSQP_MAX_ITER_REACHED and res.x is not None
-        ):
-            self._last_xy = (np.array(res.x), np.array(res.y))
-            name = {ok.OSQP_SOLVED: "solved", ok.OSQP_SOLVED_INACCURATE: "inaccurate"}.get(status, "budget")
-            return self._last_xy[0], name, int(res.info.iter)
-        self._forget_iterate()
-        return None, str(res.info.status), int(res.info.iter)
-
-    def _forget_iterate(self) -> None:
-        """After a failed solve OSQP's iterate is garbage: start the next solve from zero, not from it."""
-        assert self._solver is not None
-        self._solver.warm_start(x=np.zeros(self.layout.n_var), y=np.zeros(self.layout.n_con))
-        self._last_xy = None
+    @property
+    def _last_xy(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The last usable OSQP solution ``(x, y)`` (``None`` after a failed solve, or without OSQP)."""
+        return self._qp.last_xy if self._qp is not None else None
 
     def _shift_iterate(self, obs: Observation) -> None:
         """Warm-start from the last step's solution moved forward by the elapsed steps.
@@ -676,47 +802,13 @@ class MPCPlanner:
         if last is None or self._solver is None:
             return
         x, y, origin, t_prev = last
-        lay, n = self.layout, self.layout.n_steps
-        ratio = (obs.t_s - t_prev) / self.config.dt_s
-        m = round(ratio)
-        if not 1 <= m < n or abs(ratio - m) > 1e-6:
-            return
-        states = x[: 3 * (n + 1)].reshape(n + 1, 3)
-        tail = np.repeat(states[-1:], m, axis=0)
-        tail[:, 0] += states[-1, 1] * self.config.dt_s * np.arange(1, m + 1)
-        shifted = np.vstack([states[m:], tail])
-        shifted[:, 0] -= obs.ego.s_m - origin
-
-        def block(v: np.ndarray, width: int) -> np.ndarray:
-            tail = np.repeat(v[-width:].reshape(1, width), m, axis=0).ravel()
-            return np.concatenate([v[width * m :], tail])
-
-        jerk = x[lay.j(0) : lay.j(n - 1) + 1]
-        slack = x[lay.eps(1) : lay.eps(n) + 1]
-        x_new = np.concatenate([shifted.ravel(), block(jerk, 1), block(slack, 1)])
-        y_new = y.copy()
-        for rows, width in (
-            (lay.rows_dyn, 3),
-            (lay.rows_state, 3),
-            (lay.rows_jerk, 1),
-            (lay.rows_eps, 1),
-            (lay.rows_headway, 1),
-            (lay.rows_ttc, 1),
-        ):
-            if rows.stop > rows.start:
-                y_new[rows] = block(y[rows], width)
-        self._solver.warm_start(x=x_new, y=y_new)
+        shifted = shift_solution(x, y, self.layout, obs.t_s - t_prev, self.config.dt_s, obs.ego.s_m - origin)
+        if shifted is not None:
+            self._solver.warm_start(x=shifted[0], y=shifted[1])
 
     def _feasible(self, z: np.ndarray, data: QPData) -> bool:
         """The planner's own check: finite, and the constraints hold to a loose tolerance."""
-        if not np.all(np.isfinite(z)):
-            return False
-        az = self.A @ z
-        cfg = self.config
-        # OSQP's tolerance holds on its scaled problem; accept what is physically negligible
-        scale = np.maximum(np.abs(az), np.minimum(np.abs(data.upper), np.abs(az) + 1.0))
-        tol = 0.05 + 10.0 * cfg.eps_rel * scale
-        return bool(np.all(az <= data.upper + tol) and np.all(az >= data.lower - tol))
+        return constraints_hold(self.A, z, data.lower, data.upper, self.config.eps_rel)
 
     def plan(self, observation: Observation, prediction: Predictions) -> PlanResult:
         """Plan one step: update the QP data, warm-start, solve, check, command ``a_1``.
@@ -730,9 +822,13 @@ class MPCPlanner:
             On a bad forecast (see :meth:`qp_data`); a failed solve is never raised (fallback).
         """
         t0 = time.perf_counter()
+        return self._plan_with(observation, prediction, self.qp_data(observation, prediction), t0)
+
+    def _plan_with(
+        self, observation: Observation, prediction: Predictions, data: QPData, t0: float
+    ) -> PlanResult:
+        """:meth:`plan` from the step's data (``t0``: when the step began, for ``step_time_s``)."""
         cfg = self.config
-        p = cfg.strategy
-        data = self.qp_data(observation, prediction)
         t_solve = time.perf_counter()
         if cfg.shift_warm_start and cfg.warm_start:
             self._shift_iterate(observation)
@@ -759,11 +855,28 @@ class MPCPlanner:
             iters += more
             if feasible2:
                 data, z, status, feasible, escalated = hard, z2, status2, True, True
-        self._state = data.situation.state
         if self._last_xy is not None:
             self._last_step = (*self._last_xy, data.origin_s_m, observation.t_s)
         else:
             self._last_step = None
+        return self._finish(observation, data, z, status, feasible, escalated, solve_s, iters, t0)
+
+    def _finish(
+        self,
+        observation: Observation,
+        data: QPData,
+        z: np.ndarray | None,
+        status: str,
+        feasible: bool,
+        escalated: bool,
+        solve_s: float,
+        iters: int,
+        t0: float,
+    ) -> PlanResult:
+        """The step's command and result from its (checked) solution ``z`` (the fallback without one)."""
+        p = self.config.strategy
+        lay = self.layout
+        self._state = data.situation.state
         scene = data.scene
         assert scene is not None
         self._vehicle_states = scene.vehicle_states

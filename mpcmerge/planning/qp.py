@@ -31,7 +31,16 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["BIG", "QPLayout", "QPWeights", "build_matrices", "cost_vector"]
+__all__ = [
+    "BIG",
+    "BranchLayout",
+    "QPLayout",
+    "QPWeights",
+    "branch_matrices",
+    "build_matrices",
+    "cost_vector",
+    "scaled_weights",
+]
 
 BIG = 1.0e6
 """Stand-in for an infinite bound."""
@@ -230,3 +239,118 @@ def cost_vector(layout: QPLayout, weights: QPWeights, v_ref: np.ndarray, y_ref: 
     q[3 * k + 1] = -2 * w.w_v * v_ref - 2 * w.w_y * w.tau_s * y_ref
     q[layout.eps(1) : layout.eps(n) + 1] = w.w_e1
     return q
+
+
+def scaled_weights(weights: QPWeights, factor: float) -> QPWeights:
+    """``weights`` with the tracking terms (``w_v, w_a, w_j, w_y``) times ``factor``, the slack's unchanged.
+
+    A branch of the contingency QP weighs its tracking cost by its probability; its headway
+    row's exact penalty is not traded against probability (:func:`branch_matrices`).
+    """
+    w = weights
+    return QPWeights(
+        w_v=w.w_v * factor,
+        w_a=w.w_a * factor,
+        w_j=w.w_j * factor,
+        w_y=w.w_y * factor,
+        tau_s=w.tau_s,
+        w_e1=w.w_e1,
+        w_e2=w.w_e2,
+    )
+
+
+@dataclass(frozen=True)
+class BranchLayout:
+    """Index bookkeeping of the contingency QP: ``B`` copies of one horizon sharing the first inputs.
+
+    Decision vector ``z = [z_0 | z_1 | … | z_{B−1}]``, each ``z_b`` laid out as :class:`QPLayout`
+    (its own ``x_0 … x_N``, jerks and slacks). Constraint rows: branch ``b``'s rows of
+    :class:`QPLayout` at offset ``b · m``, then the coupling rows ``j_k^b − j_k^0 = 0`` for
+    ``b = 1 … B−1`` and ``k < shared_steps``. Every branch starts from the same measured ``x_0``,
+    so sharing ``j_0`` shares ``x_1`` and the command ``a_1``.
+    """
+
+    branch: QPLayout
+    """The layout of one branch (the single-forecast QP's)."""
+    n_branches: int
+    """B (>= 2)."""
+    shared_steps: int = 1
+    """How many first jerks all branches share (>= 1)."""
+
+    @property
+    def n_var(self) -> int:
+        """Length of z."""
+        return self.n_branches * self.branch.n_var
+
+    @property
+    def n_con(self) -> int:
+        """Number of constraint rows."""
+        return self.n_branches * self.branch.n_con + self.n_coupling
+
+    @property
+    def n_coupling(self) -> int:
+        """Number of coupling rows."""
+        return (self.n_branches - 1) * self.shared_steps
+
+    def var(self, b: int) -> slice:
+        """Branch ``b``'s block of z."""
+        n = self.branch.n_var
+        return slice(b * n, (b + 1) * n)
+
+    def con(self, b: int) -> slice:
+        """Branch ``b``'s block of rows."""
+        m = self.branch.n_con
+        return slice(b * m, (b + 1) * m)
+
+    @property
+    def rows_coupling(self) -> slice:
+        """The coupling rows (branch 1's ``shared_steps`` rows first, then branch 2's, …)."""
+        start = self.n_branches * self.branch.n_con
+        return slice(start, start + self.n_coupling)
+
+
+def branch_matrices(
+    layout: BranchLayout,
+    a_d: np.ndarray,
+    b_d: np.ndarray,
+    weights: QPWeights,
+    branch_weights: np.ndarray,
+    *,
+    ds_coef_s: float,
+    ttc_time_s: float = 3.0,
+) -> tuple[sp.csc_matrix, sp.csc_matrix]:
+    """``P`` (upper triangle) and ``A`` of the contingency QP (:class:`BranchLayout`).
+
+    Branch ``b``'s cost is the single-forecast QP's with its tracking terms times
+    ``branch_weights[b]`` (:func:`scaled_weights`); ``A`` does not depend on the weights, and
+    neither does the sparsity of ``P`` (weights > 0), so new weights are an update of ``P``'s
+    values only.
+    """
+    w = np.asarray(branch_weights, dtype=float)
+    if w.shape != (layout.n_branches,) or not np.all(w > 0):
+        raise ValueError(f"branch_matrices: {layout.n_branches} positive weights expected, got {w}")
+    blocks = [
+        build_matrices(
+            layout.branch,
+            a_d,
+            b_d,
+            scaled_weights(weights, float(wb)),
+            ds_coef_s=ds_coef_s,
+            ttc_time_s=ttc_time_s,
+        )
+        for wb in w
+    ]
+    p_mat = sp.block_diag([p for p, _ in blocks], format="csc")
+    a_blocks = sp.block_diag([a for _, a in blocks], format="csr")
+    lay = layout.branch
+    rows, cols, vals = [], [], []
+    r = 0
+    for b in range(1, layout.n_branches):
+        for k in range(layout.shared_steps):
+            rows += [r, r]
+            cols += [layout.var(b).start + lay.j(k), lay.j(k)]
+            vals += [1.0, -1.0]
+            r += 1
+    coupling = sp.csr_matrix((vals, (rows, cols)), shape=(layout.n_coupling, layout.n_var))
+    a_mat = sp.vstack([a_blocks, coupling], format="csc")
+    return sp.csc_matrix(p_mat), a_mat

@@ -12,10 +12,13 @@ from mpcmerge.planning.mpc import MPCConfig, MPCPlanner
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.rule import RuleBasedPlanner
 
-__all__ = ["DEFAULT_HORIZON_S", "PLANNERS", "make_planner"]
+__all__ = ["DEFAULT_HORIZON_S", "DEFAULT_PLANNERS", "PLANNERS", "make_planner"]
 
-PLANNERS = ("rule", "mpc")
-"""Planner names: the paper's rule planner and the MPC."""
+PLANNERS = ("rule", "mpc", "cmpc")
+"""Planner names: the paper's rule planner, the MPC and the contingency MPC."""
+DEFAULT_PLANNERS = ("rule", "mpc")
+"""The planners a command runs when none are named: the contingency MPC is asked for by name
+(``--planners rule mpc cmpc``); with a forecast without modes it plans as the MPC."""
 DEFAULT_HORIZON_S = 10.0
 """The default t_p (the paper's best, :class:`StrategyParams`' default) [s]."""
 
@@ -28,7 +31,9 @@ def make_planner(
     Parameters
     ----------
     name
-        ``"rule"`` or ``"mpc"`` (:data:`PLANNERS`).
+        ``"rule"``, ``"mpc"`` or ``"cmpc"`` (:data:`PLANNERS`; ``"cmpc"``: the contingency MPC,
+        :class:`~mpcmerge.planning.contingency.ContingencyMPCPlanner` with its default
+        :class:`~mpcmerge.planning.branches.ContingencyConfig`).
     horizon_s
         t_p, how far ahead a predicted merge triggers AIA [s]. For the MPC its QP horizon stays at
         :class:`MPCConfig`'s default.
@@ -47,4 +52,8 @@ def make_planner(
         return RuleBasedPlanner(params, dt_s=dt_s)
     if name == "mpc":
         return MPCPlanner(MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard))
+    if name == "cmpc":
+        from mpcmerge.planning.contingency import ContingencyMPCPlanner
+
+        return ContingencyMPCPlanner(MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard))
     raise ConfigError(f"unknown planner {name!r}; expected one of {PLANNERS}")

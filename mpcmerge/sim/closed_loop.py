@@ -159,7 +159,8 @@ class Episode:
     series: pd.DataFrame = field(repr=False)
     """One row per control step: t_s, s/v/a of the ADS, a_cmd, s/v/d of the HDV, in_lane, gap_m
     (to the HDV), p_aggressive, state, status, escalated (MPC: maximum-braking bounds outside
-    RTA), rear_limited, critical_id (-1: none), n_seen (vehicles perceived), solve_time_s,
+    RTA), rear_limited, branches and binding_branch (the contingency MPC's; 1 and 0 otherwise),
+    critical_id (-1: none), n_seen (vehicles perceived), solve_time_s,
     step_time_s, and the safety over every vehicle (:func:`~mpcmerge.sim.metrics.scene_safety`):
     ttc_s, drac_mps2, lead_gap_m, contact_at_fault, contact_not_at_fault, contact_rear_end,
     rear_gap_m, rear_ttc_s.
@@ -216,6 +217,8 @@ def episode_metrics(
         "fallbacks": int(np.sum(series["status"].to_numpy() == PlanStatus.FALLBACK.value)),
         "escalated_steps": int(series["escalated"].sum()) if "escalated" in series else 0,
         "rear_limited_steps": int(series["rear_limited"].sum()) if "rear_limited" in series else 0,
+        "branched_steps": int((series["branches"] > 1).sum()) if "branches" in series else 0,
+        "binding_steps": int((series["binding_branch"] > 0).sum()) if "binding_branch" in series else 0,
         "min_ttc_s": float(ttc.min()) if len(ttc) else float("inf"),
         "mean_finite_ttc_s": float(finite.mean()) if len(finite) else float("inf"),
         "tet_s": tet_s(ttc, dt_s, ttc_star_s),
@@ -526,6 +529,8 @@ def run_episode(
                 "status": res.status.value,
                 "escalated": bool(res.braking_escalated),
                 "rear_limited": bool(res.rear_limited),
+                "branches": int(res.branches),
+                "binding_branch": int(res.binding_branch),
                 "critical_id": -1 if res.critical_vehicle_id is None else int(res.critical_vehicle_id),
                 "n_seen": len(idx),
                 "solve_time_s": res.solve_time_s,

@@ -144,7 +144,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_commands(groups: Any) -> None:
     """Add the ``plan`` group to the CLI's sub-parsers ``groups``."""
-    from mpcmerge.planning.registry import DEFAULT_HORIZON_S, PLANNERS
+    from mpcmerge.planning.registry import DEFAULT_HORIZON_S, DEFAULT_PLANNERS, PLANNERS
     from mpcmerge.prediction.registry import PREDICTORS
     from mpcmerge.sim.traffic import TRAFFIC_MODES
 
@@ -199,7 +199,13 @@ def add_commands(groups: Any) -> None:
         "evaluate", help="the planner × predictor × horizon grid, Table 3 and scenario figures"
     )
     common(ev)
-    ev.add_argument("--planners", nargs="+", choices=PLANNERS, default=list(PLANNERS))
+    ev.add_argument(
+        "--planners",
+        nargs="+",
+        choices=PLANNERS,
+        default=list(DEFAULT_PLANNERS),
+        help=f"default: {' '.join(DEFAULT_PLANNERS)} (cmpc: the contingency MPC)",
+    )
     ev.add_argument("--predictors", nargs="+", choices=PREDICTORS, default=["none", "oracle", "cv"])
     ev.add_argument(
         "--horizons",
@@ -260,7 +266,7 @@ def cmd_cosim(args: argparse.Namespace) -> int:
 
 def add_cosim_command(groups: Any) -> None:
     """Add ``cosim`` to the CLI's sub-parsers ``groups``."""
-    from mpcmerge.sim.cosim import COSIM_PLANNERS, CosimConfig
+    from mpcmerge.sim.cosim import COSIM_DEFAULT_PLANNERS, COSIM_PLANNERS, CosimConfig
 
     p = groups.add_parser("cosim", help="the ADS drives inside SUMO among reactive drivers")
     p.add_argument("--out", required=True, help="output folder")
@@ -275,14 +281,18 @@ def add_cosim_command(groups: Any) -> None:
         "--ads-every", type=float, default=4.0, help="one ADS departure every this many s (default 4)"
     )
     p.add_argument(
-        "--planners", nargs="+", default=list(COSIM_PLANNERS), choices=COSIM_PLANNERS, help="default: all"
+        "--planners",
+        nargs="+",
+        default=list(COSIM_DEFAULT_PLANNERS),
+        choices=COSIM_PLANNERS,
+        help=f"default: {' '.join(COSIM_DEFAULT_PLANNERS)} (cmpc: the contingency MPC)",
     )
     p.add_argument(
         "--predictors",
         nargs="+",
         default=["none", "cv", "transformer"],
         choices=["none", "cv", "transformer"],
-        help="predictors of rule and mpc (default all; the transformer needs --model)",
+        help="predictors of rule, mpc and cmpc (default all; the transformer needs --model)",
     )
     p.add_argument("--model", default=None, help="model folder of `mpcmerge predict train`")
     p.add_argument(

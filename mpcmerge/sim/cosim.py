@@ -50,9 +50,11 @@ from mpcmerge.style.classifier import StyleClassifier
 from mpcmerge.style.online import OnlineStyleEstimator
 from mpcmerge.types import LaneRole
 
-__all__ = ["COSIM_PLANNERS", "CosimConfig", "Encounter", "choose_ads", "run_cosim"]
+__all__ = ["COSIM_DEFAULT_PLANNERS", "COSIM_PLANNERS", "CosimConfig", "Encounter", "choose_ads", "run_cosim"]
 
-COSIM_PLANNERS = ("sumo", "rule", "mpc")
+COSIM_PLANNERS = ("sumo", "rule", "mpc", "cmpc")
+COSIM_DEFAULT_PLANNERS = ("sumo", "rule", "mpc")
+"""The co-simulation's planners when none are named (``cmpc`` is asked for by name)."""
 """``sumo``: SUMO's own driver in the ADS's seat (the paired baseline); ``rule``, ``mpc``: ours."""
 
 _SPEED_MODE_OFF = 32  # every check off (SUMO's TraCI docs: speed mode 32)
@@ -523,6 +525,7 @@ def _encounter_step(
     x[0], x[1] = s_me, v_me  # SUMO moved it; the lag state a is the model's own
     a_cmd = float("nan")
     state = ""
+    branches = 1
     reused_ms = 0.0  # forecasts another ADS computed this step: counted at their cost
     t0 = time.perf_counter()
     if planner is not None:
@@ -575,13 +578,22 @@ def _encounter_step(
         res = planner.plan(obs, predictions)
         a_cmd = res.accel_mps2
         state = res.state.value
+        branches = res.branches
         x_next = ad @ x + bd[:, 0] * a_cmd
         x_next[1] = max(x_next[1], 0.0)
         libsumo.vehicle.setSpeed(vid, float(x_next[1]))
         x[2] = x_next[2]
         step_ms.append(1e3 * (time.perf_counter() - t0) + reused_ms)
     enc.rows.append(
-        {"t_s": t, "s_m": s_me, "v_mps": v_me, "a_cmd_mps2": a_cmd, "state": state, "length_m": ego_len}
+        {
+            "t_s": t,
+            "s_m": s_me,
+            "v_mps": v_me,
+            "a_cmd_mps2": a_cmd,
+            "state": state,
+            "branches": branches,
+            "length_m": ego_len,
+        }
     )
     st["k"] += 1
     return ""

@@ -21,7 +21,7 @@ import pandas as pd
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import Planner
 from mpcmerge.prediction.base import Predictor
-from mpcmerge.sim.cosim import COSIM_PLANNERS, CosimConfig, Encounter, run_cosim
+from mpcmerge.sim.cosim import COSIM_DEFAULT_PLANNERS, COSIM_PLANNERS, CosimConfig, Encounter, run_cosim
 from mpcmerge.sim.metrics import rms_jerk_mps3, scene_safety, tet_s, tit_s2
 from mpcmerge.style.classifier import StyleClassifier
 
@@ -90,6 +90,7 @@ def encounter_row(enc: Encounter, cfg: CosimConfig, planner: str, predictor: str
         "n_merges": len(merges),
         "merges_ahead": merges.count("ahead"),
         "n_vehicles_seen": len(ids),
+        "branched_steps": sum(1 for r in enc.rows if r.get("branches", 1) > 1),
         **{f"time_{st.lower()}_s": v for st, v in state_s.items()},
     }
 
@@ -182,7 +183,7 @@ def run_cell(
     rows = [encounter_row(e, cell.config, cell.planner, cell.predictor) for e in encounters if e.rows]
     series = pd.DataFrame(
         [{"ads_id": int(e.ads_id), **r} for e in encounters for r in e.rows],
-        columns=["ads_id", "t_s", "s_m", "v_mps", "a_cmd_mps2", "state", "length_m"],
+        columns=["ads_id", "t_s", "s_m", "v_mps", "a_cmd_mps2", "state", "branches", "length_m"],
     ).drop(columns="length_m")
     series.insert(0, "predictor", cell.predictor)
     series.insert(0, "planner", cell.planner)
@@ -197,6 +198,8 @@ _COST = {
     ("mpc", "cv"): 10.0,
     ("rule", "transformer"): 12.0,
     ("mpc", "transformer"): 16.0,
+    ("cmpc", "cv"): 10.0,
+    ("cmpc", "transformer"): 18.0,
 }
 """Relative wall time of the cells (the default run's, 2026-12-17; the transformer's a guess)."""
 
@@ -268,7 +271,7 @@ def cosim_cells(
 def cosim_to_folder(
     out: Path,
     cfg: CosimConfig,
-    planners: Sequence[str] = COSIM_PLANNERS,
+    planners: Sequence[str] = COSIM_DEFAULT_PLANNERS,
     predictors: Sequence[str] = ("none", "cv", "transformer"),
     *,
     model: str | None = None,

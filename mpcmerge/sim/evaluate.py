@@ -30,7 +30,7 @@ from mpcmerge.data.events import MergeEvent
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState
 from mpcmerge.planning.mpc import SolverFallbackWarning
-from mpcmerge.planning.registry import DEFAULT_HORIZON_S, PLANNERS, make_planner
+from mpcmerge.planning.registry import DEFAULT_HORIZON_S, DEFAULT_PLANNERS, PLANNERS, make_planner
 from mpcmerge.prediction.base import Predictor
 from mpcmerge.prediction.registry import PREDICTORS, cached_model, make_predictor
 from mpcmerge.sim.closed_loop import Episode, ScenarioConfig, make_scenario, run_episode, uses_context
@@ -76,6 +76,8 @@ METRIC_KEYS = (
     "fallbacks",
     "escalated_steps",
     "rear_limited_steps",
+    "branched_steps",
+    "binding_steps",
     "min_ttc_s",
     "mean_finite_ttc_s",
     "tet_s",
@@ -271,7 +273,7 @@ def _settings(
 
 def build_tasks(
     dataset: Dataset,
-    planners: Iterable[str] = PLANNERS,
+    planners: Iterable[str] = DEFAULT_PLANNERS,
     predictors: Iterable[str] = ("none", "oracle", "cv"),
     horizons_s: Iterable[float] = (DEFAULT_HORIZON_S,),
     *,
@@ -388,7 +390,7 @@ def run_tasks(
 
 def run_grid(
     dataset: Dataset,
-    planners: Iterable[str] = PLANNERS,
+    planners: Iterable[str] = DEFAULT_PLANNERS,
     predictors: Iterable[str] = ("none", "oracle", "cv"),
     horizons_s: Iterable[float] = (DEFAULT_HORIZON_S,),
     event_ids: Iterable[int] | None = None,

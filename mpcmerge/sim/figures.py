@@ -63,6 +63,7 @@ def plot_scenario(
     *,
     params: StrategyParams | None = None,
     title: str | None = None,
+    labels: tuple[str, str] | None = None,
 ) -> Path:
     """Draw two episodes of one event side by side (columns) in three panels (rows); write a PNG.
 
@@ -76,6 +77,10 @@ def plot_scenario(
         Strategy parameters for the D_s / D_f / D_c lines.
     title
         Figure title.
+    labels
+        The two columns' titles (default: the rule planner without prediction, RTA, and the
+        planner with its predictor, AIA). Steps a contingency MPC planned with branches
+        (``branches > 1`` in the series) are ticked under the gap panel.
     """
     if rta.event_id != aia.event_id:
         raise ConfigError(f"plot_scenario: episodes of different events ({rta.event_id}, {aia.event_id})")
@@ -87,9 +92,8 @@ def plot_scenario(
 
     p = params or StrategyParams()
     fig, axes = plt.subplots(3, 2, figsize=(12, 9), sharex="col")
-    for col, (ep, label) in enumerate(
-        ((rta, f"{rta.planner}, no prediction (RTA)"), (aia, f"{aia.planner} + {aia.predictor} (AIA)"))
-    ):
+    names = labels or (f"{rta.planner}, no prediction (RTA)", f"{aia.planner} + {aia.predictor} (AIA)")
+    for col, (ep, label) in enumerate(((rta, names[0]), (aia, names[1]))):
         s = ep.series
         t = s["t_s"].to_numpy()
         v = s["v_ego_mps"].to_numpy()
@@ -110,7 +114,13 @@ def plot_scenario(
         ax_g.plot(t, [p.d_s(x) for x in v], color="tab:red", ls="--", label="D_s")
         ax_g.plot(t, [p.d_f(x) for x in v], color="tab:green", ls="--", label="D_f")
         ax_g.plot(t, [p.d_c(x) for x in v], color="tab:blue", ls="--", label="D_c")
-        ax_g.set_ylim(min(-2.0, float(np.nanmin(gap)) - 1), max(80.0, 1.2 * p.d_c(float(v.max()))))
+        lo_g = min(-2.0, float(np.nanmin(gap)) - 1)
+        ax_g.set_ylim(lo_g, max(80.0, 1.2 * p.d_c(float(v.max()))))
+        if "branches" in s and (s["branches"] > 1).any():
+            on = (s["branches"] > 1).to_numpy()
+            ax_g.plot(
+                t[on], np.full(int(on.sum()), lo_g + 1.0), "|", color="tab:purple", label="contingency branch"
+            )
         ax_g.set_ylabel("gap [m]")
         ax_g.set_title("(b) gap (dotted: HDV enters the ADS's lane)")
         ax_g.legend(loc="upper left", fontsize=8, ncol=2)

@@ -14,11 +14,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from mpcmerge.data.io import atomic_open, jsonable, write_json, write_parquet
 from mpcmerge.exceptions import ConfigError
-from mpcmerge.planning.registry import DEFAULT_HORIZON_S, PLANNERS
+from mpcmerge.planning.registry import DEFAULT_HORIZON_S, DEFAULT_PLANNERS
 from mpcmerge.sim.evaluate import EpisodeTask, build_tasks, run_task, run_tasks
 from mpcmerge.sim.summary import TABLE3_HORIZONS_S, summarise, table3_markdown
 from mpcmerge.sim.traffic import TrafficConfig
@@ -30,7 +31,7 @@ __all__ = ["GridSpec", "evaluate_to_folder", "simulate_to_folder"]
 class GridSpec:
     """Every option of a closed-loop run (the command line's defaults)."""
 
-    planners: tuple[str, ...] = PLANNERS
+    planners: tuple[str, ...] = DEFAULT_PLANNERS
     """Planner names (:data:`~mpcmerge.planning.registry.PLANNERS`)."""
     predictors: tuple[str, ...] = ("none", "oracle", "cv")
     """Predictor names (:data:`~mpcmerge.prediction.registry.PREDICTORS`)."""
@@ -205,4 +206,60 @@ def evaluate_to_folder(
                 title=f"{pop} HDV, event {eid}: RTA (rule, no prediction) vs AIA (MPC + oracle, t_p 10 s)",
             )
             written.append(path.name)
+    if two_body and spec.figures and {"mpc", "cmpc"} <= set(spec.planners):
+        drawn = _contingency_figure(rows, tasks, out)
+        if drawn is not None:
+            written.append(drawn.name)
     return {**summary, "table3_markdown": markdown, "written": written, "wall_s": time.perf_counter() - t0}
+
+
+def _contingency_figure(rows: pd.DataFrame, tasks: list[EpisodeTask], out: Path) -> Path | None:
+    """``planning_contingency.png``: the MPC and the contingency MPC on one event, side by side.
+
+    The event (of the grid's predictor with the most branched steps) where the contingency MPC
+    cut the time with TTC below 3 s the most; if it cut it nowhere, where it raised it the most
+    (the figure then shows where it does not help). ``None`` when the grid has no branched step.
+    """
+    from dataclasses import replace
+
+    from mpcmerge.sim.figures import plot_scenario
+
+    if "branched_steps" not in rows:
+        return None
+    c = rows[rows["planner"] == "cmpc"]
+    if not len(c) or int(c["branched_steps"].sum()) == 0:
+        return None
+    predictor = str(c.groupby("predictor")["branched_steps"].sum().idxmax())
+    key = ["event_id", "horizon_s"]
+    pair = c[c["predictor"] == predictor].merge(
+        rows[(rows["planner"] == "mpc") & (rows["predictor"] == predictor)], on=key, suffixes=("_c", "_m")
+    )
+    pair = pair[pair["branched_steps_c"] > 0]
+    if not len(pair):
+        return None
+    gain = (pair["tet_s_m"] - pair["tet_s_c"]).to_numpy(dtype=float)
+    pick = int(np.argmax(gain)) if gain.max() > 0 else int(np.argmin(gain))
+    eid, horizon = int(pair["event_id"].iloc[pick]), float(pair["horizon_s"].iloc[pick])
+    base = next(
+        t
+        for t in tasks
+        if int(t.event.features["event_id"]) == eid and t.predictor == predictor and t.horizon_s == horizon
+    )
+    _, single = run_task(replace(base, planner="mpc", keep_series=True))
+    _, branched = run_task(replace(base, planner="cmpc", keep_series=True))
+    assert single is not None
+    assert branched is not None
+    path = out / "planning_contingency.png"
+    verdict = "cuts" if gain[pick] > 0 else "does not cut"
+    plot_scenario(
+        single,
+        branched,
+        path,
+        labels=(f"mpc + {predictor}", f"cmpc + {predictor}"),
+        title=(
+            f"event {eid}: the contingency MPC {verdict} the time below TTC 3 s "
+            f"({pair['tet_s_m'].iloc[pick]:.1f} s → {pair['tet_s_c'].iloc[pick]:.1f} s; "
+            "ticks: steps with a contingency branch)"
+        ),
+    )
+    return path

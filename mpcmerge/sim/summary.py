@@ -112,6 +112,8 @@ def _run_entry(g: pd.DataFrame) -> dict[str, Any]:
         "fallbacks": int(g["fallbacks"].sum()),
         "escalated_steps": _count(g, "escalated_steps"),
         "rear_limited_steps": _count(g, "rear_limited_steps"),
+        "branched_steps": _count(g, "branched_steps"),
+        "binding_steps": _count(g, "binding_steps"),
         "n_vehicles_seen": round(float(g["n_vehicles_seen"].mean()), 2) if "n_vehicles_seen" in g else 1.0,
         "min_ttc_s": {"p10": _finite_or_none(_quantile(ttc, 0.1)), "median": _finite_or_none(_median(ttc))},
         "rear_ttc_s": {

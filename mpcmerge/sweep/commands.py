@@ -99,9 +99,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             raise ConfigError(f"--{name.replace('_', '-')} is for --cosim sweeps")
     if args.planners and "sumo" in args.planners:
         raise ConfigError("the planner 'sumo' (SUMO's own driver) is for --cosim sweeps")
-    from mpcmerge.sim.evaluate import PLANNERS
+    from mpcmerge.planning.registry import DEFAULT_PLANNERS
 
-    args.planners = args.planners or list(PLANNERS)
+    args.planners = args.planners or list(DEFAULT_PLANNERS)
     args.predictors = args.predictors or ["none", "oracle", "cv"]
     args.horizons = args.horizons or [10.0]
     params = dict(parse_param(p) for p in args.param)

@@ -26,6 +26,8 @@ RUN_KEYS = {
     "fallbacks",
     "escalated_steps",
     "rear_limited_steps",
+    "branched_steps",
+    "binding_steps",
     "n_vehicles_seen",
     "min_ttc_s",
     "rear_ttc_s",

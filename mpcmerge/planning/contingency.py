@@ -1,0 +1,302 @@
+"""The contingency MPC: one nominal plan and a way out for every likely dangerous future, one QP.
+
+:class:`ContingencyMPCPlanner` plans ``B`` copies of the MPC's horizon in one sparse QP
+(:class:`~mpcmerge.planning.qp.BranchLayout`): branch 0 is the single-forecast MPC's (the mean
+forecasts with their margins), branches ``1 … B−1`` put a likely dangerous mode in place of a
+vehicle's forecast (:func:`~mpcmerge.planning.branches.contingency_branches`). The branches share
+their first input(s), so the command keeps every branch feasible: the ADS acts now so that each
+future stays safe, and commits only when the driver shows which it is (Alsterda, Brown and
+Gerdes, 2019; Bouzidi et al., 2024). Each branch runs the four-state decision on its own
+forecasts with its own hysteresis; the cost weighs each branch's tracking terms by its
+probability (:func:`~mpcmerge.planning.branches.branch_weights`), the headway rows' exact
+penalty is the same in every branch. A step without a contingency is the MPC's step, exactly
+(the single-branch QP, set up beside the branched one).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from mpcmerge.exceptions import ConfigError
+from mpcmerge.planning.base import DrivingState, Observation, PlanResult, Predictions
+from mpcmerge.planning.branches import Branch, ContingencyConfig, branch_weights, contingency_branches
+from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, OSQPProblem, QPData, shift_solution
+from mpcmerge.planning.qp import BIG, BranchLayout, branch_matrices, cost_vector
+from mpcmerge.planning.scene import predictions_by_id
+
+__all__ = ["BINDING_PULL", "ContingencyMPCPlanner"]
+
+BINDING_PULL = 1.0
+"""Least multiplier of a coupling row for its branch to bind the first input (cost per m/s³ of
+the first jerk; the tracking terms alone give a few tenths, an active headway row hundreds)."""
+
+
+class ContingencyMPCPlanner(MPCPlanner):
+    """Contingency MPC (module docstring; docs/planning.md, "Contingency MPC").
+
+    ``plan(observation, prediction)`` as :class:`MPCPlanner`; the reported ``state`` is the
+    nominal branch's, ``PlanResult.branches`` says how many futures the step planned for,
+    ``PlanResult.branch_states`` the contingencies' states and ``PlanResult.binding_branch``
+    which branch binds the shared first input. With forecasts that carry no modes (or no mode
+    that qualifies) every step is :class:`MPCPlanner`'s, command for command.
+    """
+
+    name = "cmpc"
+
+    def __init__(self, config: MPCConfig | None = None, contingency: ContingencyConfig | None = None) -> None:
+        super().__init__(config)
+        cfg = self.config
+        if cfg.backend != "osqp":
+            raise ConfigError(
+                f"ContingencyMPCPlanner solves its branched QP with OSQP; MPCConfig.backend={cfg.backend!r}"
+            )
+        self.contingency = ccfg = contingency or ContingencyConfig()
+        if ccfg.shared_steps >= cfg.horizon_steps:
+            raise ConfigError(
+                f"ContingencyConfig.shared_steps={ccfg.shared_steps} must be below the horizon "
+                f"({cfg.horizon_steps} steps)"
+            )
+        self.branch_layout = lay = BranchLayout(self.layout, ccfg.n_branches, ccfg.shared_steps)
+        self._weights = branch_weights([], ccfg)
+        self.branch_P, self.branch_A = branch_matrices(
+            lay,
+            self.a_d,
+            self.b_d,
+            cfg.weights,
+            np.ones(ccfg.n_branches),
+            ds_coef_s=cfg.strategy.ds_coef_s,
+            ttc_time_s=cfg.ttc_time_s,
+        )
+        # P(w).data = unit.data * factor: each stored entry belongs to one branch's tracking terms
+        # (times that branch's weight) or to a slack term (times 1)
+        unit = self.branch_P
+        cols = np.repeat(np.arange(unit.shape[1]), np.diff(unit.indptr))
+        self._p_unit = unit.data.copy()
+        self._p_branch = cols // self.layout.n_var
+        within = cols % self.layout.n_var
+        eps0 = self.layout.eps(1)
+        self._p_slack = within >= eps0
+        lower = np.full(lay.n_con, -BIG)
+        upper = np.full(lay.n_con, BIG)
+        for b in range(ccfg.n_branches):
+            rows = lay.con(b)
+            lower[rows][: 3 + 3 * self.layout.n_steps] = 0.0
+            upper[rows][: 3 + 3 * self.layout.n_steps] = 0.0
+        lower[lay.rows_coupling] = upper[lay.rows_coupling] = 0.0
+        self._bqp = OSQPProblem(self._p_values(self._weights), self.branch_A, cfg, lower, upper)
+        self.branch_P = self._p_values(self._weights)
+        self._branch_states: list[dict[int, DrivingState]] = [{} for _ in range(ccfg.n_branches - 1)]
+        self._branch_last: tuple[np.ndarray, np.ndarray, float, float] | None = None
+        self.n_branched_steps = 0
+        """Steps planned with contingency branches since the planner was made."""
+
+    def _p_values(self, weights: np.ndarray) -> Any:
+        p_mat = self.branch_P.copy()
+        factor = np.where(self._p_slack, 1.0, weights[self._p_branch])
+        p_mat.data = self._p_unit * factor
+        return p_mat
+
+    def reset(self) -> None:
+        """As :meth:`MPCPlanner.reset`, and each branch's states."""
+        super().reset()
+        self._branch_states = [{} for _ in range(self.contingency.n_branches - 1)]
+        self._branch_last = None
+
+    def plan(self, observation: Observation, prediction: Predictions) -> PlanResult:
+        """Plan one step (class notes)."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        preds = predictions_by_id(observation, prediction)
+        nominal = self.qp_data(observation, preds)
+        assert nominal.scene is not None
+        branches = contingency_branches(
+            observation,
+            preds,
+            nominal.scene,
+            cfg.strategy,
+            self.contingency,
+            yield_gap_m=cfg.yield_gap_m,
+            go_first=cfg.go_first,
+        )
+        if not branches:
+            self._branch_states = [{} for _ in self._branch_states]
+            self._branch_last = None
+            return self._plan_with(observation, preds, nominal, t0)
+        return self._plan_branched(observation, preds, nominal, branches, t0)
+
+    # -- the branched step -----------------------------------------------------------------------
+    def _branch_data(self, obs: Observation, branch: Branch, b: int, *, emergency: bool = False) -> QPData:
+        maximum = self.contingency.braking == "maximum"
+        return self.qp_data(
+            obs, branch.predictions, emergency=emergency or maximum, previous=self._branch_states[b - 1]
+        )
+
+    def _contingency_data(
+        self, obs: Observation, nominal: QPData, branch: Branch, b: int, *, emergency: bool = False
+    ) -> QPData | None:
+        """Branch ``b``'s data, or ``None`` when it asks nothing more of the plan than the nominal.
+
+        A branch is kept when its headway row's bound lies at least
+        :attr:`~ContingencyConfig.min_gap_difference_m` below the nominal's at some step; its
+        references are capped at the nominal's (a way out is never a reason to go faster).
+        """
+        data = self._branch_data(obs, branch, b, emergency=emergency)
+        rows = self.layout.rows_headway
+        if not np.any(data.upper[rows] < nominal.upper[rows] - self.contingency.min_gap_difference_m):
+            self._branch_states[b - 1] = data.scene.vehicle_states if data.scene is not None else {}
+            return None
+        y_b, v_b, y_0, v_0 = data.y_ref, data.v_ref, nominal.y_ref, nominal.v_ref
+        assert y_b is not None and y_0 is not None  # noqa: PT018 (qp_data sets both)
+        assert v_b is not None and v_0 is not None  # noqa: PT018
+        y_ref = np.minimum(y_b, y_0)
+        v_ref = np.minimum(v_b, v_0)
+        q = cost_vector(self.layout, self.config.weights, v_ref, y_ref)
+        return replace(data, q=q, y_ref=y_ref, v_ref=v_ref)
+
+    def _stack(self, datas: list[QPData], weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        lay = self.layout
+        w_e1 = self.config.weights.w_e1
+        eps = slice(lay.eps(1), lay.eps(lay.n_steps) + 1)
+        qs = []
+        for d, w in zip(datas, weights, strict=True):
+            q = d.q * w  # the tracking terms' linear part scales with the weight ...
+            q[eps] = w_e1  # ... the slack's exact penalty does not
+            qs.append(q)
+        n_c = self.branch_layout.n_coupling
+        q = np.concatenate(qs)
+        lower = np.concatenate([d.lower for d in datas] + [np.zeros(n_c)])
+        upper = np.concatenate([d.upper for d in datas] + [np.zeros(n_c)])
+        return q, lower, upper
+
+    def _warm_start_branched(self, obs: Observation) -> None:
+        """Warm-start the branched QP from the last step's solution, moved forward (either QP's)."""
+        blay = self.branch_layout
+        nb = blay.n_branches
+        if self._branch_last is not None:
+            x, y, origin, t_prev = self._branch_last
+            xs = [x[blay.var(b)] for b in range(nb)]
+            ys = [y[blay.con(b)] for b in range(nb)]
+            y_c = y[blay.rows_coupling]
+        elif self._last_step is not None:  # a single-branch step: every branch starts from it
+            x0, y0, origin, t_prev = self._last_step
+            xs, ys, y_c = [x0] * nb, [y0] * nb, np.zeros(blay.n_coupling)
+        else:
+            return
+        moved = [
+            shift_solution(xb, yb, self.layout, obs.t_s - t_prev, self.config.dt_s, obs.ego.s_m - origin)
+            for xb, yb in zip(xs, ys, strict=True)
+        ]
+        if any(m is None for m in moved):
+            return
+        x_new = np.concatenate([m[0] for m in moved if m is not None])
+        y_new = np.concatenate([m[1] for m in moved if m is not None] + [y_c])
+        self._bqp.solver.warm_start(x=x_new, y=y_new)
+
+    def _slack_needed(self, z_b: np.ndarray) -> float:
+        lay = self.layout
+        return float(np.max(z_b[lay.eps(1) : lay.eps(lay.n_steps) + 1]))
+
+    def _plan_branched(
+        self, obs: Observation, preds: Predictions, nominal: QPData, branches: list[Branch], t0: float
+    ) -> PlanResult:
+        cfg, ccfg = self.config, self.contingency
+        blay = self.branch_layout
+        nb = blay.n_branches
+        kept: list[Branch] = []
+        datas = [nominal]
+        for br in branches:
+            data = self._contingency_data(obs, nominal, br, len(kept) + 1)
+            if data is not None:
+                kept.append(br)
+                datas.append(data)
+        if not kept:  # no branch asks more of the plan than the nominal: the MPC's step
+            self._branch_last = None
+            return _with_branches(self._plan_with(obs, preds, nominal, t0), 1, 0, ())
+        branches = kept
+        datas += [nominal] * (nb - len(datas))  # branches without a future of their own repeat the nominal
+        weights = branch_weights([br.probability for br in branches], ccfg)
+        t_solve = time.perf_counter()
+        if not np.array_equal(weights, self._weights):
+            self._bqp.solver.update(Px=self._p_values(weights).data)
+            self._weights = weights
+        if cfg.shift_warm_start and cfg.warm_start:
+            self._warm_start_branched(obs)
+        z, status, iters, feasible = self._bqp.solve_checked(*self._stack(datas, weights))
+        solve_s = time.perf_counter() - t_solve
+        escalate = np.isfinite(cfg.escalate_slack_m)
+        if escalate:
+            # a branch that needs headway slack at comfort braking (or a failed solve): that branch
+            # again with the maximum-braking bounds, as the single-forecast MPC escalates
+            redo = [
+                b
+                for b in range(len(branches) + 1)
+                if not datas[b].max_braking
+                and (
+                    not feasible
+                    or z is None
+                    or (
+                        self._slack_needed(z[blay.var(b)]) > cfg.escalate_slack_m
+                        and not datas[b].rear_limited
+                    )
+                )
+            ]
+            if redo:
+                hard = list(datas)
+                for b in redo:
+                    if b == 0:
+                        hard[0] = self.qp_data(obs, preds, emergency=True)
+                    else:
+                        capped = self._contingency_data(obs, hard[0], branches[b - 1], b, emergency=True)
+                        hard[b] = capped if capped is not None else hard[0]
+                hard[len(branches) + 1 :] = [hard[0]] * (nb - len(branches) - 1)
+                t_hard = time.perf_counter()
+                z2, status2, more, feasible2 = self._bqp.solve_checked(*self._stack(hard, weights))
+                solve_s += time.perf_counter() - t_hard
+                iters += more
+                if feasible2:
+                    datas, z, status, feasible = hard, z2, status2, True
+        if not feasible or z is None:
+            # no plan keeps every future: the single-forecast MPC's step (its fallback if that fails)
+            self._branch_last = None
+            for b, br in enumerate(branches, start=1):
+                self._branch_states[b - 1] = self._branch_data(obs, br, b).scene.vehicle_states  # type: ignore[union-attr]
+            result = self._plan_with(obs, preds, nominal, t0)
+            return _with_branches(result, len(branches) + 1, 0, ())
+        self.n_branched_steps += 1
+        assert self._bqp.last_xy is not None
+        x, y = self._bqp.last_xy
+        self._branch_last = (x, y, nominal.origin_s_m, obs.t_s)
+        self._last_step = (x[blay.var(0)], y[blay.con(0)], nominal.origin_s_m, obs.t_s)
+        for b in range(1, len(branches) + 1):
+            scene_b = datas[b].scene
+            assert scene_b is not None
+            self._branch_states[b - 1] = scene_b.vehicle_states
+        binding = self._binding(y)
+        result = self._finish(
+            obs, datas[0], z[blay.var(0)], status, True, datas[0].emergency_braking, solve_s, iters, t0
+        )
+        states = tuple(d.situation.state for d in datas[1 : len(branches) + 1])
+        return _with_branches(result, len(branches) + 1, binding, states)
+
+    def _binding(self, y: np.ndarray) -> int:
+        """The branch whose coupling row pulls the shared first jerk down the most (0: none does).
+
+        The coupling row ``j_0^b − j_0^0 = 0`` has multiplier ``y_b`` (OSQP's sign convention):
+        ``y_b < 0`` says branch ``b``'s cost would fall with a lower first jerk than the nominal's,
+        by ``|y_b|`` per m/s³. A pull below :data:`BINDING_PULL` counts as none.
+        """
+        blay = self.branch_layout
+        s = blay.shared_steps
+        pull = -y[blay.rows_coupling].reshape(blay.n_branches - 1, s)[:, 0]
+        b = int(np.argmax(pull))
+        return b + 1 if pull[b] > BINDING_PULL else 0
+
+
+def _with_branches(
+    result: PlanResult, branches: int, binding: int, states: tuple[DrivingState, ...]
+) -> PlanResult:
+    return replace(result, branches=branches, binding_branch=binding, branch_states=states)
