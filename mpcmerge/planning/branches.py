@@ -40,7 +40,7 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState, Observation
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.scene import Role, Scene, future_on
-from mpcmerge.planning.situation import assess_entry, merge_index, steps_within
+from mpcmerge.planning.situation import assess_entry, steps_within
 from mpcmerge.prediction.base import Prediction
 
 __all__ = ["Branch", "ContingencyConfig", "branch_weights", "contingency_branches", "mode_prediction"]
@@ -182,17 +182,16 @@ def contingency_branches(
                     found.append(((obs.t_s, -gap_short), k, float(probs[k])))
         elif role in (Role.MERGER, Role.OTHER) and not vehicle.in_ego_lane:
             nominal_aia = sv is not None and sv.situation.state is DrivingState.AIA
-            for k in ks.tolist():
+            # every mode's first step in the lane within t_p at once (merge_index of each mode)
+            n = steps_within(pred, obs.t_s, params.prediction_horizon_s)
+            d = pred.modes[ks, :n, 1]
+            inside = d >= obs.lane_boundary_d_m
+            if obs.lane_left_boundary_d_m != float("inf"):
+                inside &= d < obs.lane_left_boundary_d_m
+            entering = inside.any(axis=1)
+            first = inside.argmax(axis=1) if n else np.zeros(len(ks), dtype=int)
+            for k, index in zip(ks[entering].tolist(), first[entering].tolist(), strict=True):
                 mode = mode_prediction(pred, k, config.mode_margin)
-                index = merge_index(
-                    mode,
-                    obs.lane_boundary_d_m,
-                    obs.t_s,
-                    params.prediction_horizon_s,
-                    obs.lane_left_boundary_d_m,
-                )
-                if index < 0:
-                    continue
                 sit = assess_entry(  # the mode alone, from cruising (no hysteresis)
                     obs, vehicle, mode, index, params, None, yield_gap_m=yield_gap_m, go_first=go_first
                 )

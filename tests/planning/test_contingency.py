@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState, Observation, PlanStatus, SurroundingVehicle, VehicleState
 from mpcmerge.planning.branches import (
+    Branch,
     ContingencyConfig,
     branch_weights,
     contingency_branches,
@@ -235,3 +236,42 @@ def test_random_two_mode_scenes_give_finite_commands_in_limits(
         assert np.isfinite(res.accel_mps2)
         assert -p.a_d_mps2 - 1e-9 <= res.accel_mps2 <= p.a_max_mps2 + 1e-9
         assert 1 <= res.branches <= n_branches
+
+
+def test_a_branch_is_a_way_out_never_a_reason_to_go_faster():
+    """A kept branch bounds the headway row more tightly than the nominal somewhere, and its
+    references never exceed the nominal's."""
+    obs = ramp_obs()
+    pred = two_mode_prediction(obs, 0.3)
+    planner = ContingencyMPCPlanner()
+    preds = predictions_by_id(obs, pred)
+    nominal = planner.qp_data(obs, preds)
+    (branch,) = contingency_branches(
+        obs, preds, nominal.scene, planner.config.strategy, planner.contingency, yield_gap_m=4.0
+    )
+    data = planner._contingency_data(obs, nominal, branch, 1)
+    assert data is not None
+    rows = planner.layout.rows_headway
+    assert np.any(data.upper[rows] < nominal.upper[rows] - 2.0)
+    assert np.all(data.v_ref <= nominal.v_ref) and np.all(data.y_ref <= nominal.y_ref)
+    # a "mode" that is the mean itself asks nothing more of the plan: no branch
+    mean_path = np.stack([pred.s_m, pred.d_m, pred.v_mps], axis=1)[None]
+    as_mode = Prediction(**{**pred.__dict__, "modes": mean_path, "mode_probs": np.array([1.0])})
+    same = Branch({7: mode_prediction(as_mode, 0)}, 0.5, ((7, 0),))
+    assert planner._contingency_data(obs, nominal, same, 1) is None
+
+
+def test_the_step_after_a_branched_one_warm_starts_from_its_nominal_branch():
+    """Branched, then single, then branched steps: every step solves, and the single QP's warm
+    start is the nominal branch of the branched solution shifted by one step."""
+    planner = ContingencyMPCPlanner()
+    seen = []
+    for step, p_mode in enumerate([0.3, 0.05, 0.3, 0.3]):
+        obs = ramp_obs(t=0.1 * step, s_ego=1.4 * step)
+        res = planner.plan(obs, two_mode_prediction(obs, p_mode))
+        seen.append(res.branches)
+        assert res.status in (PlanStatus.OK, PlanStatus.INACCURATE)
+        x, y, origin, t = planner._last_step
+        assert len(x) == planner.layout.n_var and len(y) == planner.layout.n_con
+        assert t == pytest.approx(obs.t_s) and origin == pytest.approx(obs.ego.s_m)
+    assert seen == [2, 1, 2, 2]
