@@ -227,6 +227,7 @@ class ContingencyMPCPlanner(MPCPlanner):
             self._warm_start_branched(obs)
         z, status, iters, feasible = self._bqp.solve_checked(*self._stack(datas, weights))
         solve_s = time.perf_counter() - t_solve
+        solution = self._bqp.last_xy  # (x, y) of z, kept if a harder re-solve is not taken
         escalate = np.isfinite(cfg.escalate_slack_m)
         if escalate:
             # a branch that needs headway slack at comfort braking (or a failed solve): that branch
@@ -259,6 +260,7 @@ class ContingencyMPCPlanner(MPCPlanner):
                 iters += more
                 if feasible2:
                     datas, z, status, feasible = hard, z2, status2, True
+                    solution = self._bqp.last_xy
         if not feasible or z is None:
             # no plan keeps every future: the single-forecast MPC's step (its fallback if that fails)
             self._branch_last = None
@@ -267,8 +269,8 @@ class ContingencyMPCPlanner(MPCPlanner):
             result = self._plan_with(obs, preds, nominal, t0)
             return _with_branches(result, len(branches) + 1, 0, ())
         self.n_branched_steps += 1
-        assert self._bqp.last_xy is not None
-        x, y = self._bqp.last_xy
+        assert solution is not None
+        x, y = solution
         self._branch_last = (x, y, nominal.origin_s_m, obs.t_s)
         self._last_step = (x[blay.var(0)], y[blay.con(0)], nominal.origin_s_m, obs.t_s)
         for b in range(1, len(branches) + 1):

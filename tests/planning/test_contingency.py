@@ -275,3 +275,40 @@ def test_the_step_after_a_branched_one_warm_starts_from_its_nominal_branch():
         assert len(x) == planner.layout.n_var and len(y) == planner.layout.n_con
         assert t == pytest.approx(obs.t_s) and origin == pytest.approx(obs.ego.s_m)
     assert seen == [2, 1, 2, 2]
+
+
+def test_a_failed_escalation_keeps_the_first_branched_solution(monkeypatch):
+    obs = ramp_obs()
+    pred = two_mode_prediction(obs, 0.3)
+    planner = ContingencyMPCPlanner()
+    real = planner._bqp.solve_checked
+    calls = []
+
+    def second_fails(q, lower, upper):
+        calls.append(1)
+        if len(calls) == 2:
+            planner._bqp.forget()
+            return None, "primal infeasible", 10, False
+        return real(q, lower, upper)
+
+    monkeypatch.setattr(planner._bqp, "solve_checked", second_fails)
+    monkeypatch.setattr(planner, "_slack_needed", lambda z_b: 1.0)  # every branch "needs slack"
+    res = planner.plan(obs, pred)
+    assert len(calls) == 2
+    assert res.branches == 2 and res.status in (PlanStatus.OK, PlanStatus.INACCURATE)
+    assert planner._branch_last is not None and np.isfinite(res.accel_mps2)
+
+
+def test_no_branched_solution_gives_the_mpcs_step(monkeypatch):
+    obs = ramp_obs()
+    pred = two_mode_prediction(obs, 0.3)
+    planner = ContingencyMPCPlanner()
+
+    def fails(q, lower, upper):
+        return None, "primal infeasible", 10, False
+
+    monkeypatch.setattr(planner._bqp, "solve_checked", fails)
+    res = planner.plan(obs, pred)
+    expected = MPCPlanner().plan(obs, pred)
+    assert res.accel_mps2 == expected.accel_mps2 and res.status is expected.status
+    assert res.branches == 2 and res.binding_branch == 0 and planner.n_fallbacks == 0
