@@ -505,6 +505,11 @@ def main() -> None:
     parser.add_argument("--branches", type=int, default=2, help="B of the contingency timing")
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args()
+    if args.contingency_events > 0 and not Path(args.model).exists():
+        parser.error(
+            f"--model {args.model}: no such model (the contingency timing needs the trained transformer; "
+            "`make demo` trains one into runs/demo/models), or pass --contingency-events 0"
+        )
     n_nmpc = max(0, min(args.nmpc_events, args.events))
     ds = load_dataset(args.data)
     inputs: list[list[tuple]] = []

@@ -32,7 +32,8 @@ __all__ = ["BINDING_PULL", "ContingencyMPCPlanner"]
 
 BINDING_PULL = 1.0
 """Least multiplier of a coupling row for its branch to bind the first input (cost per m/s³ of
-the first jerk; the tracking terms alone give a few tenths, an active headway row hundreds)."""
+the first jerk; 485 in the analytic two-mode case of the tests, where the branch's headway row
+makes the command brake)."""
 
 
 class ContingencyMPCPlanner(MPCPlanner):
@@ -80,15 +81,17 @@ class ContingencyMPCPlanner(MPCPlanner):
         within = cols % self.layout.n_var
         eps0 = self.layout.eps(1)
         self._p_slack = within >= eps0
+        # set up with the equality rows as equalities (initial state, dynamics, coupling), as the
+        # MPC: OSQP picks each row's step size from its type at set-up
         lower = np.full(lay.n_con, -BIG)
         upper = np.full(lay.n_con, BIG)
+        n_eq = self.layout.rows_dyn.stop  # initial-state and dynamics rows of a branch
         for b in range(ccfg.n_branches):
-            rows = lay.con(b)
-            lower[rows][: 3 + 3 * self.layout.n_steps] = 0.0
-            upper[rows][: 3 + 3 * self.layout.n_steps] = 0.0
+            start = lay.con(b).start
+            lower[start : start + n_eq] = upper[start : start + n_eq] = 0.0
         lower[lay.rows_coupling] = upper[lay.rows_coupling] = 0.0
-        self._bqp = OSQPProblem(self._p_values(self._weights), self.branch_A, cfg, lower, upper)
         self.branch_P = self._p_values(self._weights)
+        self._bqp = OSQPProblem(self.branch_P, self.branch_A, cfg, lower, upper)
         self._branch_states: list[dict[int, DrivingState]] = [{} for _ in range(ccfg.n_branches - 1)]
         self._branch_last: tuple[np.ndarray, np.ndarray, float, float] | None = None
         self.n_branched_steps = 0
