@@ -267,8 +267,9 @@ class ContingencyMPCPlanner(MPCPlanner):
         if not feasible or z is None:
             # no plan keeps every future: the single-forecast MPC's step (its fallback if that fails)
             self._branch_last = None
-            for b, br in enumerate(branches, start=1):
-                self._branch_states[b - 1] = self._branch_data(obs, br, b).scene.vehicle_states  # type: ignore[union-attr]
+            for b in range(1, len(branches) + 1):
+                scene_b = datas[b].scene
+                self._branch_states[b - 1] = scene_b.vehicle_states if scene_b is not None else {}
             result = self._plan_with(obs, preds, nominal, t0)
             return _with_branches(result, len(branches) + 1, 0, ())
         self.n_branched_steps += 1
