@@ -79,8 +79,7 @@ class ContingencyMPCPlanner(MPCPlanner):
         self._p_unit = unit.data.copy()
         self._p_branch = cols // self.layout.n_var
         within = cols % self.layout.n_var
-        eps0 = self.layout.eps(1)
-        self._p_slack = within >= eps0
+        self._p_slack = within >= self.layout.slacks.start
         # set up with the equality rows as equalities (initial state, dynamics, coupling), as the
         # MPC: OSQP picks each row's step size from its type at set-up
         lower = np.full(lay.n_con, -BIG)
@@ -161,9 +160,8 @@ class ContingencyMPCPlanner(MPCPlanner):
         return replace(data, q=q, y_ref=y_ref, v_ref=v_ref)
 
     def _stack(self, datas: list[QPData], weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        lay = self.layout
         w_e1 = self.config.weights.w_e1
-        eps = slice(lay.eps(1), lay.eps(lay.n_steps) + 1)
+        eps = self.layout.slacks
         qs = []
         for d, w in zip(datas, weights, strict=True):
             q = d.q * w  # the tracking terms' linear part scales with the weight ...
@@ -200,8 +198,7 @@ class ContingencyMPCPlanner(MPCPlanner):
         self._bqp.solver.warm_start(x=x_new, y=y_new)
 
     def _slack_needed(self, z_b: np.ndarray) -> float:
-        lay = self.layout
-        return float(np.max(z_b[lay.eps(1) : lay.eps(lay.n_steps) + 1]))
+        return float(np.max(z_b[self.layout.slacks]))
 
     def _plan_branched(
         self, obs: Observation, preds: Predictions, nominal: QPData, branches: list[Branch], t0: float
@@ -218,7 +215,7 @@ class ContingencyMPCPlanner(MPCPlanner):
                 datas.append(data)
         if not kept:  # no branch asks more of the plan than the nominal: the MPC's step
             self._branch_last = None
-            return _with_branches(self._plan_with(obs, preds, nominal, t0), 1, 0, ())
+            return self._plan_with(obs, preds, nominal, t0)
         branches = kept
         datas += [nominal] * (nb - len(datas))  # branches without a future of their own repeat the nominal
         weights = branch_weights([br.probability for br in branches], ccfg)

@@ -283,7 +283,7 @@ def shift_solution(
         return np.concatenate([v[width * m :], tail])
 
     jerk = x[lay.j(0) : lay.j(n - 1) + 1]
-    slack = x[lay.eps(1) : lay.eps(n) + 1]
+    slack = x[lay.slacks]
     x_new = np.concatenate([shifted.ravel(), block(jerk, 1), block(slack, 1)])
     y_new = y.copy()
     for rows, width in (
@@ -836,11 +836,7 @@ class MPCPlanner:
         solve_s = time.perf_counter() - t_solve
         escalated = data.emergency_braking
         lay = self.layout
-        needs_slack = (
-            not feasible
-            or z is None
-            or float(np.max(z[lay.eps(1) : lay.eps(lay.n_steps) + 1])) > cfg.escalate_slack_m
-        )
+        needs_slack = not feasible or z is None or float(np.max(z[lay.slacks])) > cfg.escalate_slack_m
         if (
             not data.max_braking
             and np.isfinite(cfg.escalate_slack_m)

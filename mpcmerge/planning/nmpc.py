@@ -414,8 +414,8 @@ class NMPCReference:
         out[:3] = data.lower[lay.rows_init]
         j = z[lay.j(0) : lay.j(0) + n]
         out[lay.j(0) : lay.j(0) + n] = np.r_[j[1:], j[-1:]]
-        e = z[lay.eps(1) : lay.eps(1) + n]
-        out[lay.eps(1) : lay.eps(1) + n] = np.r_[e[1:], e[-1:]]
+        e = z[lay.slacks]
+        out[lay.slacks] = np.r_[e[1:], e[-1:]]
         return out
 
     def solve(self, data: QPData, ttc: TTCData, *, warm: NMPCSolution | None = None) -> NMPCSolution:

@@ -100,6 +100,11 @@ class QPLayout:
         """Index of ε_k (k = 1 … N)."""
         return 3 * (self.n_steps + 1) + self.n_steps + (k - 1)
 
+    @property
+    def slacks(self) -> slice:
+        """The slacks ε_1 … ε_N in z."""
+        return slice(self.eps(1), self.eps(self.n_steps) + 1)
+
     # row blocks
     @property
     def rows_init(self) -> slice:
@@ -237,7 +242,7 @@ def cost_vector(layout: QPLayout, weights: QPWeights, v_ref: np.ndarray, y_ref: 
     k = np.arange(1, n + 1)
     q[3 * k] = -2 * w.w_y * y_ref
     q[3 * k + 1] = -2 * w.w_v * v_ref - 2 * w.w_y * w.tau_s * y_ref
-    q[layout.eps(1) : layout.eps(n) + 1] = w.w_e1
+    q[layout.slacks] = w.w_e1
     return q
 
 
