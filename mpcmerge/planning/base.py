@@ -46,7 +46,8 @@ class PlanStatus(StrEnum):
     INACCURATE = "inaccurate"
     """OSQP reported 'solved inaccurate'; the solution passed the planner's own feasibility check."""
     FALLBACK = "fallback"
-    """The solve failed; the command is the documented maximum-braking fallback."""
+    """No solution passed the planner's check in time; the command is a fallback
+    (:attr:`PlanResult.fallback` says which: the last plan shifted, comfort or maximum braking)."""
 
 
 @dataclass(frozen=True)
@@ -205,6 +206,16 @@ class PlanResult:
     (:class:`~mpcmerge.planning.contingency.ContingencyMPCPlanner`)."""
     branch_states: tuple[DrivingState, ...] = ()
     """Each contingency branch's driving state (``state`` is the nominal branch's)."""
+    fallback: str = ""
+    """With ``status`` FALLBACK, where the command came from: ``"previous plan"`` (the last
+    solved plan shifted to now, which still keeps the step's bounds), ``"comfort braking"`` (it
+    keeps the headway) or ``"maximum braking"``; ``""`` otherwise."""
+    emergency: bool = False
+    """The MPC recognised before solving that no plan keeps the headway and braked as its bounds
+    allow, without a solve (``MPCConfig.emergency_shortcut``; status OK)."""
+    solver: str = ""
+    """The solver whose solution gave the command (``"osqp"``, ``"piqp"``, a qpsolvers name); ``""``
+    for the rule planner, an emergency or a fallback."""
 
 
 @runtime_checkable

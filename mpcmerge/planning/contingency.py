@@ -23,13 +23,17 @@ import numpy as np
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState, Observation, PlanResult, Predictions
+from mpcmerge.planning.bounded import PIQPProblem
 from mpcmerge.planning.branches import Branch, ContingencyConfig, branch_weights, contingency_branches
-from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, OSQPProblem, QPData, shift_solution
+from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, OSQPProblem, QPData, shift_solution, solve_in_time
 from mpcmerge.planning.qp import BIG, BranchLayout, branch_matrices, cost_vector
 from mpcmerge.planning.scene import predictions_by_id
 
 __all__ = ["BINDING_PULL", "ContingencyMPCPlanner"]
 
+BRANCHED_SHARE = 0.7
+"""Share of ``MPCConfig.deadline_ms`` the branched solve may use (the rest is left for the
+single-forecast MPC's step that follows a failed branched solve)."""
 BINDING_PULL = 1.0
 """Least multiplier of a coupling row for its branch to bind the first input (cost per m/s³ of
 the first jerk; 485 in the analytic two-mode case of the tests, where the branch's headway row
@@ -91,6 +95,17 @@ class ContingencyMPCPlanner(MPCPlanner):
         lower[lay.rows_coupling] = upper[lay.rows_coupling] = 0.0
         self.branch_P = self._p_values(self._weights)
         self._bqp = OSQPProblem(self.branch_P, self.branch_A, cfg, lower, upper)
+        self._bbounded = (
+            PIQPProblem(
+                self.branch_P,
+                self.branch_A,
+                self.branch_layout,
+                eps=cfg.bounded_eps,
+                max_iter=cfg.bounded_max_iter,
+            )
+            if cfg.bounded_solver == "piqp" and cfg.backend == "osqp"
+            else None
+        )
         self._branch_states: list[dict[int, DrivingState]] = [{} for _ in range(ccfg.n_branches - 1)]
         self._branch_last: tuple[np.ndarray, np.ndarray, float, float] | None = None
         self.n_branched_steps = 0
@@ -173,8 +188,11 @@ class ContingencyMPCPlanner(MPCPlanner):
         upper = np.concatenate([d.upper for d in datas] + [np.zeros(n_c)])
         return q, lower, upper
 
-    def _warm_start_branched(self, obs: Observation) -> None:
-        """Warm-start the branched QP from the last step's solution, moved forward (either QP's)."""
+    def _warm_start_branched(self, obs: Observation) -> bool:
+        """Warm-start the branched QP from the last step's solution, moved forward (either QP's).
+
+        Whether it did.
+        """
         blay = self.branch_layout
         nb = blay.n_branches
         if self._branch_last is not None:
@@ -186,16 +204,17 @@ class ContingencyMPCPlanner(MPCPlanner):
             x0, y0, origin, t_prev = self._last_step
             xs, ys, y_c = [x0] * nb, [y0] * nb, np.zeros(blay.n_coupling)
         else:
-            return
+            return False
         moved = [
             shift_solution(xb, yb, self.layout, obs.t_s - t_prev, self.config.dt_s, obs.ego.s_m - origin)
             for xb, yb in zip(xs, ys, strict=True)
         ]
         if any(m is None for m in moved):
-            return
+            return False
         x_new = np.concatenate([m[0] for m in moved if m is not None])
         y_new = np.concatenate([m[1] for m in moved if m is not None] + [y_c])
         self._bqp.solver.warm_start(x=x_new, y=y_new)
+        return True
 
     def _slack_needed(self, z_b: np.ndarray) -> float:
         return float(np.max(z_b[self.layout.slacks]))
@@ -223,9 +242,16 @@ class ContingencyMPCPlanner(MPCPlanner):
         if not np.array_equal(weights, self._weights):
             self._bqp.solver.update(Px=self._p_values(weights).data)
             self._weights = weights
-        if cfg.shift_warm_start and cfg.warm_start:
-            self._warm_start_branched(obs)
-        z, status, iters, feasible = self._bqp.solve_checked(*self._stack(datas, weights))
+        warm = cfg.shift_warm_start and cfg.warm_start and self._warm_start_branched(obs)
+        cold = cfg.warm_start and not warm
+        share = cfg.osqp_share if self._bbounded is not None else 1.0
+        # the branched solve gets most of the step's deadline; the single-forecast MPC's step,
+        # which follows when it fails, the rest
+        until = None if cfg.deadline_ms is None else t0 + BRANCHED_SHARE * 1e-3 * cfg.deadline_ms
+        q, lower, upper = self._stack(datas, weights)
+        z, status, iters, feasible, solver = solve_in_time(
+            self._bqp, self._bbounded, q, lower, upper, until=until, cold=cold, share=share
+        )
         solve_s = time.perf_counter() - t_solve
         solution = self._bqp.last_xy  # (x, y) of z, kept if a harder re-solve is not taken
         escalate = np.isfinite(cfg.escalate_slack_m)
@@ -245,7 +271,7 @@ class ContingencyMPCPlanner(MPCPlanner):
                     )
                 )
             ]
-            if redo:
+            if redo and (until is None or time.perf_counter() < until):
                 hard = list(datas)
                 for b in redo:
                     if b == 0:
@@ -255,11 +281,14 @@ class ContingencyMPCPlanner(MPCPlanner):
                         hard[b] = capped if capped is not None else hard[0]
                 hard[len(branches) + 1 :] = [hard[0]] * (nb - len(branches) - 1)
                 t_hard = time.perf_counter()
-                z2, status2, more, feasible2 = self._bqp.solve_checked(*self._stack(hard, weights))
+                q2, lower2, upper2 = self._stack(hard, weights)
+                z2, status2, more, feasible2, solver2 = solve_in_time(
+                    self._bqp, self._bbounded, q2, lower2, upper2, until=until, cold=False, share=share
+                )
                 solve_s += time.perf_counter() - t_hard
                 iters += more
                 if feasible2:
-                    datas, z, status, feasible = hard, z2, status2, True
+                    datas, z, status, feasible, solver = hard, z2, status2, True, solver2
                     solution = self._bqp.last_xy
         if not feasible or z is None:
             # no plan keeps every future: the single-forecast MPC's step (its fallback if that fails)
@@ -279,8 +308,18 @@ class ContingencyMPCPlanner(MPCPlanner):
             assert scene_b is not None
             self._branch_states[b - 1] = scene_b.vehicle_states
         binding = self._binding(y)
+        self._last_plan = (z[blay.var(0)].copy(), nominal.origin_s_m, obs.t_s)
         result = self._finish(
-            obs, datas[0], z[blay.var(0)], status, True, datas[0].emergency_braking, solve_s, iters, t0
+            obs,
+            datas[0],
+            z[blay.var(0)],
+            status,
+            True,
+            datas[0].emergency_braking,
+            solve_s,
+            iters,
+            t0,
+            solver=solver,
         )
         states = tuple(d.situation.state for d in datas[1 : len(branches) + 1])
         return _with_branches(result, len(branches) + 1, binding, states)

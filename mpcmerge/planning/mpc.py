@@ -13,6 +13,7 @@ import numpy as np
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState, Observation, PlanResult, PlanStatus, Predictions
+from mpcmerge.planning.bounded import PIQPProblem
 from mpcmerge.planning.model import jerk_integrator
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.qp import BIG, QPLayout, QPWeights, build_matrices, cost_vector
@@ -27,6 +28,7 @@ __all__ = [
     "SolverFallbackWarning",
     "constraints_hold",
     "shift_solution",
+    "solve_in_time",
 ]
 
 logger = logging.getLogger(__name__)
@@ -173,13 +175,74 @@ class MPCConfig:
     backend: str = "osqp"
     """``"osqp"`` (set up once, update and warm-start) or a solver name of qpsolvers (the problem is
     solved anew each step; for comparisons)."""
+    deadline_ms: float | None = 10.0
+    """Wall-time bound of one :meth:`MPCPlanner.plan` step [ms] (docs/planning.md, "A step that
+    finishes in time"). OSQP gets :attr:`osqp_share` of what is left after the data are assembled
+    (its ``time_limit``); the refinement and the escalated solve only what is left then. A step
+    that starts cold (after :meth:`~MPCPlanner.reset`, a jump in time, or a failed step) goes to
+    the :attr:`bounded_solver` at once; so does a warm step whose OSQP solve did not finish in its
+    share. Without a checked solution in time the command comes from the last plan shifted, if it
+    still keeps this step's bounds, else from braking at comfort or, when nothing else keeps the
+    headway, at maximum (``PlanResult.fallback``). ``None``: no deadline (OSQP's iteration budgets
+    alone, as before)."""
+    osqp_share: float = 0.5
+    """Share of the step's remaining time OSQP may use before the bounded solver takes over."""
+    bounded_solver: str | None = "piqp"
+    """``"piqp"``: the interior-point solver of :mod:`mpcmerge.planning.bounded`, set up once and
+    updated each step, for cold starts and OSQP solves that miss their share of the deadline.
+    ``None``: OSQP alone."""
+    osqp_budget_iter: int = 250
+    """With a deadline and a bounded solver: OSQP's iteration budget of one solve (and of its
+    refinement), after which the bounded solver solves the step. An iteration budget (about 4–5 ms at N = 100
+    here) rather than the clock decides, so that closed loops repeat exactly; OSQP's
+    ``time_limit`` (its :attr:`osqp_share` of the time left) only guards a loaded machine."""
+    bounded_max_iter: int = 60
+    """Iteration cap of the bounded solver (the MPC's QPs need 9–20; 60 bounds a solve at about
+    4 ms here)."""
+    bounded_eps: float = 1e-5
+    """Absolute tolerance of the bounded solver."""
+    emergency_shortcut: bool = True
+    """Recognise before solving that no plan keeps the headway: when braking as hard as the step's
+    bounds allow (maximum braking in RTA or an escalation, comfort braking for a close follower)
+    still violates the headway row by more than :attr:`escalate_slack_m`, that braking path is
+    the plan and its first acceleration the command, without a solve. Braking at the bounds
+    minimises every ``s_k`` and ``v_k`` at once, hence every slack ``ε_k``; with the slack's
+    linear weight (1e3) far above the tracking terms' the QP's optimum brakes the same way, but
+    OSQP needs thousands of iterations to find it (``PlanResult.emergency``)."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon_steps, int) or self.horizon_steps < 2:
             raise ConfigError(f"MPCConfig.horizon_steps must be an integer >= 2, got {self.horizon_steps!r}")
-        for name in ("max_iter", "refine_max_iter", "check_termination", "adaptive_rho_interval"):
+        if self.deadline_ms is not None and not (
+            isinstance(self.deadline_ms, int | float)
+            and np.isfinite(self.deadline_ms)
+            and self.deadline_ms > 0
+        ):
+            raise ConfigError(
+                f"MPCConfig.deadline_ms must be a positive finite number of milliseconds or None, "
+                f"got {self.deadline_ms!r}"
+            )
+        if not (isinstance(self.osqp_share, int | float) and 0 < self.osqp_share <= 1):
+            raise ConfigError(f"MPCConfig.osqp_share must be in (0, 1], got {self.osqp_share!r}")
+        if self.bounded_solver not in (None, "piqp"):
+            raise ConfigError(f"MPCConfig.bounded_solver must be 'piqp' or None, got {self.bounded_solver!r}")
+        if not isinstance(self.bounded_max_iter, int) or self.bounded_max_iter < 1:
+            raise ConfigError(
+                f"MPCConfig.bounded_max_iter must be a positive integer, got {self.bounded_max_iter!r}"
+            )
+        if not (np.isfinite(self.bounded_eps) and self.bounded_eps > 0):
+            raise ConfigError(
+                f"MPCConfig.bounded_eps must be a positive finite number, got {self.bounded_eps!r}"
+            )
+        for name in (
+            "max_iter",
+            "refine_max_iter",
+            "osqp_budget_iter",
+            "check_termination",
+            "adaptive_rho_interval",
+        ):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < (1 if name.endswith("max_iter") else 0):
+            if not isinstance(value, int) or value < (1 if name.endswith("iter") else 0):
                 raise ConfigError(f"MPCConfig.{name} must be a non-negative integer, got {value!r}")
         for name in (
             "dt_s",
@@ -240,6 +303,14 @@ class QPData:
     """The position reference of ``s_k + τ v_k`` on steps 1 … N (what ``q`` encodes) [m]."""
     v_ref: np.ndarray | None = None
     """The speed reference on steps 1 … N [m/s]."""
+    braking_path: tuple[np.ndarray, np.ndarray] | None = None
+    """Stations (from the origin) and speeds on steps 1 … N braking as hard as the data's bounds
+    allow (``None`` without a headway bound)."""
+    braking_accel_mps2: float = 0.0
+    """The acceleration after one step of :attr:`braking_path` [m/s²]."""
+    no_safe_plan: bool = False
+    """Even :attr:`braking_path` violates the headway row by more than
+    :attr:`MPCConfig.escalate_slack_m` (:attr:`MPCConfig.emergency_shortcut`)."""
 
 
 def constraints_hold(a_mat: Any, z: np.ndarray, lower: np.ndarray, upper: np.ndarray, eps_rel: float) -> bool:
@@ -299,6 +370,14 @@ def shift_solution(
     return x_new, y_new
 
 
+DEADLINE_RESERVE = 0.05
+"""Share of :attr:`MPCConfig.deadline_ms` kept for the step's end (the result, a fallback's check)."""
+BUDGET_STATUS = {"budget": "maximum iterations reached", "time": "time limit reached"}
+"""Status of a solve stopped at its budget whose iterate fails the check."""
+NO_TIME_LIMIT_S = 1.0e10
+"""OSQP's ``time_limit`` when the planner sets none [s]."""
+
+
 class OSQPProblem:
     """One OSQP workspace of the MPC: set up once, then ``update(q, l, u)``, warm start, solve, check.
 
@@ -315,6 +394,10 @@ class OSQPProblem:
 
         self.config = cfg = config
         self.A = a_mat
+        # with a bounded solver OSQP's solve and refinement stop at its budget and the bounded
+        # solver takes over: an iteration budget, not the clock, decides, so runs repeat exactly
+        self.bounded = cfg.bounded_solver is not None and cfg.deadline_ms is not None
+        self.max_iter = cfg.osqp_budget_iter if self.bounded else cfg.max_iter
         self.n_var, self.n_con = a_mat.shape[1], a_mat.shape[0]
         self._status = osqp.SolverStatus
         self.solver = osqp.OSQP()
@@ -327,7 +410,7 @@ class OSQPProblem:
             verbose=False,
             eps_abs=cfg.eps_abs,
             eps_rel=cfg.eps_rel,
-            max_iter=cfg.max_iter,
+            max_iter=self.max_iter,
             warm_starting=cfg.warm_start,
             polishing=False,
             check_termination=cfg.check_termination,
@@ -336,28 +419,57 @@ class OSQPProblem:
         )
         self.last_xy: tuple[np.ndarray, np.ndarray] | None = None
         """The last usable solution (primal, dual)."""
+        self._limited = False
+        self.timed_out = False
+        """The last solve stopped at its ``time_limit``."""
+
+    def adopt(self, x: np.ndarray, y: np.ndarray) -> None:
+        """Take another solver's solution as the last one (and as OSQP's iterate)."""
+        self.solver.warm_start(x=x, y=y)
+        self.last_xy = (x, y)
 
     def solve(
-        self, q: np.ndarray, lower: np.ndarray, upper: np.ndarray
+        self, q: np.ndarray, lower: np.ndarray, upper: np.ndarray, time_limit_s: float | None = None
     ) -> tuple[np.ndarray | None, str, int]:
-        """Update the vectors and solve: (solution or ``None``, status name, iterations)."""
+        """Update the vectors and solve: (solution or ``None``, status name, iterations).
+
+        ``time_limit_s``: OSQP's ``time_limit`` for this solve (``None``: none).
+        """
         self.solver.update(q=q, l=lower, u=upper)
+        self._time_limit(time_limit_s)
         return self.take(self.solver.solve(raise_error=False))
 
+    def _time_limit(self, seconds: float | None) -> None:
+        if seconds is not None or self._limited:
+            self.solver.update_settings(time_limit=NO_TIME_LIMIT_S if seconds is None else max(seconds, 1e-5))
+            self._limited = seconds is not None
+
     def solve_checked(
-        self, q: np.ndarray, lower: np.ndarray, upper: np.ndarray
+        self,
+        q: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        *,
+        until: float | None = None,
+        share: float = 1.0,
     ) -> tuple[np.ndarray | None, str, int, bool]:
-        """Solve, check the solution, refine once if OSQP's answer fails the check."""
-        z, status, iters = self.solve(q, lower, upper)
+        """Solve, check the solution, refine once if OSQP's answer fails the check.
+
+        ``until``: the ``time.perf_counter()`` by which the solve must end (``None``: no deadline);
+        the solve gets ``share`` of the time left, the refinement what is left after it.
+        """
+        limit = None if until is None else share * (until - time.perf_counter())
+        z, status, iters = self.solve(q, lower, upper, limit)
         feasible = z is not None and self.feasible(z, lower, upper)
-        if z is not None and not feasible:
+        if z is not None and not feasible and not (until is not None and time.perf_counter() >= until):
+            self._time_limit(None if until is None else share * (until - time.perf_counter()))
             z, status, more = self.refine()
             iters += more
             feasible = z is not None and self.feasible(z, lower, upper)
             if not feasible and z is not None:
                 self.forget()  # a budget iterate that failed twice is no warm start
-        if status == "budget":  # an iterate at the iteration budget
-            status = "inaccurate" if feasible else "maximum iterations reached"
+        if status in ("budget", "time"):  # an iterate at the iteration budget or the time limit
+            status = "inaccurate" if feasible else BUDGET_STATUS[status]
         return z, status, iters, feasible
 
     def feasible(self, z: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
@@ -368,23 +480,32 @@ class OSQPProblem:
         """Continue the last solve (warm) at ``refine_eps``, then restore the tolerances."""
         cfg = self.config
         self.solver.update_settings(
-            eps_abs=cfg.refine_eps, eps_rel=cfg.refine_eps, max_iter=cfg.refine_max_iter
+            eps_abs=cfg.refine_eps,
+            eps_rel=cfg.refine_eps,
+            max_iter=min(cfg.refine_max_iter, self.max_iter) if self.bounded else cfg.refine_max_iter,
         )
         try:
             res = self.solver.solve(raise_error=False)
         finally:
-            self.solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter)
+            self.solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=self.max_iter)
         return self.take(res)
 
     def take(self, res: Any) -> tuple[np.ndarray | None, str, int]:
         """An OSQP result as (solution, status name, iterations); keeps it for the warm start."""
         ok = self._status
         status = res.info.status_val
+        self.timed_out = status == ok.OSQP_TIME_LIMIT_REACHED
         if status in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE) or (
-            status == ok.OSQP_MAX_ITER_REACHED and res.x is not None
+            status in (ok.OSQP_MAX_ITER_REACHED, ok.OSQP_TIME_LIMIT_REACHED)
+            and res.x is not None
+            and np.all(np.isfinite(res.x))
         ):
             self.last_xy = (np.array(res.x), np.array(res.y))
-            name = {ok.OSQP_SOLVED: "solved", ok.OSQP_SOLVED_INACCURATE: "inaccurate"}.get(status, "budget")
+            name = {
+                ok.OSQP_SOLVED: "solved",
+                ok.OSQP_SOLVED_INACCURATE: "inaccurate",
+                ok.OSQP_TIME_LIMIT_REACHED: "time",
+            }.get(status, "budget")
             return self.last_xy[0], name, int(res.info.iter)
         self.forget()
         return None, str(res.info.status), int(res.info.iter)
@@ -393,6 +514,39 @@ class OSQPProblem:
         """Start the next solve from zero, not from the last iterate."""
         self.solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
         self.last_xy = None
+
+
+def solve_in_time(
+    qp: OSQPProblem,
+    bounded: PIQPProblem | None,
+    q: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    *,
+    until: float | None,
+    cold: bool,
+    share: float,
+) -> tuple[np.ndarray | None, str, int, bool, str]:
+    """OSQP, then the bounded solver if OSQP's answer fails the check (at once if ``cold``).
+
+    ``until``: the ``time.perf_counter()`` by which the solve must end (``None``: no deadline);
+    OSQP gets ``share`` of the time left. A bounded solution that passes the check becomes OSQP's
+    last solution and iterate. (solution, status, iterations, passed, the solver that passed).
+    """
+    z, status, iters, feasible = None, "not solved", 0, False
+    if not (cold and bounded is not None):
+        z, status, iters, feasible = qp.solve_checked(q, lower, upper, until=until, share=share)
+        if qp.timed_out and bounded is not None:
+            # stopped by the clock: not used (what the clock decides would not repeat)
+            feasible = False
+        if feasible or bounded is None:
+            return z, status, iters, feasible, "osqp" if feasible else ""
+    zb, status_b, more = bounded.solve(q, lower, upper)
+    iters += more
+    if zb is not None and qp.feasible(zb, lower, upper):
+        qp.adopt(zb, bounded.dual())
+        return zb, "solved" if status_b == "solved" else "inaccurate", iters, True, bounded.name
+    return z, status if z is not None else f"{bounded.name}: {status_b}", iters, False, ""
 
 
 class MPCPlanner:
@@ -450,6 +604,12 @@ class MPCPlanner:
         self._t_rel = self._k * cfg.dt_s
         self._solver: Any = None
         self._qp: OSQPProblem | None = None
+        self._bounded: PIQPProblem | None = None
+        self._solver_used = ""
+        # the bound rows (state, jerk, slack, headway) a shifted previous plan must keep
+        self._a_bounds = self.A[self.layout.rows_state.start :].tocsr()
+        # after a solved step: its solution, origin and time (the previous-plan fallback)
+        self._last_plan: tuple[np.ndarray, float, float] | None = None
         if cfg.backend == "osqp":
             n = self.layout
             lower = np.full(n.n_con, -BIG)
@@ -458,6 +618,10 @@ class MPCPlanner:
             lower[n.rows_dyn] = upper[n.rows_dyn] = 0.0
             self._qp = OSQPProblem(self.P, self.A, cfg, lower, upper)
             self._solver = self._qp.solver
+            if cfg.bounded_solver == "piqp":
+                self._bounded = PIQPProblem(
+                    self.P, self.A, self.layout, eps=cfg.bounded_eps, max_iter=cfg.bounded_max_iter
+                )
         else:
             import qpsolvers
             import scipy.sparse as sp
@@ -482,6 +646,7 @@ class MPCPlanner:
         """Forget the driving states (start of a new episode); the factorisation is kept."""
         self._state = None
         self._last_step = None
+        self._last_plan = None
         self._vehicle_states = {}
 
     def qp_data(
@@ -639,6 +804,18 @@ class MPCPlanner:
         )
         lower[lay.rows_jerk] = j_lo
         upper[lay.rows_jerk] = j_hi
+        # the same guard for v <= v_max: from a high speed and a positive acceleration the jerk
+        # limit cannot avoid a little more speed
+        upper[st + 1 : st + 3 * lay.n_steps : 3] = np.maximum(
+            p.v_max_mps, self._max_speed_path(ego.v_mps, ego.a_mps2, j_lo) + 1e-3
+        )
+        braking_path = None
+        no_safe_plan = False
+        if active_vehicles:
+            braking_path = self._braking_path(ego.v_mps, ego.a_mps2, a_lo, j_lo, j_hi)
+            excess = braking_path[0] + p.ds_coef_s * braking_path[1] - upper[lay.rows_headway]
+            no_safe_plan = bool(np.any(active & (excess > cfg.escalate_slack_m)))
+        braking_accel = self._first_braking_accel(ego.a_mps2, a_lo, j_lo, j_hi)
         bad = lower > upper
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
@@ -656,6 +833,9 @@ class MPCPlanner:
             headway_room_m=headway_room,
             y_ref=y_ref,
             v_ref=v_ref,
+            braking_path=braking_path,
+            braking_accel_mps2=braking_accel,
+            no_safe_plan=no_safe_plan,
         )
 
     def _cruise_references(self, v0_mps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -737,6 +917,16 @@ class MPCPlanner:
         v_at_zero = v0 + a0 * t_zero + 0.5 * j_hi * t_zero**2
         return np.where(t < t_zero, rising, v_at_zero)
 
+    def _max_speed_path(self, v0: float, a0: float, j_lo: float) -> np.ndarray:
+        """Highest speeds the jerk limit ``j_lo`` (< 0) forces on steps 1..N from ``a0 > 0``."""
+        t = self._t_rel
+        if a0 <= 0.0:
+            return np.full_like(t, v0)
+        t_zero = a0 / -j_lo
+        falling = v0 + a0 * t + 0.5 * j_lo * t**2
+        v_at_zero = v0 + a0 * t_zero + 0.5 * j_lo * t_zero**2
+        return np.where(t < t_zero, falling, v_at_zero)
+
     # -- solving ---------------------------------------------------------------------------------
     def _fallback_accel(self, obs: Observation) -> float:
         p = self.config.strategy
@@ -774,18 +964,25 @@ class MPCPlanner:
             return None, "failed", 0
         return np.asarray(z), "solved", 0
 
-    def _solve_checked(self, data: QPData) -> tuple[np.ndarray | None, str, int, bool]:
-        """Solve, check the solution, refine once if OSQP's answer fails the check."""
-        z, status, iters = self._solve(data)
-        feasible = z is not None and self._feasible(z, data)
-        if z is not None and not feasible and self._qp is not None:
-            z, status, more = self._qp.refine()
-            iters += more
+    def _solve_checked(
+        self, data: QPData, until: float | None = None, cold: bool = False
+    ) -> tuple[np.ndarray | None, str, int, bool]:
+        """Solve, check the solution, refine once if OSQP's answer fails the check.
+
+        ``until``: the ``time.perf_counter()`` by which the solve must end (``None``: no deadline).
+        OSQP gets :attr:`MPCConfig.osqp_share` of the time left; if its answer fails the check (or
+        at once, for a ``cold`` step) the bounded solver solves the QP and its solution becomes
+        OSQP's warm start. ``self._solver_used`` names the solver whose solution passed.
+        """
+        if self._qp is None:  # qpsolvers, solved anew (comparisons)
+            z, status, iters = self._solve(data)
             feasible = z is not None and self._feasible(z, data)
-            if not feasible and z is not None:
-                self._qp.forget()  # a budget iterate that failed twice is no warm start
-        if status == "budget":  # an iterate at the iteration budget
-            status = "inaccurate" if feasible else "maximum iterations reached"
+            self._solver_used = self.config.backend if feasible else ""
+            return z, status, iters, feasible
+        share = self.config.osqp_share if self._bounded is not None else 1.0
+        z, status, iters, feasible, self._solver_used = solve_in_time(
+            self._qp, self._bounded, data.q, data.lower, data.upper, until=until, cold=cold, share=share
+        )
         return z, status, iters, feasible
 
     @property
@@ -793,22 +990,74 @@ class MPCPlanner:
         """The last usable OSQP solution ``(x, y)`` (``None`` after a failed solve, or without OSQP)."""
         return self._qp.last_xy if self._qp is not None else None
 
-    def _shift_iterate(self, obs: Observation) -> None:
+    def _shift_iterate(self, obs: Observation) -> bool:
         """Warm-start from the last step's solution moved forward by the elapsed steps.
 
-        See :attr:`MPCConfig.shift_warm_start`.
+        See :attr:`MPCConfig.shift_warm_start`. Whether it did.
         """
         last = self._last_step
         if last is None or self._solver is None:
-            return
+            return False
         x, y, origin, t_prev = last
         shifted = shift_solution(x, y, self.layout, obs.t_s - t_prev, self.config.dt_s, obs.ego.s_m - origin)
         if shifted is not None:
             self._solver.warm_start(x=shifted[0], y=shifted[1])
+            return True
+        return False
 
     def _feasible(self, z: np.ndarray, data: QPData) -> bool:
         """The planner's own check: finite, and the constraints hold to a loose tolerance."""
         return constraints_hold(self.A, z, data.lower, data.upper, self.config.eps_rel)
+
+    def _previous_plan(self, obs: Observation, data: QPData) -> np.ndarray | None:
+        """The last solved plan moved forward to now, if it still keeps this step's bounds.
+
+        Its states, jerks and slacks shifted by the elapsed steps (:func:`shift_solution`), the
+        slacks set to zero: it must keep the state, jerk and headway rows of ``data`` without any
+        (the initial-state and dynamics rows are not checked: the ADS is not exactly where the
+        plan put it). ``None`` when there is none or it does not.
+        """
+        last = self._last_plan
+        if last is None:
+            return None
+        x, origin, t_prev = last
+        lay = self.layout
+        shifted = shift_solution(
+            x, np.zeros(lay.n_con), lay, obs.t_s - t_prev, self.config.dt_s, obs.ego.s_m - origin
+        )
+        if shifted is None:
+            return None
+        z = shifted[0]
+        z[lay.slacks] = 0.0
+        rows = slice(lay.rows_state.start, lay.n_con)
+        if not constraints_hold(self._a_bounds, z, data.lower[rows], data.upper[rows], self.config.eps_rel):
+            return None
+        return z
+
+    def _braking_fallback(self, obs: Observation, data: QPData) -> tuple[float, np.ndarray, np.ndarray, str]:
+        """Braking at the comfort limits if that keeps the headway row, else at the maximum.
+
+        (command, planned stations, planned speeds, :attr:`PlanResult.fallback`).
+        """
+        p = self.config.strategy
+        lay = self.layout
+        ego = obs.ego
+        s_c, v_c = self._braking_path(
+            ego.v_mps, ego.a_mps2, -p.a_comfort_mps2, -p.jerk_max_mps3, p.jerk_max_mps3
+        )
+        excess = s_c + p.ds_coef_s * v_c - data.upper[lay.rows_headway]
+        if np.all(excess <= 0.0):
+            a = self._first_braking_accel(ego.a_mps2, -p.a_comfort_mps2, -p.jerk_max_mps3, p.jerk_max_mps3)
+            return a, s_c + data.origin_s_m, v_c, "comfort braking"
+        s_m, v_m = self._braking_path(
+            ego.v_mps, ego.a_mps2, -p.a_d_mps2, -p.jerk_emergency_mps3, p.jerk_max_mps3
+        )
+        return self._fallback_accel(obs), s_m + data.origin_s_m, v_m, "maximum braking"
+
+    def _first_braking_accel(self, a0: float, a_lo: float, j_lo: float, j_hi: float) -> float:
+        """The acceleration after one step of :meth:`_braking_path`."""
+        dt = self.config.dt_s
+        return float(max(min(a_lo, a0 + j_hi * dt), a0 + j_lo * dt))
 
     def plan(self, observation: Observation, prediction: Predictions) -> PlanResult:
         """Plan one step: update the QP data, warm-start, solve, check, command ``a_1``.
@@ -829,10 +1078,14 @@ class MPCPlanner:
     ) -> PlanResult:
         """:meth:`plan` from the step's data (``t0``: when the step began, for ``step_time_s``)."""
         cfg = self.config
+        until = None if cfg.deadline_ms is None else t0 + cfg.deadline_ms * 1e-3 * (1.0 - DEADLINE_RESERVE)
+        if data.no_safe_plan and cfg.emergency_shortcut:
+            return self._emergency(observation, data, t0)
         t_solve = time.perf_counter()
-        if cfg.shift_warm_start and cfg.warm_start:
-            self._shift_iterate(observation)
-        z, status, iters, feasible = self._solve_checked(data)
+        warm = cfg.shift_warm_start and cfg.warm_start and self._shift_iterate(observation)
+        cold = cfg.warm_start and not warm and (cfg.shift_warm_start or self._last_step is None)
+        z, status, iters, feasible = self._solve_checked(data, until, cold)
+        solver = self._solver_used
         solve_s = time.perf_counter() - t_solve
         escalated = data.emergency_braking
         lay = self.layout
@@ -845,17 +1098,70 @@ class MPCPlanner:
             # the same decision (qp_data reads the previous states, not this step's), harder
             # braking; a plan kept at comfort for a close follower is expected to use slack
             hard = self.qp_data(observation, prediction, emergency=True)
-            t_hard = time.perf_counter()
-            z2, status2, more, feasible2 = self._solve_checked(hard)
-            solve_s += time.perf_counter() - t_hard
-            iters += more
-            if feasible2:
-                data, z, status, feasible, escalated = hard, z2, status2, True, True
-        if self._last_xy is not None:
+            if hard.no_safe_plan and cfg.emergency_shortcut:
+                return self._emergency(observation, hard, t0)
+            if until is None or time.perf_counter() < until:
+                t_hard = time.perf_counter()
+                z2, status2, more, feasible2 = self._solve_checked(hard, until, cold and not feasible)
+                solve_s += time.perf_counter() - t_hard
+                iters += more
+                if feasible2:
+                    data, z, status, feasible, escalated = hard, z2, status2, True, True
+                    solver = self._solver_used
+        if feasible and self._last_xy is not None:
             self._last_step = (*self._last_xy, data.origin_s_m, observation.t_s)
         else:
             self._last_step = None
-        return self._finish(observation, data, z, status, feasible, escalated, solve_s, iters, t0)
+        fallback = None
+        if feasible:
+            assert z is not None
+            self._last_plan = (z.copy(), data.origin_s_m, observation.t_s)
+        else:
+            previous = self._previous_plan(observation, data)
+            if previous is not None:
+                fallback = (
+                    float(previous[lay.a(1)]),
+                    previous[lay.s(self._k)] + observation.ego.s_m,
+                    previous[lay.v(self._k)],
+                    "previous plan",
+                )
+            else:
+                fallback = self._braking_fallback(observation, data)
+            self._last_plan = None
+        return self._finish(
+            observation,
+            data,
+            z,
+            status,
+            feasible,
+            escalated,
+            solve_s,
+            iters,
+            t0,
+            fallback=fallback,
+            solver=solver,
+        )
+
+    def _emergency(self, observation: Observation, data: QPData, t0: float) -> PlanResult:
+        """No plan keeps the headway (:attr:`QPData.no_safe_plan`): brake as the bounds allow, no solve."""
+        assert data.braking_path is not None
+        self._last_step = None
+        self._last_plan = None
+        s_b, v_b = data.braking_path
+        plan = (data.braking_accel_mps2, s_b + data.origin_s_m, v_b, "")
+        return self._finish(
+            observation,
+            data,
+            None,
+            "emergency",
+            False,
+            data.emergency_braking,
+            0.0,
+            0,
+            t0,
+            fallback=plan,
+            emergency=True,
+        )
 
     def _finish(
         self,
@@ -868,40 +1174,62 @@ class MPCPlanner:
         solve_s: float,
         iters: int,
         t0: float,
+        *,
+        fallback: tuple[float, np.ndarray, np.ndarray, str] | None = None,
+        emergency: bool = False,
+        solver: str = "",
     ) -> PlanResult:
-        """The step's command and result from its (checked) solution ``z`` (the fallback without one)."""
+        """The step's command and result from its (checked) solution ``z``.
+
+        Without one: ``fallback`` (command, planned stations, speeds, kind) or, if ``None``, the
+        maximum-braking fallback; ``emergency`` marks the braking path of a step without a safe
+        plan (status OK, no fallback).
+        """
         p = self.config.strategy
         lay = self.layout
         self._state = data.situation.state
         scene = data.scene
         assert scene is not None
         self._vehicle_states = scene.vehicle_states
+        kind = ""
+        lo = data.lower[lay.rows_state.start + 2]
+        hi = data.upper[lay.rows_state.start + 2]
         if feasible:
             assert z is not None
             a_cmd = float(z[lay.a(1)])
-            lo = data.lower[lay.rows_state.start + 2]
-            hi = data.upper[lay.rows_state.start + 2]
-            a_cmd = float(np.clip(a_cmd, max(lo, -p.a_d_mps2), min(hi, p.a_max_mps2)))
-            if observation.ego.v_mps <= 0.0 and a_cmd < 0.0:
-                a_cmd = 0.0
             plan_status = PlanStatus.OK if status == "solved" else PlanStatus.INACCURATE
             planned_s = z[lay.s(self._k)] + data.origin_s_m
             planned_v = z[lay.v(self._k)]
+        elif emergency:
+            assert fallback is not None
+            a_cmd, planned_s, planned_v, _ = fallback
+            plan_status = PlanStatus.OK
         else:
-            a_cmd = self._fallback_accel(observation)
+            if fallback is None:
+                a_cmd, planned_s, planned_v, kind = (
+                    self._fallback_accel(observation),
+                    np.zeros(0),
+                    np.zeros(0),
+                    ("maximum braking"),
+                )
+            else:
+                a_cmd, planned_s, planned_v, kind = fallback
             plan_status = PlanStatus.FALLBACK
-            planned_s = planned_v = np.zeros(0)
             self.n_fallbacks += 1
             if not self._warned:
                 warnings.warn(
                     f"MPC solve failed at t={observation.t_s:.2f} s (status {status!r}); "
-                    "using the maximum-braking "
-                    "fallback (counted in PlanResult.status; further failures are not warned)",
+                    f"using the {kind} fallback (counted in PlanResult.status; further failures are "
+                    "not warned)",
                     SolverFallbackWarning,
                     stacklevel=2,
                 )
                 self._warned = True
-            logger.debug("fallback at t=%.2f status=%s", observation.t_s, status)
+            logger.debug("fallback (%s) at t=%.2f status=%s", kind, observation.t_s, status)
+        if kind != "maximum braking":
+            a_cmd = float(np.clip(a_cmd, max(lo, -p.a_d_mps2), min(hi, p.a_max_mps2)))
+        if observation.ego.v_mps <= 0.0 and a_cmd < 0.0:
+            a_cmd = 0.0
         return PlanResult(
             accel_mps2=a_cmd,
             state=data.situation.state,
@@ -915,4 +1243,7 @@ class MPCPlanner:
             critical_vehicle_id=scene.critical_id,
             vehicle_states=self._vehicle_states,
             rear_limited=data.rear_limited,
+            fallback=kind,
+            emergency=emergency,
+            solver=solver,
         )

@@ -280,16 +280,16 @@ def test_the_step_after_a_branched_one_warm_starts_from_its_nominal_branch():
 def test_a_failed_escalation_keeps_the_first_branched_solution(monkeypatch):
     obs = ramp_obs()
     pred = two_mode_prediction(obs, 0.3)
-    planner = ContingencyMPCPlanner()
+    planner = ContingencyMPCPlanner(MPCConfig(bounded_solver=None, deadline_ms=None))  # OSQP's own solves
     real = planner._bqp.solve_checked
     calls = []
 
-    def second_fails(q, lower, upper):
+    def second_fails(q, lower, upper, **kw):
         calls.append(1)
         if len(calls) == 2:
             planner._bqp.forget()
             return None, "primal infeasible", 10, False
-        return real(q, lower, upper)
+        return real(q, lower, upper, **kw)
 
     monkeypatch.setattr(planner._bqp, "solve_checked", second_fails)
     monkeypatch.setattr(planner, "_slack_needed", lambda z_b: 1.0)  # every branch "needs slack"
@@ -302,13 +302,13 @@ def test_a_failed_escalation_keeps_the_first_branched_solution(monkeypatch):
 def test_no_branched_solution_gives_the_mpcs_step(monkeypatch):
     obs = ramp_obs()
     pred = two_mode_prediction(obs, 0.3)
-    planner = ContingencyMPCPlanner()
+    planner = ContingencyMPCPlanner(MPCConfig(bounded_solver=None, deadline_ms=None))
 
-    def fails(q, lower, upper):
+    def fails(q, lower, upper, **kw):
         return None, "primal infeasible", 10, False
 
     monkeypatch.setattr(planner._bqp, "solve_checked", fails)
     res = planner.plan(obs, pred)
-    expected = MPCPlanner().plan(obs, pred)
+    expected = MPCPlanner(MPCConfig(bounded_solver=None, deadline_ms=None)).plan(obs, pred)
     assert res.accel_mps2 == expected.accel_mps2 and res.status is expected.status
     assert res.branches == 2 and res.binding_branch == 0 and planner.n_fallbacks == 0

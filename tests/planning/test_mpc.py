@@ -14,6 +14,10 @@ from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.qp import BIG, QPLayout, QPWeights, build_matrices, cost_vector
 from mpcmerge.prediction.base import Prediction
 
+OSQP_ONLY = {"bounded_solver": None, "deadline_ms": None, "emergency_shortcut": False}
+"""OSQP's own solves and budgets (the default's deadline and bounded solver:
+tests/planning/test_deadline.py)."""
+
 
 def obs_with_hdv(gap=20.0, v_ego=14.0, a_ego=0.0, v_hdv=14.0, in_lane=True, d=1.0, t=0.0):
     L = 4.6
@@ -166,17 +170,28 @@ def test_leaving_rta_stays_feasible_thanks_to_the_reachability_guard(v_ego, v_hd
 
 def test_infeasible_data_fall_back_to_maximum_braking(monkeypatch):
     planner = MPCPlanner()
-    obs = obs_with_hdv(gap=10.0, v_ego=15.0, a_ego=-1.0)
+    obs = obs_with_hdv(gap=15.0, v_ego=15.0, a_ego=-1.0, v_hdv=8.0)
 
-    def broken(data):
+    def broken(*args, **kw):
         return None, "primal infeasible", 50
 
-    monkeypatch.setattr(planner, "_solve", broken)
-    with pytest.warns(RuntimeWarning, match="maximum-braking fallback"):
+    monkeypatch.setattr(planner._qp, "solve", broken)
+    monkeypatch.setattr(planner._bounded, "solve", broken)
+    data = planner.qp_data(obs, None)
+    assert not data.no_safe_plan  # maximum braking keeps the headway: a solve is tried
+    with pytest.warns(RuntimeWarning, match="maximum braking fallback"):
         res = planner.plan(obs, None)
-    assert res.status is PlanStatus.FALLBACK
+    assert res.status is PlanStatus.FALLBACK and res.fallback == "maximum braking"
     assert res.accel_mps2 == pytest.approx(max(-6.0, -1.0 - 15.0 * 0.1))
     assert planner.n_fallbacks == 1
+    # where braking at the comfort limits keeps the headway, that is the fallback
+    gentle = MPCPlanner()
+    monkeypatch.setattr(gentle._qp, "solve", broken)
+    monkeypatch.setattr(gentle._bounded, "solve", broken)
+    with pytest.warns(RuntimeWarning, match="comfort braking fallback"):
+        soft = gentle.plan(obs_with_hdv(gap=15.0, v_ego=15.0, a_ego=-1.0, v_hdv=12.0), None)
+    assert soft.status is PlanStatus.FALLBACK and soft.fallback == "comfort braking"
+    assert soft.accel_mps2 == pytest.approx(-1.0 - 2.5 * 0.1)  # a_0 − j_max·dt, above −a_comfort
 
 
 def test_config_validation():
@@ -232,16 +247,17 @@ def test_comfort_braking_escalates_when_it_cannot_keep_the_headway():
     assert not relaxed.braking_escalated
     # the decision is made before the solve: one solve, at the maximum-braking bounds
     assert planner.qp_data(obs, pred).emergency_braking
-    # never escalating leaves the comfort problem: OSQP runs to its iteration budgets, and the
+    # never escalating leaves the comfort problem: OSQP alone (no deadline, no bounded solver)
+    # runs to its iteration budgets, and the
     # last iterate (which passes the check: the headway row is soft) brakes far less (without
     # yield_gap_m, whose larger gap changes how many iterations that takes)
-    never = MPCPlanner(MPCConfig(escalate_slack_m=float("inf"), yield_gap_m=0.0)).plan(obs, pred)
+    never = MPCPlanner(MPCConfig(escalate_slack_m=float("inf"), yield_gap_m=0.0, **OSQP_ONLY)).plan(obs, pred)
     assert not never.braking_escalated and never.status is PlanStatus.INACCURATE
     assert never.iterations == 2 * MPCConfig().max_iter
     assert res.accel_mps2 < never.accel_mps2 - 0.5
     # an iterate at the budget that fails the check, refined within too small a budget: the fallback
     with pytest.warns(SolverFallbackWarning, match="maximum iterations"):
         failed = MPCPlanner(
-            MPCConfig(escalate_slack_m=float("inf"), refine_max_iter=50, yield_gap_m=0.0)
+            MPCConfig(escalate_slack_m=float("inf"), refine_max_iter=50, yield_gap_m=0.0, **OSQP_ONLY)
         ).plan(obs, pred)
     assert failed.status is PlanStatus.FALLBACK and failed.accel_mps2 == pytest.approx(-1.5)

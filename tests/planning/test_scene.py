@@ -131,7 +131,16 @@ def test_one_vehicle_scenes_give_the_stored_commands():
     states = set()
     deltas = []
     for _, seq in seqs:
-        out = replay(seq, MPCConfig(shift_warm_start=False, aia_cruise_cap=False))
+        out = replay(
+            seq,
+            MPCConfig(
+                shift_warm_start=False,
+                aia_cruise_cap=False,
+                bounded_solver=None,
+                deadline_ms=None,
+                emergency_shortcut=False,
+            ),
+        )
         deltas.append(np.abs(out["mpc_a"] - seq["mpc_a"]))
         assert np.max(np.abs(out["rule_a"] - seq["rule_a"])) <= 1e-9
         assert (out["mpc_state"] == seq["mpc_state"]).all()

@@ -9,6 +9,10 @@ from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
 from tests.planning.golden.make_one_vehicle import OUT as GOLDEN
 from tests.planning.golden.make_qp_digest import step_inputs
 
+OSQP_ONLY = {"bounded_solver": None, "deadline_ms": None, "emergency_shortcut": False}
+"""OSQP's own warm-started solves, as the stored sequences were made (the default also takes the
+bounded solver on cold steps: tests/planning/test_deadline.py)."""
+
 
 def _sequence(k):
     z = np.load(GOLDEN)
@@ -39,7 +43,10 @@ def test_shifted_warm_start_needs_fewer_iterations_for_the_same_decisions():
     total = {False: 0, True: 0}
     for k in (0, 4, 7):
         seq = _sequence(k)
-        runs = {s: _run(MPCPlanner(MPCConfig(shift_warm_start=s)), _steps(seq)) for s in (False, True)}
+        runs = {
+            s: _run(MPCPlanner(MPCConfig(shift_warm_start=s, **OSQP_ONLY)), _steps(seq))
+            for s in (False, True)
+        }
         assert [r.state for r in runs[True]] == [r.state for r in runs[False]]
         assert [r.status for r in runs[True]] == [r.status for r in runs[False]]
         da = np.abs([a.accel_mps2 - b.accel_mps2 for a, b in zip(runs[True], runs[False], strict=True)])
@@ -54,8 +61,8 @@ def test_no_shift_when_the_step_is_not_a_whole_number_of_qp_steps():
     """Observations 0.15 s apart (QP steps of 0.1 s): the solve starts from OSQP's own iterate."""
     seq = _sequence(4)
     steps = list(_steps(seq, time_scale=1.5))[:40]
-    plain = _run(MPCPlanner(MPCConfig(shift_warm_start=False)), steps)
-    shifted = _run(MPCPlanner(), steps)
+    plain = _run(MPCPlanner(MPCConfig(shift_warm_start=False, **OSQP_ONLY)), steps)
+    shifted = _run(MPCPlanner(MPCConfig(**OSQP_ONLY)), steps)
     assert [r.accel_mps2 for r in shifted] == [r.accel_mps2 for r in plain]
     assert [r.iterations for r in shifted] == [r.iterations for r in plain]
 
@@ -75,7 +82,7 @@ def _spy(planner):
 def test_reset_forgets_the_step_to_shift():
     """After ``reset()`` the first solve starts from OSQP's own iterate; the next ones are shifted."""
     steps = list(_steps(_sequence(0)))[:14]
-    planner = MPCPlanner(MPCConfig(shift_warm_start=True))
+    planner = MPCPlanner(MPCConfig(shift_warm_start=True, **OSQP_ONLY))
     calls = _spy(planner)
     _run(planner, steps[:10])
     assert len(calls) == 9  # every step but the first
@@ -86,7 +93,7 @@ def test_reset_forgets_the_step_to_shift():
     _run(planner, steps[11:14])
     assert len(calls) == 12
     assert MPCConfig().shift_warm_start  # on by default
-    plain = MPCPlanner(MPCConfig(shift_warm_start=False))
+    plain = MPCPlanner(MPCConfig(shift_warm_start=False, **OSQP_ONLY))
     plain_calls = _spy(plain)
     _run(plain, steps)
     assert plain_calls == []
@@ -95,7 +102,7 @@ def test_reset_forgets_the_step_to_shift():
 def test_shift_moves_the_plan_forward_and_reexpresses_stations():
     seq = _sequence(0)
     steps = list(_steps(seq))[:12]
-    planner = MPCPlanner(MPCConfig(shift_warm_start=True))
+    planner = MPCPlanner(MPCConfig(shift_warm_start=True, **OSQP_ONLY))
     _run(planner, steps[:11])
     x, _, origin, t_prev = planner._last_step
     lay, n = planner.layout, planner.layout.n_steps

@@ -1,0 +1,146 @@
+"""A step that finishes in time: the bounded solver, the emergency shortcut, the fallbacks."""
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from benchmarks.bench_worst_case import TightReference, cold_start_states
+from benchmarks.bench_worst_case import main as bench_main
+from mpcmerge.exceptions import ConfigError
+from mpcmerge.planning.base import Observation, PlanStatus, SurroundingVehicle, VehicleState
+from mpcmerge.planning.bounded import PIQPProblem
+from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
+
+
+def leader_obs(gap, v_ego, v_lead, a_ego=0.0, t=0.0, s_ego=0.0):
+    lead = SurroundingVehicle(
+        7, VehicleState(s_ego + gap + 4.6, v_lead), d_m=1.0, length_m=4.6, in_ego_lane=True
+    )
+    return Observation(t_s=t, ego=VehicleState(s_ego, v_ego, a_ego), others=(lead,), ego_length_m=4.6)
+
+
+def test_the_bounded_solver_solves_the_mpcs_qp_as_clarabel_does():
+    planner = MPCPlanner()
+    piqp = PIQPProblem(planner.P, planner.A, planner.layout, eps=1e-6, max_iter=100)
+    ref = TightReference()
+    for obs, pred in cold_start_states(40, seed=3):
+        data = planner.qp_data(obs, pred)
+        z, status, iters = piqp.solve(data.q, data.lower, data.upper)
+        ref.planner.reset()
+        zc, _, _ = ref.planner._solve(ref.planner.qp_data(obs, pred))
+        if zc is None or data.no_safe_plan:  # the planner brakes without a solve
+            continue
+        assert z is not None and status == "solved" and iters < 100
+        assert z[planner.layout.a(1)] == pytest.approx(zc[planner.layout.a(1)], abs=2e-3)
+        # its multipliers in OSQP's form satisfy stationarity: P z + q + Aᵀ y = 0
+        p_full = (planner.P + planner.P.T).toarray() - np.diag(planner.P.diagonal())
+        assert np.max(np.abs(p_full @ z + data.q + planner.A.T @ piqp.dual())) < 1e-3
+
+
+def test_a_cold_step_goes_to_the_bounded_solver_and_the_next_is_warm_osqp():
+    planner = MPCPlanner()
+    first = planner.plan(leader_obs(30.0, 14.0, 12.0), None)
+    assert first.solver == "piqp" and first.status is PlanStatus.OK
+    later = [
+        planner.plan(leader_obs(30.0 - 0.2 * k, 14.0, 12.0, t=0.1 * k, s_ego=1.4 * k), None)
+        for k in range(1, 8)
+    ]
+    assert all(r.status is PlanStatus.OK for r in later)
+    assert sum(r.solver == "osqp" for r in later) >= 5  # warm OSQP, the bounded solver when its answer fails
+    planner.reset()
+    assert planner.plan(leader_obs(30.0, 14.0, 12.0), None).solver == "piqp"
+    # OSQP alone, as before
+    alone = MPCPlanner(MPCConfig(bounded_solver=None, deadline_ms=None)).plan(
+        leader_obs(30.0, 14.0, 12.0), None
+    )
+    assert alone.solver == "osqp"
+    assert alone.accel_mps2 == pytest.approx(first.accel_mps2, abs=0.02)
+
+
+def test_an_osqp_solve_stopped_by_the_clock_is_replaced_by_the_bounded_solvers():
+    planner = MPCPlanner(MPCConfig(deadline_ms=1e-3))  # every OSQP solve hits its time limit
+    planner.plan(leader_obs(30.0, 14.0, 12.0), None)
+    res = planner.plan(leader_obs(30.0, 14.0, 10.0, t=0.1, s_ego=1.4), None)
+    assert res.solver == "piqp" and res.status is PlanStatus.OK
+
+
+def test_no_safe_plan_is_recognised_before_solving():
+    obs = leader_obs(8.0, 25.0, 0.0, a_ego=-1.0)  # a stopped vehicle 8 m ahead at 25 m/s
+    planner = MPCPlanner()
+    data = planner.qp_data(obs, None)
+    assert data.no_safe_plan and data.max_braking
+    res = planner.plan(obs, None)
+    assert res.emergency and res.status is PlanStatus.OK and res.iterations == 0
+    assert res.accel_mps2 == pytest.approx(max(-6.0, -1.0 - 15.0 * 0.1))
+    assert res.planned_s_m.shape == (100,) and np.all(np.diff(res.planned_v_mps) <= 1e-12)
+    # the QP's own optimum (tight, interior point) brakes the same way
+    exact = MPCPlanner(MPCConfig(backend="clarabel", emergency_shortcut=False)).plan(obs, None)
+    assert exact.accel_mps2 == pytest.approx(res.accel_mps2, abs=0.01)
+
+
+def test_a_failed_solve_follows_the_previous_plan_while_it_keeps_the_bounds(monkeypatch):
+    planner = MPCPlanner()
+    planner.plan(leader_obs(40.0, 14.0, 12.0), None)
+    previous = planner._last_plan[0]
+    lay = planner.layout
+
+    def broken(*args, **kw):
+        return None, "primal infeasible", 50
+
+    monkeypatch.setattr(planner._qp, "solve", broken)
+    monkeypatch.setattr(planner._bounded, "solve", broken)
+    with pytest.warns(SolverFallbackWarning, match="previous plan fallback"):
+        res = planner.plan(leader_obs(40.0 - 0.2, 14.0, 12.0, t=0.1, s_ego=1.4), None)
+    assert res.status is PlanStatus.FALLBACK and res.fallback == "previous plan"
+    assert res.accel_mps2 == pytest.approx(previous[lay.a(2)])
+    # a jump in time leaves no plan to shift: braking
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SolverFallbackWarning)
+        later = planner.plan(leader_obs(40.0, 14.0, 12.0, t=5.05, s_ego=70.0), None)
+    assert later.fallback in ("comfort braking", "maximum braking")
+
+
+def test_high_speed_with_positive_acceleration_is_not_infeasible():
+    """33 m/s accelerating: the jerk limit cannot keep v ≤ v_max; the speed bound is relaxed."""
+    obs = Observation(t_s=0.0, ego=VehicleState(0.0, 32.9, 1.9), others=(), ego_length_m=4.6)
+    for cfg in (MPCConfig(), MPCConfig(bounded_solver=None, deadline_ms=None)):
+        res = MPCPlanner(cfg).plan(obs, None)
+        assert res.status is not PlanStatus.FALLBACK and res.accel_mps2 < 1.9
+
+
+def test_cold_start_states_never_fall_back():
+    planner = MPCPlanner()
+    ref = TightReference()
+    p = planner.config.strategy
+    for obs, pred in cold_start_states(150, seed=1):
+        planner.reset()
+        res = planner.plan(obs, pred)
+        assert np.isfinite(res.accel_mps2) and -p.a_d_mps2 <= res.accel_mps2 <= p.a_max_mps2
+        if res.status is PlanStatus.FALLBACK:
+            assert not ref(obs, pred)[1], "a fallback where a plan keeps the headway"
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("deadline_ms", 0.0), ("deadline_ms", float("nan")), ("osqp_share", 1.5), ("bounded_solver", "gurobi"),
+     ("bounded_max_iter", 0), ("osqp_budget_iter", 0), ("bounded_eps", -1.0)],
+)  # fmt: skip
+def test_deadline_settings_are_checked(field, value):
+    with pytest.raises(ConfigError, match=field):
+        MPCConfig(**{field: value})
+
+
+def test_bench_worst_case_writes_its_table(tmp_path):
+    with pytest.raises(SystemExit, match="no such folder"):
+        bench_main(["--states", "12", "--out", str(tmp_path), "--data", str(tmp_path / "none")])
+    bench_main(["--states", "12", "--events", "0", "--out", str(tmp_path)])
+    out = json.loads((tmp_path / "bench_worst_case.json").read_text())
+    assert out["default"] == "default"
+    names = [c["name"] for c in out["configs"]]
+    assert "default" in names and "before" in names
+    for c in out["configs"]:
+        assert {"name", "p50_ms", "p99_ms", "p999_ms", "max_ms", "fallbacks", "n"} <= set(c)
+        assert c["n"] == 12
+    assert "Adversarial cold-start set" in (tmp_path / "bench_worst_case.md").read_text()
