@@ -10,8 +10,9 @@ metres ahead at 30 m/s, an HDV overlapping the ADS, 33 m/s with positive acceler
 **Recorded sequences**: every planning step of MPC + constant velocity over ``--events`` merges
 of the data folder (``run_episode``, the two-body replay).
 
-For each configuration (:data:`CONFIGS`; ``default`` is ``MPCConfig()``, ``before`` the planner
-without a deadline, bounded solver or emergency shortcut) it reports the step's wall time (median,
+For each configuration (:data:`CONFIGS`; ``default`` is ``MPCConfig()``, ``closed-loop`` the
+closed loops' planner (iteration budgets alone, no wall-clock guard: ``make_planner``), ``before``
+the planner without a deadline, bounded solver or emergency shortcut) it reports the step's wall time (median,
 p99, p99.9, max), the fallbacks, the emergencies (no plan keeps the headway; the braking path,
 no solve), the fallbacks in states where a tight Clarabel solve finds a plan that keeps the
 headway (``unsafe_fallbacks``: the target is none), and the command's error against that tight
@@ -46,6 +47,7 @@ TARGET_P999_MS = 10.0
 HORIZON_STEPS = 100
 CONFIGS: dict[str, dict] = {
     "default": {},
+    "closed-loop": {"wall_clock_guard": False},
     "before": {"deadline_ms": None, "bounded_solver": None, "emergency_shortcut": False},
     "osqp-deadline": {"bounded_solver": None},
     "osqp-shortcut": {"deadline_ms": None, "bounded_solver": None},

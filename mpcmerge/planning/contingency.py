@@ -247,7 +247,11 @@ class ContingencyMPCPlanner(MPCPlanner):
         share = cfg.osqp_share if self._bbounded is not None else 1.0
         # the branched solve gets most of the step's deadline; the single-forecast MPC's step,
         # which follows when it fails, the rest
-        until = None if cfg.deadline_ms is None else t0 + BRANCHED_SHARE * 1e-3 * cfg.deadline_ms
+        until = (
+            None
+            if cfg.deadline_ms is None or not cfg.clocked
+            else t0 + BRANCHED_SHARE * 1e-3 * cfg.deadline_ms
+        )
         q, lower, upper = self._stack(datas, weights)
         z, status, iters, feasible, solver = solve_in_time(
             self._bqp, self._bbounded, q, lower, upper, until=until, cold=cold, share=share

@@ -185,6 +185,13 @@ class MPCConfig:
     still keeps this step's bounds, else from braking at comfort or, when nothing else keeps the
     headway, at maximum (``PlanResult.fallback``). ``None``: no deadline (OSQP's iteration budgets
     alone, as before)."""
+    wall_clock_guard: bool = True
+    """Enforce :attr:`deadline_ms` on the clock as well as by the iteration budgets
+    (:attr:`osqp_budget_iter`, :attr:`bounded_max_iter`, which alone keep the step within it on
+    this machine: ``benchmarks/bench_worst_case.py``): OSQP's ``time_limit``, and no escalated
+    re-solve once the time is up. What the clock decides does not repeat: the closed loops
+    (:func:`~mpcmerge.planning.registry.make_planner`) turn it off, so that their runs repeat
+    exactly; a planner on a vehicle keeps it."""
     osqp_share: float = 0.5
     """Share of the step's remaining time OSQP may use before the bounded solver takes over."""
     bounded_solver: str | None = "piqp"
@@ -209,6 +216,11 @@ class MPCConfig:
     minimises every ``s_k`` and ``v_k`` at once, hence every slack ``ε_k``; with the slack's
     linear weight (1e3) far above the tracking terms' the QP's optimum brakes the same way, but
     OSQP needs thousands of iterations to find it (``PlanResult.emergency``)."""
+
+    @property
+    def clocked(self) -> bool:
+        """Whether the step watches the clock (a deadline and :attr:`wall_clock_guard`)."""
+        return self.deadline_ms is not None and self.wall_clock_guard
 
     def __post_init__(self) -> None:
         if not isinstance(self.horizon_steps, int) or self.horizon_steps < 2:
@@ -1078,7 +1090,11 @@ class MPCPlanner:
     ) -> PlanResult:
         """:meth:`plan` from the step's data (``t0``: when the step began, for ``step_time_s``)."""
         cfg = self.config
-        until = None if cfg.deadline_ms is None else t0 + cfg.deadline_ms * 1e-3 * (1.0 - DEADLINE_RESERVE)
+        until = (
+            None
+            if cfg.deadline_ms is None or not cfg.clocked
+            else t0 + cfg.deadline_ms * 1e-3 * (1.0 - DEADLINE_RESERVE)
+        )
         if data.no_safe_plan and cfg.emergency_shortcut:
             return self._emergency(observation, data, t0)
         t_solve = time.perf_counter()

@@ -24,7 +24,12 @@ DEFAULT_HORIZON_S = 10.0
 
 
 def make_planner(
-    name: str, horizon_s: float = DEFAULT_HORIZON_S, dt_s: float = 0.1, *, rear_guard: bool = True
+    name: str,
+    horizon_s: float = DEFAULT_HORIZON_S,
+    dt_s: float = 0.1,
+    *,
+    rear_guard: bool = True,
+    wall_clock_guard: bool = False,
 ) -> Planner:
     """A fresh planner with ``StrategyParams(prediction_horizon_s=horizon_s)``.
 
@@ -41,6 +46,10 @@ def make_planner(
         Control interval [s].
     rear_guard
         :attr:`MPCConfig.rear_guard` (the rule planner has none).
+    wall_clock_guard
+        :attr:`MPCConfig.wall_clock_guard`. Off here: the closed loops decide by the MPC's
+        iteration budgets alone, so that their runs repeat exactly whatever the machine's load
+        (the step times are measured all the same).
 
     Raises
     ------
@@ -51,9 +60,13 @@ def make_planner(
     if name == "rule":
         return RuleBasedPlanner(params, dt_s=dt_s)
     if name == "mpc":
-        return MPCPlanner(MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard))
+        return MPCPlanner(
+            MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard, wall_clock_guard=wall_clock_guard)
+        )
     if name == "cmpc":
         from mpcmerge.planning.contingency import ContingencyMPCPlanner
 
-        return ContingencyMPCPlanner(MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard))
+        return ContingencyMPCPlanner(
+            MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard, wall_clock_guard=wall_clock_guard)
+        )
     raise ConfigError(f"unknown planner {name!r}; expected one of {PLANNERS}")

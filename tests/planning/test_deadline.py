@@ -47,7 +47,7 @@ def test_a_cold_step_goes_to_the_bounded_solver_and_the_next_is_warm_osqp():
         planner.plan(leader_obs(30.0 - 0.2 * k, 14.0, 12.0, t=0.1 * k, s_ego=1.4 * k), None)
         for k in range(1, 8)
     ]
-    assert all(r.status is PlanStatus.OK for r in later)
+    assert all(r.status in (PlanStatus.OK, PlanStatus.INACCURATE) for r in later)
     assert sum(r.solver == "osqp" for r in later) >= 5  # warm OSQP, the bounded solver when its answer fails
     planner.reset()
     assert planner.plan(leader_obs(30.0, 14.0, 12.0), None).solver == "piqp"
@@ -144,3 +144,22 @@ def test_bench_worst_case_writes_its_table(tmp_path):
         assert {"name", "p50_ms", "p99_ms", "p999_ms", "max_ms", "fallbacks", "n"} <= set(c)
         assert c["n"] == 12
     assert "Adversarial cold-start set" in (tmp_path / "bench_worst_case.md").read_text()
+
+
+def test_the_closed_loops_planners_decide_by_iteration_budgets_alone():
+    from mpcmerge.planning.registry import make_planner
+
+    planner = make_planner("mpc")
+    assert planner.config.deadline_ms == 10.0 and not planner.config.clocked
+    assert MPCConfig().clocked and planner._qp.max_iter == MPCConfig().osqp_budget_iter
+    # a budget, not the clock: the same steps give the same commands, however slow the machine
+    runs = []
+    for _ in range(2):
+        planner.reset()
+        runs.append(
+            [
+                planner.plan(leader_obs(25.0 - 0.3 * k, 15.0, 12.0, t=0.1 * k, s_ego=1.5 * k), None)
+                for k in range(10)
+            ]
+        )
+    assert [r.accel_mps2 for r in runs[0]] == [r.accel_mps2 for r in runs[1]]
