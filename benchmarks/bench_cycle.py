@@ -16,11 +16,11 @@ Each part is timed, and the whole step; median and p99 over all steps of ``--pri
 
 Two settings (:data:`SETTINGS`):
 
-* ``every-step``: a new forecast of every HDV every step; ``MPCConfig()`` (OSQP budget 4000
-  iterations, refinement 4000);
+* ``every-step``: a new forecast of every HDV every step; ``MPCConfig()`` (its 10 ms deadline:
+  warm OSQP within an iteration budget, PIQP for cold steps and failed solves);
 * ``real-time``: :class:`~mpcmerge.prediction.models.refresh.RefreshingPredictor` (a vehicle's forecast
   is made again after 0.5 s, at once when it leaves its forecast; at most 2 period or style
-  refreshes per step) and an OSQP budget of 300 iterations (refinement 1200).
+  refreshes per step) and the same ``MPCConfig()``.
 
 Closed-loop throughput: simulated seconds per wall second of ``run_episode`` over the first
 ``--throughput-events`` events, single process, for MPC + transformer (with the online style
@@ -59,14 +59,15 @@ TARGET_CYCLE_P99_MS = 10.0
 """The issue's target: planning cycle p99 ≤ 10 ms."""
 TARGET_REALTIME_FACTOR = 200.0
 """The issue's target: closed loop with MPC and transformer at least 200× real time on one core."""
+TARGET_ORACLE_FACTOR = 500.0
+"""The issue's target: closed loop with MPC and the oracle at least 500× real time on one core."""
+TARGET_HDVS = 8
+"""The cycle target is for 8 HDVs (both settings)."""
 HORIZON_S = 10.0
 DT_S = 0.1
 SETTINGS: dict[str, dict] = {
     "every-step": {"refresh": None, "mpc": {}},
-    "real-time": {
-        "refresh": {"interval_s": 0.5, "max_refresh": 2},
-        "mpc": {"max_iter": 300, "refine_max_iter": 1200},
-    },
+    "real-time": {"refresh": {"interval_s": 0.5, "max_refresh": 2}, "mpc": {}},
 }
 """The two settings compared: forecast refresh (``RefreshingPredictor`` arguments, ``None``: every
 step) and ``MPCConfig`` overrides."""
@@ -310,8 +311,8 @@ def main() -> None:
     parser.add_argument("--models", required=True, help="model folder of `mpcmerge predict train`")
     parser.add_argument("--style", default=None, help="style classifier (classifier_*.json)")
     parser.add_argument("--out", default="benchmarks/results")
-    parser.add_argument("--events", type=int, default=8, help="HDVs (events) of the cycle")
-    parser.add_argument("--hdvs", default="1,4,8", help="numbers of HDVs per cycle")
+    parser.add_argument("--events", type=int, default=16, help="HDVs (events) of the cycle")
+    parser.add_argument("--hdvs", default="1,4,8,16", help="numbers of HDVs per cycle")
     parser.add_argument("--predictors", default="transformer,cv")
     parser.add_argument("--settings", default=",".join(SETTINGS), help=f"of {list(SETTINGS)}")
     parser.add_argument("--primaries", type=int, default=8, help="passes (each event in front once)")
@@ -326,9 +327,12 @@ def main() -> None:
     cycle = bench_cycle(args, events, tracks)
     throughput = bench_throughput(args, events, tracks) if args.throughput_events > 0 else {}
     n_max = max(int(n) for n in args.hdvs.split(","))
-    keys8 = [f"{setting}/transformer:{n_max}" for setting in args.settings.split(",")]
-    best8 = min((k for k in keys8 if k in cycle), key=lambda k: cycle[k]["cycle"]["p99_ms"], default=None)
+    n_target = TARGET_HDVS if TARGET_HDVS in {int(n) for n in args.hdvs.split(",")} else n_max
+    keys8 = [f"{setting}/transformer:{n_target}" for setting in args.settings.split(",")]
+    keys8 = [k for k in keys8 if k in cycle]
+    worst8 = max(keys8, key=lambda k: cycle[k]["cycle"]["p99_ms"], default=None)
     tput = [v["realtime_factor"] for k, v in throughput.items() if k.startswith("mpc+transformer")]
+    oracle = [v["realtime_factor"] for k, v in throughput.items() if k.startswith("mpc+oracle")]
     out = {
         "benchmark": "cycle",
         "machine": machine_info(),
@@ -350,12 +354,14 @@ def main() -> None:
         "throughput": throughput,
         "targets": {
             "cycle_p99_ms": TARGET_CYCLE_P99_MS,
-            "cycle_p99_best": best8,
-            "cycle_p99_met": bool(cycle[best8]["cycle"]["p99_ms"] <= TARGET_CYCLE_P99_MS)
-            if best8 is not None
+            "cycle_p99_worst": worst8,
+            "cycle_p99_met": bool(cycle[worst8]["cycle"]["p99_ms"] <= TARGET_CYCLE_P99_MS)
+            if worst8 is not None
             else None,
             "realtime_factor": TARGET_REALTIME_FACTOR,
-            "realtime_factor_met": bool(max(tput) >= TARGET_REALTIME_FACTOR) if tput else None,
+            "realtime_factor_met": bool(min(tput) >= TARGET_REALTIME_FACTOR) if tput else None,
+            "oracle_factor": TARGET_ORACLE_FACTOR,
+            "oracle_factor_met": bool(min(oracle) >= TARGET_ORACLE_FACTOR) if oracle else None,
         },
     }
     write_json(out, Path(args.out) / "bench_cycle.json")
@@ -384,11 +390,10 @@ def main() -> None:
         "",
         "Cycle: style push + estimate for every HDV past its point A, one `predict_arrays_batch` for all "
         "HDVs (10 s at 0.1 s), `MPCPlanner.plan` (qp_data + warm OSQP) on HDV 0. Settings: "
-        "`every-step` (a forecast of every HDV every step, `MPCConfig()`), `real-time` "
-        "(`RefreshingPredictor(interval_s=0.5, max_refresh=2)`, OSQP budget 300 / refinement 1200 "
-        "iterations). "
-        f"Target p99 ≤ {TARGET_CYCLE_P99_MS:g} ms ({n_max} HDVs, best setting {best8}): "
-        f"{_verdict(t['cycle_p99_met'])}.",
+        "`every-step` (a forecast of every HDV every step), `real-time` "
+        "(`RefreshingPredictor(interval_s=0.5, max_refresh=2)`); both `MPCConfig()` (10 ms deadline). "
+        f"Target p99 ≤ {TARGET_CYCLE_P99_MS:g} ms ({n_target} HDVs, transformer, both settings; worst "
+        f"{worst8}): {_verdict(t['cycle_p99_met'])}.",
     ]
     if throughput:
         lines += [
@@ -406,8 +411,9 @@ def main() -> None:
         lines += [
             "",
             f"`run_episode` episodes, one process, torch threads = {args.threads}. Target ≥ "
-            f"{TARGET_REALTIME_FACTOR:g}× real time (MPC + transformer): "
-            f"{_verdict(t['realtime_factor_met'])}.",
+            f"{TARGET_REALTIME_FACTOR:g}× real time (MPC + transformer, both settings): "
+            f"{_verdict(t['realtime_factor_met'])}; ≥ {TARGET_ORACLE_FACTOR:g}× (MPC + oracle): "
+            f"{_verdict(t['oracle_factor_met'])}.",
         ]
     with atomic_open(Path(args.out) / "bench_cycle.md", "w") as fh:
         fh.write("\n".join(lines) + "\n")

@@ -30,7 +30,9 @@ the conformal quantiles and the merge calibration. The checkpoint is the learned
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -72,6 +74,8 @@ from mpcmerge.prediction.models.interaction import InteractionTransformer
 from mpcmerge.prediction.windows import WindowConfig, WindowSet, resample_states
 
 __all__ = ["CONTEXT_KEY", "InteractionPredictor"]
+
+logger = logging.getLogger(__name__)
 
 CONTEXT_KEY = "context"
 """Key of the ``(N, 10)`` context features in :attr:`WindowSet.extra`."""
@@ -151,6 +155,40 @@ class InteractionPredictor(WindowPredictor):
         self.window_steps = window_config.window_steps(input_window_s)
         self.max_horizon_s = window_config.horizon_s
         self.uses_style = "p" in normalizer.features
+        self._compiled: dict[tuple[int, ...], Any] = {}
+
+    compiled_inference: ClassVar[bool] = True
+    """Run the network as a frozen TorchScript trace (``torch.jit.trace`` + ``torch.jit.freeze``):
+    the same numbers (checked against the eager module on the first batch of every shape), about
+    1 ms less per call here (``benchmarks/bench_prediction.py``). ONNX Runtime was not taken: the
+    ``onnx`` exporter needs a protobuf newer than the one Ray's pin allows."""
+
+    def _network(self, x: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The network on normalised inputs (in inference mode): compiled once per input shape."""
+        if not self.compiled_inference:
+            return tuple(self.model(x, c))
+        key = tuple(x.shape) + tuple(c.shape)
+        traced = self._compiled.get(key)
+        if traced is None:
+            eager = tuple(self.model(x, c))
+            traced = False
+            try:
+                with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
+                    warnings.simplefilter("ignore")
+                    candidate = torch.jit.freeze(torch.jit.trace(self.model, (x.clone(), c.clone())))
+                    same = tuple(candidate(x.clone(), c.clone()))
+                if all(torch.allclose(a, b, rtol=1e-5, atol=1e-6) for a, b in zip(eager, same, strict=True)):
+                    traced = candidate
+            except (
+                RuntimeError,
+                torch.jit.Error,
+            ) as exc:  # pragma: no cover - a torch build without TorchScript
+                logger.debug("%s: TorchScript trace failed (%s); eager inference", self.name, exc)
+            self._compiled[key] = traced
+            return eager
+        if traced is False:
+            return tuple(self.model(x, c))
+        return tuple(traced(x, c))
 
     @property
     def n_modes(self) -> int:
@@ -198,7 +236,7 @@ class InteractionPredictor(WindowPredictor):
         x = self.normalizer.norm_inputs(input_features(win, self.normalizer.features, p))
         c = (np.asarray(context, float) - self.context_mean) / self.context_std
         with torch.inference_mode():
-            mean, modes, logits, merge = self.model(
+            mean, modes, logits, merge = self._network(
                 torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(c, dtype=torch.float32)
             )
             probs = torch.softmax(logits, dim=-1).double().numpy()
