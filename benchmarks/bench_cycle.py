@@ -215,6 +215,10 @@ def bench_cycle(args, events, tracks) -> dict:
 
     bundle = load_models(args.models)
     predictors = {"transformer": bundle.default, "cv": bundle.predictors["cv"]}
+    sizes = [int(n) for n in args.hdvs.split(",")]
+    for p in predictors.values():
+        if hasattr(p, "warm_up"):  # compile the network's batch buckets before timing
+            p.warm_up(max(sizes))
     style = None
     if args.style:
         from mpcmerge.style.classifier import StyleClassifier
@@ -223,7 +227,6 @@ def bench_cycle(args, events, tracks) -> dict:
         style = load_model(args.style, StyleClassifier)
     hdvs = [_Hdv(ev, tr) for ev, tr in zip(events, tracks, strict=True)]
     scenarios = [make_scenario(ev, tr) for ev, tr in zip(events, tracks, strict=True)]
-    sizes = [int(n) for n in args.hdvs.split(",")]
     if max(sizes) > len(hdvs):
         raise SystemExit(f"--hdvs asks for {max(sizes)} HDVs but --events gives {len(hdvs)}")
     results: dict[str, dict] = {}
@@ -259,7 +262,9 @@ def bench_throughput(args, events, tracks) -> dict:
     from mpcmerge.prediction.registry import cached_model
     from mpcmerge.sim.evaluate import _cached_style
 
-    transformer = cached_model(str(args.models))  # loaded before timing
+    transformer = cached_model(str(args.models))  # loaded (and compiled) before timing
+    if hasattr(transformer, "warm_up"):
+        transformer.warm_up(1)
     style = _cached_style(str(args.style)) if args.style else None
     out = {}
     n = min(args.throughput_events, len(events))

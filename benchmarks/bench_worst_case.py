@@ -193,16 +193,27 @@ def bench_recorded(data_dir: str, n_events: int) -> dict[str, dict]:
             return res
 
         planner.plan = timed  # type: ignore[method-assign]
+        used: list = []  # the QP data each step's command came from
+        finish = planner._finish
+
+        def keep(obs, data, *args, finish=finish, used=used, **kw):
+            used.append(data)
+            return finish(obs, data, *args, **kw)
+
+        planner._finish = keep  # type: ignore[method-assign]
         for ev, track in tqdm(list(zip(events, tracks, strict=True)), desc=f"recorded {name}", leave=False):
             run_episode(make_scenario(ev, track), planner, make_predictor("cv"))
         plain = []
-        for obs, pred, res in results:
+        lay = reference.planner.layout
+        for (obs, pred, res), data in zip(results, used, strict=True):
             plain.append(res)
-            if res.status is PlanStatus.FALLBACK or len(errors) < 2000:
-                a_ref, safe = reference(obs, pred)
-                if a_ref is not None and not res.emergency:
-                    errors.append(abs(res.accel_mps2 - a_ref))
-                unsafe += int(res.status is PlanStatus.FALLBACK and safe)
+            if res.status is PlanStatus.FALLBACK:
+                unsafe += int(reference(obs, pred)[1])
+            elif not res.emergency:
+                # the same QP (the same decision, the planner's hysteresis included), solved tightly
+                z, _, _ = reference.planner._solve(data)
+                if z is not None:
+                    errors.append(abs(res.accel_mps2 - float(z[lay.a(1)])))
         out[name] = _summary(times, plain, errors, unsafe)
     return out
 
@@ -294,7 +305,8 @@ def main(argv: list[str] | None = None) -> None:
         "(recorded). Configurations: "
         + "; ".join(f"`{k}` {v or 'MPCConfig()'}" for k, v in CONFIGS.items())
         + ".",
-        "Command error: |a₁ − a₁ of the tight Clarabel solve| (emergencies excluded).",
+        "Command error: |a₁ − a₁ of the tight Clarabel solve| (emergencies excluded): of the state's "
+        "QP from a fresh `reset()` (cold set), of the step's own QP (recorded).",
     ]
     with atomic_open(out / "bench_worst_case.md", "w") as fh:
         fh.write("\n".join(lines) + "\n")

@@ -198,11 +198,14 @@ class MPCConfig:
     """``"piqp"``: the interior-point solver of :mod:`mpcmerge.planning.bounded`, set up once and
     updated each step, for cold starts and OSQP solves that miss their share of the deadline.
     ``None``: OSQP alone."""
-    osqp_budget_iter: int = 250
+    osqp_budget_iter: int = 50
     """With a deadline and a bounded solver: OSQP's iteration budget of one solve (and of its
-    refinement), after which the bounded solver solves the step. An iteration budget (about 4–5 ms at N = 100
-    here) rather than the clock decides, so that closed loops repeat exactly; OSQP's
-    ``time_limit`` (its :attr:`osqp_share` of the time left) only guards a loaded machine."""
+    refinement); a solve that reaches it is left for the bounded solver's solution. Warm-started
+    OSQP needs 5–15 iterations on most steps; on the recorded merges of
+    ``benchmarks/bench_worst_case.py`` a budget of 50 sent 1.7 % of the steps to PIQP with a step
+    p99 of 3.1 ms, 250 sent 0.5 % with 4.7 ms (30: 8 %, 3.2 ms). An iteration budget rather than
+    the clock decides, so that closed loops repeat exactly; OSQP's ``time_limit`` (its
+    :attr:`osqp_share` of the time left) only guards a loaded machine."""
     bounded_max_iter: int = 60
     """Iteration cap of the bounded solver (the MPC's QPs need 9–20; 60 bounds a solve at about
     4 ms here)."""
@@ -434,6 +437,8 @@ class OSQPProblem:
         self._limited = False
         self.timed_out = False
         """The last solve stopped at its ``time_limit``."""
+        self.stopped = False
+        """The last solve stopped at its iteration budget or its ``time_limit``."""
 
     def adopt(self, x: np.ndarray, y: np.ndarray) -> None:
         """Take another solver's solution as the last one (and as OSQP's iterate)."""
@@ -507,6 +512,7 @@ class OSQPProblem:
         ok = self._status
         status = res.info.status_val
         self.timed_out = status == ok.OSQP_TIME_LIMIT_REACHED
+        self.stopped = status in (ok.OSQP_MAX_ITER_REACHED, ok.OSQP_TIME_LIMIT_REACHED)
         if status in (ok.OSQP_SOLVED, ok.OSQP_SOLVED_INACCURATE) or (
             status in (ok.OSQP_MAX_ITER_REACHED, ok.OSQP_TIME_LIMIT_REACHED)
             and res.x is not None
@@ -548,8 +554,9 @@ def solve_in_time(
     z, status, iters, feasible = None, "not solved", 0, False
     if not (cold and bounded is not None):
         z, status, iters, feasible = qp.solve_checked(q, lower, upper, until=until, share=share)
-        if qp.timed_out and bounded is not None:
-            # stopped by the clock: not used (what the clock decides would not repeat)
+        if qp.stopped and bounded is not None:
+            # an iterate at the budget (or the clock) is left for the bounded solver's solution:
+            # more accurate, and what the clock decides would not repeat
             feasible = False
         if feasible or bounded is None:
             return z, status, iters, feasible, "osqp" if feasible else ""

@@ -387,3 +387,22 @@ def test_margins_of_a_batch_equal_each_vehicles_margins(fitted):
         np.testing.assert_allclose(d_b[i], d_1)
     with pytest.raises(ConfigError, match="fitted up to"):
         tab.margins_batch(np.array([99.0]), [None])
+
+
+def test_the_compiled_network_gives_the_eager_numbers(fitted, monkeypatch):
+    """TorchScript per batch bucket (padded to a power of two): the same forecasts as eager."""
+    pred, tracks = fitted
+    arrays = [_history(tracks, vid, 38.0) for vid in (1, 2, 3)] + [
+        _history(tracks, vid, 138.0) for vid in (11, 12)
+    ]
+    pred.warm_up(4)
+    assert {k[0] for k in pred._compiled} >= {1, 2, 4}
+    for n in (1, 3, len(arrays)):
+        compiled = pred.predict_arrays_batch(arrays[:n], 3.0, dt_s=0.1)
+        monkeypatch.setattr(InteractionPredictor, "compiled_inference", False)
+        eager = pred.predict_arrays_batch(arrays[:n], 3.0, dt_s=0.1)
+        monkeypatch.setattr(InteractionPredictor, "compiled_inference", True)
+        for a, b in zip(compiled, eager, strict=True):
+            np.testing.assert_allclose(a.s_m, b.s_m, rtol=0, atol=1e-6)
+            np.testing.assert_allclose(a.p_merge, b.p_merge, rtol=0, atol=1e-6)
+            np.testing.assert_allclose(a.modes, b.modes, rtol=0, atol=1e-6)

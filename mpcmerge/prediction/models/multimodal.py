@@ -100,6 +100,11 @@ def _physical(out: np.ndarray, anchor_s: np.ndarray) -> np.ndarray:
     return out
 
 
+def _bucket(n: int) -> int:
+    """The batch size a batch of ``n`` is padded to: the next power of two."""
+    return 1 << max(0, int(n) - 1).bit_length()
+
+
 class InteractionPredictor(WindowPredictor):
     """The interaction-aware multimodal transformer behind the predictor protocol.
 
@@ -163,10 +168,34 @@ class InteractionPredictor(WindowPredictor):
     1 ms less per call here (``benchmarks/bench_prediction.py``). ONNX Runtime was not taken: the
     ``onnx`` exporter needs a protobuf newer than the one Ray's pin allows."""
 
+    def warm_up(self, max_batch: int = 16) -> None:
+        """Compile the network for every batch bucket up to ``max_batch`` vehicles now.
+
+        A bucket is compiled on its first batch otherwise (0.1–0.4 s, once per process): a
+        real-time caller does it before the first control step.
+        """
+        n_ctx = len(self.context_mean)
+        n_feat = len(self.normalizer.features)
+        with torch.inference_mode():
+            for b in sorted({_bucket(n) for n in range(1, max_batch + 1)}):
+                self._network(torch.zeros(b, self.window_steps, n_feat), torch.zeros(b, n_ctx))
+
     def _network(self, x: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """The network on normalised inputs (in inference mode): compiled once per input shape."""
+        """The network on normalised inputs (in inference mode).
+
+        Compiled once per batch bucket (:func:`_bucket`: the batch is padded to the next power of
+        two, so that a few fixed shapes serve every batch), and the rows of the batch returned.
+        """
         if not self.compiled_inference:
             return tuple(self.model(x, c))
+        n = x.shape[0]
+        b = _bucket(n)
+        if b != n:
+            x = torch.cat([x, x[-1:].expand(b - n, *x.shape[1:])])
+            c = torch.cat([c, c[-1:].expand(b - n, *c.shape[1:])])
+        return tuple(out[:n] for out in self._network_fixed(x, c))
+
+    def _network_fixed(self, x: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, ...]:
         key = tuple(x.shape) + tuple(c.shape)
         traced = self._compiled.get(key)
         if traced is None:
