@@ -12,7 +12,7 @@ of the data folder (``run_episode``, the two-body replay).
 
 For each configuration (:data:`CONFIGS`; ``default`` is ``MPCConfig()``, ``closed-loop`` the
 closed loops' planner (iteration budgets alone, no wall-clock guard: ``make_planner``), ``before``
-the planner without a deadline, bounded solver or emergency shortcut) it reports the step's wall time (median,
+the planner without a deadline or bounded solver) it reports the step's wall time (median,
 p99, p99.9, max), the fallbacks, the emergencies (no plan keeps the headway; the braking path,
 no solve), the fallbacks in states where a tight Clarabel solve finds a plan that keeps the
 headway (``unsafe_fallbacks``: the target is none), and the command's error against that tight
@@ -48,10 +48,10 @@ HORIZON_STEPS = 100
 CONFIGS: dict[str, dict] = {
     "default": {},
     "closed-loop": {"wall_clock_guard": False},
-    "before": {"deadline_ms": None, "bounded_solver": None, "emergency_shortcut": False},
+    "before": {"deadline_ms": None, "bounded_solver": None},
     "osqp-deadline": {"bounded_solver": None},
-    "osqp-shortcut": {"deadline_ms": None, "bounded_solver": None},
-    "no-shortcut": {"emergency_shortcut": False},
+    "shortcut": {"emergency_shortcut": True},
+    "osqp-shortcut": {"deadline_ms": None, "bounded_solver": None, "emergency_shortcut": True},
 }
 """``MPCConfig`` overrides of each configuration measured."""
 

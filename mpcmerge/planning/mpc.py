@@ -211,14 +211,16 @@ class MPCConfig:
     4 ms here)."""
     bounded_eps: float = 1e-5
     """Absolute tolerance of the bounded solver."""
-    emergency_shortcut: bool = True
-    """Recognise before solving that no plan keeps the headway: when braking as hard as the step's
-    bounds allow (maximum braking in RTA or an escalation, comfort braking for a close follower)
-    still violates the headway row by more than :attr:`escalate_slack_m`, that braking path is
-    the plan and its first acceleration the command, without a solve. Braking at the bounds
-    minimises every ``s_k`` and ``v_k`` at once, hence every slack ``ε_k``; with the slack's
-    linear weight (1e3) far above the tracking terms' the QP's optimum brakes the same way, but
-    OSQP needs thousands of iterations to find it (``PlanResult.emergency``)."""
+    emergency_shortcut: bool = False
+    """A step without a safe plan (:attr:`QPData.no_safe_plan`: braking as hard as the step's
+    bounds allow still violates the headway row by more than :attr:`escalate_slack_m`) is
+    recognised before solving either way, and goes straight to the bounded solver (OSQP needed
+    thousands of iterations on these QPs). ``True``: no solve at all; the braking path is the
+    plan and its first acceleration the command (``PlanResult.emergency``). Off by default: on
+    the closed-loop emergencies of seed 42 the QP's optimum (Clarabel) brakes less than the path
+    on the first step (by 0.25 m/s² at the median, up to 1.75), its jerk and acceleration costs
+    traded against slack the path cannot remove anyway; with the shortcut every MPC episode
+    without a forecast reached 6 m/s² (mean maximum deceleration 4.67 before)."""
 
     @property
     def clocked(self) -> bool:
@@ -473,7 +475,7 @@ class OSQPProblem:
         """Solve, check the solution, refine once if OSQP's answer fails the check.
 
         ``until``: the ``time.perf_counter()`` by which the solve must end (``None``: no deadline);
-        the solve gets ``share`` of the time left, the refinement what is left after it.
+        the solve gets ``share`` of the time left, the refinement ``share`` of what is left then.
         """
         limit = None if until is None else share * (until - time.perf_counter())
         z, status, iters = self.solve(q, lower, upper, limit)
@@ -1107,6 +1109,7 @@ class MPCPlanner:
         t_solve = time.perf_counter()
         warm = cfg.shift_warm_start and cfg.warm_start and self._shift_iterate(observation)
         cold = cfg.warm_start and not warm and (cfg.shift_warm_start or self._last_step is None)
+        cold = cold or data.no_safe_plan  # recognised before solving: the bounded solver at once
         z, status, iters, feasible = self._solve_checked(data, until, cold)
         solver = self._solver_used
         solve_s = time.perf_counter() - t_solve
@@ -1125,7 +1128,9 @@ class MPCPlanner:
                 return self._emergency(observation, hard, t0)
             if until is None or time.perf_counter() < until:
                 t_hard = time.perf_counter()
-                z2, status2, more, feasible2 = self._solve_checked(hard, until, cold and not feasible)
+                z2, status2, more, feasible2 = self._solve_checked(
+                    hard, until, (cold and not feasible) or hard.no_safe_plan
+                )
                 solve_s += time.perf_counter() - t_hard
                 iters += more
                 if feasible2:

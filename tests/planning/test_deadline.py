@@ -71,13 +71,26 @@ def test_no_safe_plan_is_recognised_before_solving():
     planner = MPCPlanner()
     data = planner.qp_data(obs, None)
     assert data.no_safe_plan and data.max_braking
-    res = planner.plan(obs, None)
-    assert res.emergency and res.status is PlanStatus.OK and res.iterations == 0
-    assert res.accel_mps2 == pytest.approx(max(-6.0, -1.0 - 15.0 * 0.1))
-    assert res.planned_s_m.shape == (100,) and np.all(np.diff(res.planned_v_mps) <= 1e-12)
-    # the QP's own optimum (tight, interior point) brakes the same way
-    exact = MPCPlanner(MPCConfig(backend="clarabel", emergency_shortcut=False)).plan(obs, None)
-    assert exact.accel_mps2 == pytest.approx(res.accel_mps2, abs=0.01)
+    # by default the bounded solver solves it at once (no OSQP attempt); within its iteration cap
+    # (this QP needs more: its slack is 20 m) the fallback brakes as hard as it may
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SolverFallbackWarning)
+        res = planner.plan(obs, None)
+    assert not res.emergency and res.iterations <= planner.config.bounded_max_iter
+    assert res.status is PlanStatus.FALLBACK and res.fallback == "maximum braking"
+    # a milder one: the bounded solver's plan is the QP's optimum
+    mild = leader_obs(12.0, 18.0, 8.0)
+    assert planner.qp_data(mild, None).no_safe_plan
+    planner.reset()
+    solved = planner.plan(mild, None)
+    exact = MPCPlanner(MPCConfig(backend="clarabel")).plan(mild, None)
+    assert solved.solver == "piqp" and solved.accel_mps2 == pytest.approx(exact.accel_mps2, abs=0.01)
+    # the shortcut brakes as hard as the bounds allow, without a solve
+    short = MPCPlanner(MPCConfig(emergency_shortcut=True)).plan(obs, None)
+    assert short.emergency and short.status is PlanStatus.OK and short.iterations == 0
+    assert short.accel_mps2 == pytest.approx(max(-6.0, -1.0 - 15.0 * 0.1))
+    assert short.planned_s_m.shape == (100,) and np.all(np.diff(short.planned_v_mps) <= 1e-12)
+    assert short.accel_mps2 <= res.accel_mps2 + 1e-9
 
 
 def test_a_failed_solve_follows_the_previous_plan_while_it_keeps_the_bounds(monkeypatch):
@@ -116,7 +129,9 @@ def test_cold_start_states_never_fall_back():
     p = planner.config.strategy
     for obs, pred in cold_start_states(150, seed=1):
         planner.reset()
-        res = planner.plan(obs, pred)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", SolverFallbackWarning)
+            res = planner.plan(obs, pred)
         assert np.isfinite(res.accel_mps2) and -p.a_d_mps2 <= res.accel_mps2 <= p.a_max_mps2
         if res.status is PlanStatus.FALLBACK:
             assert not ref(obs, pred)[1], "a fallback where a plan keeps the headway"
