@@ -104,7 +104,9 @@ def test_new_weights_change_only_the_values_of_p():
 
 
 def test_without_modes_every_command_is_the_mpcs():
-    mpc, cmpc = MPCPlanner(), ContingencyMPCPlanner()
+    # the clock decides nothing (MPCConfig.wall_clock_guard): the two compare exactly on a loaded machine
+    cfg = MPCConfig(wall_clock_guard=False)
+    mpc, cmpc = MPCPlanner(cfg), ContingencyMPCPlanner(cfg)
     x = np.array([0.0, 14.0, 0.0])
     s_hdv, v_hdv = 30.0, 11.0
     for step in range(60):
@@ -138,7 +140,8 @@ def test_a_single_mode_or_unlikely_modes_are_the_mpc():
     one = Prediction(**{**pred.__dict__, "modes": pred.modes[:1], "mode_probs": np.array([1.0])})
     unlikely = two_mode_prediction(obs, 0.05)  # below p_min
     for p in (one, unlikely):
-        a, b = MPCPlanner().plan(obs, p), ContingencyMPCPlanner().plan(obs, p)
+        cfg = MPCConfig(wall_clock_guard=False)
+        a, b = MPCPlanner(cfg).plan(obs, p), ContingencyMPCPlanner(cfg).plan(obs, p)
         assert a.accel_mps2 == b.accel_mps2 and b.branches == 1 and b.binding_branch == 0
 
 
