@@ -157,7 +157,7 @@ def bench_cold(states: list, references: list[tuple[float | None, bool]]) -> dic
             res = planner.plan(obs, pred)
             times.append(time.perf_counter() - t0)
             results.append(res)
-            if a_ref is not None and not res.emergency:
+            if a_ref is not None and res.solver:  # a solver's command (no fallback, no shortcut)
                 errors.append(abs(res.accel_mps2 - a_ref))
             if res.status is PlanStatus.FALLBACK and safe:
                 unsafe += 1
@@ -209,7 +209,7 @@ def bench_recorded(data_dir: str, n_events: int) -> dict[str, dict]:
             plain.append(res)
             if res.status is PlanStatus.FALLBACK:
                 unsafe += int(reference(obs, pred)[1])
-            elif not res.emergency:
+            elif res.solver:
                 # the same QP (the same decision, the planner's hysteresis included), solved tightly
                 z, _, _ = reference.planner._solve(data)
                 if z is not None:
@@ -305,7 +305,8 @@ def main(argv: list[str] | None = None) -> None:
         "(recorded). Configurations: "
         + "; ".join(f"`{k}` {v or 'MPCConfig()'}" for k, v in CONFIGS.items())
         + ".",
-        "Command error: |a₁ − a₁ of the tight Clarabel solve| (emergencies excluded): of the state's "
+        "Emergencies: steps recognised before solving to have no plan that keeps the headway. "
+        "Command error: |a₁ − a₁ of the tight Clarabel solve| (solved steps only): of the state's "
         "QP from a fresh `reset()` (cold set), of the step's own QP (recorded).",
     ]
     with atomic_open(out / "bench_worst_case.md", "w") as fh:

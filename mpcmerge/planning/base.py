@@ -211,8 +211,10 @@ class PlanResult:
     solved plan shifted to now, which still keeps the step's bounds), ``"comfort braking"`` (it
     keeps the headway) or ``"maximum braking"``; ``""`` otherwise."""
     emergency: bool = False
-    """The MPC recognised before solving that no plan keeps the headway and braked as its bounds
-    allow, without a solve (``MPCConfig.emergency_shortcut``; status OK)."""
+    """The MPC recognised before solving that no plan keeps the headway (braking as hard as the
+    step's bounds allow still violates it): the bounded solver solved the step at once, or, with
+    ``MPCConfig.emergency_shortcut``, the command is that braking path without a solve (status OK,
+    ``solver`` empty)."""
     solver: str = ""
     """The solver whose solution gave the command (``"osqp"``, ``"piqp"``, a qpsolvers name); ``""``
     for the rule planner, an emergency or a fallback."""

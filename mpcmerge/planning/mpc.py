@@ -1272,6 +1272,6 @@ class MPCPlanner:
             vehicle_states=self._vehicle_states,
             rear_limited=data.rear_limited,
             fallback=kind,
-            emergency=emergency,
+            emergency=emergency or data.no_safe_plan,
             solver=solver,
         )

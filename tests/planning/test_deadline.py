@@ -76,7 +76,7 @@ def test_no_safe_plan_is_recognised_before_solving():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SolverFallbackWarning)
         res = planner.plan(obs, None)
-    assert not res.emergency and res.iterations <= planner.config.bounded_max_iter
+    assert res.emergency and res.iterations <= planner.config.bounded_max_iter
     assert res.status is PlanStatus.FALLBACK and res.fallback == "maximum braking"
     # a milder one: the bounded solver's plan is the QP's optimum
     mild = leader_obs(12.0, 18.0, 8.0)
@@ -84,7 +84,8 @@ def test_no_safe_plan_is_recognised_before_solving():
     planner.reset()
     solved = planner.plan(mild, None)
     exact = MPCPlanner(MPCConfig(backend="clarabel")).plan(mild, None)
-    assert solved.solver == "piqp" and solved.accel_mps2 == pytest.approx(exact.accel_mps2, abs=0.01)
+    assert solved.emergency and solved.solver == "piqp"
+    assert solved.accel_mps2 == pytest.approx(exact.accel_mps2, abs=0.01)
     # the shortcut brakes as hard as the bounds allow, without a solve
     short = MPCPlanner(MPCConfig(emergency_shortcut=True)).plan(obs, None)
     assert short.emergency and short.status is PlanStatus.OK and short.iterations == 0
