@@ -74,7 +74,9 @@ class PIQPProblem:
         self.box_vars = box.indices.copy()
         self.n_var = a_mat.shape[1]
         self.n_con = a_mat.shape[0]
-        self.last_iter_s = 0.0
+        self.max_iter = int(max_iter)
+        self.iter_s = 1e-4
+        """Running mean of the wall time of one iteration [s] (1e-4 until the first solve)."""
         self.solver = piqp.SparseSolver()
         st = self.solver.settings
         st.verbose = False
@@ -100,9 +102,15 @@ class PIQPProblem:
         )
 
     def solve(
-        self, q: np.ndarray, lower: np.ndarray, upper: np.ndarray
+        self, q: np.ndarray, lower: np.ndarray, upper: np.ndarray, max_iter: int | None = None
     ) -> tuple[np.ndarray | None, str, int]:
-        """Solve the QP with data ``q, l, u``: (solution or ``None``, status name, iterations)."""
+        """Solve the QP with data ``q, l, u``: (solution or ``None``, status name, iterations).
+
+        ``max_iter``: a lower iteration cap for this solve (what a deadline's time left holds).
+        """
+        cap = self.max_iter if max_iter is None else max(1, min(int(max_iter), self.max_iter))
+        if cap != self.solver.settings.max_iter:
+            self.solver.settings.max_iter = cap
         x_l = np.full(self.n_var, -np.inf)
         x_u = np.full(self.n_var, np.inf)
         lo = lower[self.box_rows]
@@ -115,7 +123,8 @@ class PIQPProblem:
         status = self.solver.solve()
         res = self.solver.result
         iters = int(res.info.iter)
-        self.last_iter_s = float(res.info.run_time)
+        if iters > 0:  # the time of one iteration, for the caller's deadline (a running mean)
+            self.iter_s = 0.8 * self.iter_s + 0.2 * float(res.info.run_time) / iters
         if status == self._piqp.PIQP_SOLVED:
             return np.array(res.x), "solved", iters
         if status == self._piqp.PIQP_MAX_ITER_REACHED:

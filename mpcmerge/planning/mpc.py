@@ -387,6 +387,9 @@ def shift_solution(
     return x_new, y_new
 
 
+MIN_BOUNDED_ITER = 8
+"""Fewer bounded-solver iterations than this in the time left: no bounded solve (the MPC's QPs
+need 9–20; an emergency's more)."""
 DEADLINE_RESERVE = 0.05
 """Share of :attr:`MPCConfig.deadline_ms` kept for the step's end (the result, a fallback's check)."""
 BUDGET_STATUS = {"budget": "maximum iterations reached", "time": "time limit reached"}
@@ -562,7 +565,12 @@ def solve_in_time(
             feasible = False
         if feasible or bounded is None:
             return z, status, iters, feasible, "osqp" if feasible else ""
-    zb, status_b, more = bounded.solve(q, lower, upper)
+    cap = None
+    if until is not None:  # as many iterations as the time left holds
+        cap = int((until - time.perf_counter()) / bounded.iter_s)
+        if cap < MIN_BOUNDED_ITER:
+            return z, status, iters, False, ""
+    zb, status_b, more = bounded.solve(q, lower, upper, cap)
     iters += more
     if zb is not None and qp.feasible(zb, lower, upper):
         qp.adopt(zb, bounded.dual())

@@ -59,11 +59,19 @@ def test_a_cold_step_goes_to_the_bounded_solver_and_the_next_is_warm_osqp():
     assert alone.accel_mps2 == pytest.approx(first.accel_mps2, abs=0.02)
 
 
-def test_an_osqp_solve_stopped_by_the_clock_is_replaced_by_the_bounded_solvers():
-    planner = MPCPlanner(MPCConfig(deadline_ms=1e-3))  # every OSQP solve hits its time limit
+def test_an_osqp_solve_stopped_at_its_budget_is_replaced_by_the_bounded_solvers():
+    planner = MPCPlanner(MPCConfig(osqp_budget_iter=1))  # every OSQP solve stops at its budget
     planner.plan(leader_obs(30.0, 14.0, 12.0), None)
-    res = planner.plan(leader_obs(30.0, 14.0, 10.0, t=0.1, s_ego=1.4), None)
+    res = planner.plan(leader_obs(30.0 - 0.2, 14.0, 12.0, t=0.1, s_ego=1.4), None)
     assert res.solver == "piqp" and res.status is PlanStatus.OK
+
+
+def test_a_step_out_of_time_falls_back_at_once():
+    planner = MPCPlanner(MPCConfig(deadline_ms=1e-3))  # no time for any solve
+    with pytest.warns(SolverFallbackWarning, match="comfort braking fallback"):
+        res = planner.plan(leader_obs(30.0, 14.0, 12.0), None)
+    assert res.status is PlanStatus.FALLBACK and res.fallback == "comfort braking"
+    assert np.isfinite(res.accel_mps2) and res.iterations == 0
 
 
 def test_no_safe_plan_is_recognised_before_solving():
