@@ -13,7 +13,9 @@ __all__ = [
     "DataFormatError",
     "ModelFormatError",
     "MpcMergeError",
+    "OutputError",
     "SimulationError",
+    "WorkerError",
 ]
 
 
@@ -39,3 +41,14 @@ class SimulationError(MpcMergeError, RuntimeError):
 
 class CacheError(MpcMergeError, RuntimeError):
     """A cached derived file is unreadable or does not match its manifest."""
+
+
+class OutputError(MpcMergeError, OSError):
+    """An output could not be written (full disk, read-only folder, no permission); names the path.
+
+    Nothing is left under the final name: the temporary file of the write is removed.
+    """
+
+
+class WorkerError(MpcMergeError, RuntimeError):
+    """A worker process of a pool died (killed or crashed) before returning its result."""
