@@ -29,9 +29,18 @@ import pandas as pd
 
 from mpcmerge import __version__
 from mpcmerge.data.events import EventConfig, MergeEvent, events_table, iter_events
-from mpcmerge.data.io import cache_key, invalidate, read_manifest, write_json, write_manifest, write_parquet
+from mpcmerge.data.io import (
+    MANIFEST_NAME,
+    cache_key,
+    invalidate,
+    manifest_problem,
+    read_manifest,
+    write_json,
+    write_manifest,
+    write_parquet,
+)
 from mpcmerge.data.schema import sampling_interval_s, validate_tracks
-from mpcmerge.exceptions import ConfigError, DataFormatError
+from mpcmerge.exceptions import CacheError, ConfigError, DataFormatError
 from mpcmerge.types import LaneRole, Population
 
 __all__ = [
@@ -142,13 +151,59 @@ def _write_events(
     return summary
 
 
+def _read_summary(folder: Path) -> dict[str, Any]:
+    """``summary.json`` of a data folder.
+
+    Raises
+    ------
+    CacheError
+        If it is missing, unreadable or not a JSON object with the event thresholds.
+    """
+    path = folder / "summary.json"
+    fix = "rebuild the folder (`mpcmerge data simulate|read --out DIR --force`)"
+    try:
+        summary = json.loads(path.read_bytes())
+    except FileNotFoundError as exc:
+        raise CacheError(f"{path}: missing from a data folder with a manifest; {fix}") from exc
+    except OSError as exc:
+        raise CacheError(f"{path}: unreadable ({exc.strerror or exc}); {fix}") from exc
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError: truncated or overwritten
+        raise CacheError(f"{path}: not valid JSON ({exc}); {fix}") from exc
+    if not isinstance(summary, dict) or not isinstance(summary.get("event_config"), dict):
+        raise CacheError(f"{path}: not a data folder summary (no 'event_config' object); {fix}")
+    return summary
+
+
+def _check_kind(
+    folder: Path, manifest: Mapping[str, Any], error: type[ConfigError] | type[DataFormatError]
+) -> None:
+    """Refuse a folder whose manifest is of another kind (a model folder given as a data folder)."""
+    if "kind" in manifest or "data_format_version" not in manifest:
+        what = f"a {manifest['kind']!r} folder" if "kind" in manifest else "another kind of folder"
+        raise error(
+            f"{folder}: not a data folder (its {MANIFEST_NAME} is of {what}); give a data folder made "
+            "by `mpcmerge data simulate|read`" + (", or another --out" if error is ConfigError else "")
+        )
+
+
 def _reuse(folder: Path, tracks_key: str, event_cfg: EventConfig) -> tuple[str, dict[str, Any] | None]:
-    """("full", summary) if everything is cached, ("tracks", None) if only the tracks are, else ("", None)."""
+    """("full", summary) if everything is cached, ("tracks", None) if only the tracks are, else ("", None).
+
+    A folder whose files do not match its manifest, or whose ``summary.json`` is unreadable, is
+    rebuilt (with a warning for the summary).
+    """
     manifest = read_manifest(folder)
+    if manifest is not None:
+        _check_kind(folder, manifest, ConfigError)
     if manifest is None or manifest.get("tracks_key") != tracks_key:
         return "", None
-    if manifest["key"] == cache_key(tracks_key, event_cfg.to_dict()) and (folder / "summary.json").exists():
-        return "full", json.loads((folder / "summary.json").read_text())
+    try:
+        summary = _read_summary(folder)
+    except CacheError as exc:
+        logger.warning("%s; rebuilding the folder", exc)
+        return "", None
+    if manifest["key"] == cache_key(tracks_key, event_cfg.to_dict()):
+        return "full", summary
     return "tracks", None
 
 
@@ -195,9 +250,7 @@ def simulate_dataset(
     if state == "tracks":
         tracks = pd.read_parquet(folder / "tracks.parquet")
 
-        info = {
-            k: v for k, v in json.loads((folder / "summary.json").read_text()).items() if k.startswith("sim")
-        }
+        info = {k: v for k, v in _read_summary(folder).items() if k.startswith("sim")}
     else:
         result = simulate(cfg, folder / "sumo", progress=progress)
         tracks = result.tracks
@@ -342,19 +395,37 @@ def load_dataset(folder: str | Path) -> Dataset:
     Raises
     ------
     DataFormatError
-        If the folder is incomplete (no manifest: a build failed or is running), or a file
-        changed since it was written.
+        If the folder is incomplete (no manifest: a build failed or is running), of another data
+        format version, or a file changed since it was written (the message names the file).
+    CacheError
+        If ``manifest.json`` or ``summary.json`` is unreadable or malformed (truncated, empty,
+        overwritten).
+    ConfigError
+        If the folder is of another kind (a model folder).
     """
     folder = Path(folder)
-    if read_manifest(folder) is None:
+    manifest = read_manifest(folder, verify=False)
+    if manifest is None:
         raise DataFormatError(
             f"{folder}: not a complete mpcmerge data folder (manifest.json missing or files changed); "
             "build it with `mpcmerge data simulate --out DIR` or `mpcmerge data read`"
         )
-
+    _check_kind(folder, manifest, DataFormatError)
+    fix = "rebuild it (`mpcmerge data simulate|read --out DIR --force`)"
+    version = manifest.get("data_format_version")
+    if version != DATA_FORMAT_VERSION:
+        raise DataFormatError(
+            f"{folder}: data format version {version!r}; this mpcmerge ({__version__}) reads version "
+            f"{DATA_FORMAT_VERSION}: {fix}"
+        )
+    problem = manifest_problem(folder, manifest)
+    if problem is not None:
+        raise DataFormatError(
+            f"{folder}: not a complete mpcmerge data folder (files changed: {problem}); {fix}"
+        )
+    summary = _read_summary(folder)
     tracks = validate_tracks(
         pd.read_parquet(folder / "tracks.parquet"), source=str(folder / "tracks.parquet")
     )
     events = pd.read_parquet(folder / "events.parquet")
-    summary = json.loads((folder / "summary.json").read_text())
     return Dataset(folder=folder, tracks=tracks, events=events, summary=summary)
