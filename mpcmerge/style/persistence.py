@@ -221,6 +221,8 @@ def save_model(model: Model, path: str | Path) -> Path:
     ------
     ConfigError
         If the model is of another type or not fitted.
+    OutputError
+        If the file cannot be written (full disk, read-only folder); no file is left behind.
     """
     kind = type(model).__name__
     if kind not in _KINDS:
@@ -271,6 +273,8 @@ def load_model(path: str | Path, kind: type[Model] | None = None) -> Model:
         doc = json.loads(path.read_text())
     except FileNotFoundError as exc:
         raise ModelFormatError(f"model file {path} does not exist") from exc
+    except OSError as exc:  # a folder, no permission
+        raise ModelFormatError(f"{path}: cannot read the model file ({exc.strerror or exc})") from exc
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ModelFormatError(
             f"{path}: not a valid model file (not JSON: {exc}); it is corrupted or not written by "
@@ -289,7 +293,11 @@ def load_model(path: str | Path, kind: type[Model] | None = None) -> Model:
             f"this mpcmerge {__version__} reads version {MODEL_FORMAT_VERSION} only: refit the model "
             "(e.g. `mpcmerge style evaluate`) and save it again"
         )
-    if doc.get("sha256") != _checksum(doc):
+    try:
+        checksum = _checksum(doc)
+    except ValueError:  # NaN or Infinity in the file: never written by save_model
+        checksum = None
+    if checksum is None or doc.get("sha256") != checksum:
         raise ModelFormatError(
             f"{path}: checksum mismatch: the file changed after it was written (corrupted or edited); "
             "save the model again"

@@ -279,6 +279,7 @@ def test_checkpoint_round_trip_and_corruption(fitted, tmp_path):
     np.testing.assert_allclose(a.p_merge, b.p_merge)
     np.testing.assert_allclose(a.s_margin_m, b.s_margin_m)
     ckpt = torch.load(path, weights_only=True)
+    assert ckpt.pop("sha256")  # an edited checkpoint with its digest is refused as corrupted
     ckpt["conformal"] = {"horizon_s": [1.0]}
     torch.save(ckpt, tmp_path / "bad.pt")
     with pytest.raises(ModelFormatError, match="conformal"):

@@ -40,7 +40,6 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from mpcmerge.data.io import atomic_open
 from mpcmerge.exceptions import ConfigError, ModelFormatError
 from mpcmerge.prediction.base import Prediction
 from mpcmerge.prediction.config import InteractionConfig, TrainConfig
@@ -656,11 +655,10 @@ class InteractionPredictor(WindowPredictor):
         }
 
     def save(self, path: str | Path) -> Path:
-        """Write the checkpoint atomically; returns the path."""
-        path = Path(path)
-        with atomic_open(path, "wb") as fh:
-            torch.save(self.to_checkpoint(), fh)
-        return path
+        """Write the checkpoint atomically with its digest; returns the path."""
+        from mpcmerge.prediction.models.neural import save_checkpoint
+
+        return save_checkpoint(self.to_checkpoint(), path)
 
     @classmethod
     def from_checkpoint(cls, ckpt: Mapping[str, Any]) -> InteractionPredictor:

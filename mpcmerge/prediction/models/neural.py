@@ -10,12 +10,19 @@ Checkpoint layout (a ``torch.save`` dict of plain values and tensors)::
 
     format = "mpcmerge-prediction-checkpoint", format_version = 1, kind = "transformer" | "lstm",
     mpcmerge_version, torch_version, name, model_config, dims, window_config, normalizer,
-    input_window_s, margins, style, default_p_aggressive, train_summary, state_dict
+    input_window_s, margins, style, default_p_aggressive, train_summary, state_dict, sha256
+
+``sha256`` (written by :func:`save_checkpoint`) is :func:`checkpoint_digest` of every other field,
+the tensors by dtype, shape and bytes: ``torch.load`` does not check the bytes of a tensor, so a
+flipped bit in the weights would otherwise load silently. Checkpoints without it (written before
+it existed) still load.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import io
 import math
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -58,8 +65,10 @@ __all__ = [
     "LSTMPredictor",
     "NeuralPredictor",
     "TransformerPredictor",
+    "checkpoint_digest",
     "load_predictor",
     "position_rmse",
+    "save_checkpoint",
     "window_p",
 ]
 
@@ -372,11 +381,8 @@ class NeuralPredictor(WindowPredictor):
         }
 
     def save(self, path: str | Path) -> Path:
-        """Write the checkpoint atomically; returns the path."""
-        path = Path(path)
-        with atomic_open(path, "wb") as fh:
-            torch.save(self.to_checkpoint(), fh)
-        return path
+        """Write the checkpoint atomically with its digest (:func:`save_checkpoint`); returns the path."""
+        return save_checkpoint(self.to_checkpoint(), path)
 
 
 class TransformerPredictor(NeuralPredictor):
@@ -448,6 +454,57 @@ class LSTMPredictor(NeuralPredictor):
         return "lstm" + (f"_{style}" if style else "")
 
 
+CHECKSUM_KEY = "sha256"
+"""Field of a checkpoint holding :func:`checkpoint_digest` of the others."""
+
+
+def _feed(h: Any, value: Any) -> None:
+    if isinstance(value, torch.Tensor):
+        t = value.detach().cpu().contiguous()
+        h.update(f"T{t.dtype}{tuple(t.shape)}:".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    elif isinstance(value, Mapping):
+        h.update(f"D{len(value)}:".encode())
+        for k in sorted(value, key=repr):
+            _feed(h, k)
+            _feed(h, value[k])
+    elif isinstance(value, list | tuple):
+        h.update(f"L{len(value)}:".encode())
+        for v in value:
+            _feed(h, v)
+    else:
+        h.update(f"V{value!r};".encode())
+
+
+def checkpoint_digest(ckpt: Mapping[str, Any]) -> str:
+    """SHA-256 (hex) of a checkpoint's content: every field but ``sha256``, tensors by dtype, shape, bytes.
+
+    Independent of the order of mappings and of how ``torch.save`` laid the file out.
+    """
+    h = hashlib.sha256()
+    _feed(h, {k: v for k, v in ckpt.items() if k != CHECKSUM_KEY})
+    return h.hexdigest()
+
+
+def save_checkpoint(ckpt: Mapping[str, Any], path: str | Path) -> Path:
+    """Write a checkpoint dict with its digest (field ``sha256``) atomically; returns the path.
+
+    The file is serialised in memory first and written in one piece (a failed write, e.g. a full
+    disk, leaves no file: see :func:`~mpcmerge.data.io.atomic_open`).
+
+    Raises
+    ------
+    OutputError
+        If the file cannot be written (full disk, read-only folder).
+    """
+    path = Path(path)
+    buf = io.BytesIO()
+    torch.save({**ckpt, CHECKSUM_KEY: checkpoint_digest(ckpt)}, buf)
+    with atomic_open(path, "wb") as fh:
+        fh.write(buf.getbuffer())
+    return path
+
+
 _KINDS: dict[str, tuple[type[NeuralPredictor], type[TransformerConfig] | type[LSTMConfig]]] = {
     "transformer": (TransformerPredictor, TransformerConfig),
     "lstm": (LSTMPredictor, LSTMConfig),
@@ -462,8 +519,9 @@ def load_predictor(path: str | Path) -> NeuralPredictor:
     Raises
     ------
     ModelFormatError
-        If the file is missing, unreadable or truncated, not a prediction checkpoint, of another
-        format version, or its weights do not fit its configuration.
+        If the file is missing, unreadable or truncated, not a prediction checkpoint (e.g. a style
+        model file), of another format version, its content differs from its stored digest (a
+        flipped byte), or its weights do not fit its configuration.
     """
     path = Path(path)
     fix = "retrain it with `mpcmerge predict train --data DIR --out DIR`"
@@ -487,6 +545,12 @@ def load_predictor(path: str | Path) -> NeuralPredictor:
             f"{path}: checkpoint format version {ckpt.get('format_version')!r} (mpcmerge "
             f"{ckpt.get('mpcmerge_version')!r}); this mpcmerge ({__version__}) reads version "
             f"{CHECKPOINT_FORMAT_VERSION}; {fix}"
+        )
+    stored = ckpt.get(CHECKSUM_KEY)
+    if stored is not None and stored != checkpoint_digest(ckpt):
+        raise ModelFormatError(
+            f"{path}: checksum mismatch: the checkpoint's content changed after it was written "
+            f"(corrupted or edited: its SHA-256 differs from the stored one); {fix}"
         )
     kind = ckpt.get("kind")
     if kind == "interaction":

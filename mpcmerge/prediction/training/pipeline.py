@@ -10,7 +10,8 @@ Layout of a model folder::
     DIR/transformer_<mode>_aggressive.pt
     DIR/lstm.pt                      LSTM encoder–decoder baseline (style-conditioned, same inputs; --compare)
     DIR/baselines.json               CV / CA / no-motion parameters and their validation margins
-    DIR/index.json                   split, configuration, selection, wall times; written last
+    DIR/index.json                   split, configuration, selection, wall times
+    DIR/manifest.json                SHA-256 of every file above; written last, checked by load_models
 
 Protocol: vehicles are split 70/5/10/15 (seeded, stratified by style) into train / validation /
 calibration / test. Every model is fitted on the training windows, early-stopped and given its
@@ -323,7 +324,10 @@ def train_models(
     write_json(index, folder / "index.json")
     files = {Path(m["file"]).stem: folder / m["file"] for m in models.values()}
     write_manifest(
-        folder, str(index["data"]["key"]), {**files, "index": folder / "index.json"}, {"kind": INDEX_FORMAT}
+        folder,
+        str(index["data"]["key"]),
+        {**files, "baselines": folder / "baselines.json", "index": folder / "index.json"},
+        {"kind": INDEX_FORMAT},
     )
     return index
 
@@ -359,55 +363,82 @@ class ModelBundle:
 def load_models(folder: str | Path) -> ModelBundle:
     """Load a model folder written by :func:`train_models`.
 
+    Every file listed in the folder's ``manifest.json`` (the checkpoints, ``baselines.json`` and
+    ``index.json``) is checked against its SHA-256 there; a folder without a manifest (written
+    before it existed, or by a run killed after ``index.json``) is read without that check.
+
     Raises
     ------
     ModelFormatError
-        If ``index.json`` is missing (training did not finish), of another format, or a
+        If ``index.json`` is missing (training did not finish), unreadable or of another format, a
+        file changed after training (a flipped byte, a truncated or replaced file; named), or a
         checkpoint is corrupt or does not match.
     """
+    from mpcmerge.data.io import manifest_problem
+    from mpcmerge.exceptions import CacheError
     from mpcmerge.prediction.models.neural import load_predictor
 
     folder = Path(folder)
     path = folder / "index.json"
+    fix = "retrain it with `mpcmerge predict train --data DIR --out DIR`"
     if not path.is_file():
         raise ModelFormatError(
             f"{folder}: not a complete model folder (index.json missing); "
             "train one with `mpcmerge predict train --data DIR --out DIR`"
         )
     try:
-        index = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ModelFormatError(f"{path}: not valid JSON ({exc}); retrain the folder") from exc
+        manifest = read_manifest(folder, verify=False)
+    except CacheError as exc:
+        raise ModelFormatError(f"{exc}; {fix}") from exc
+    if manifest is not None and manifest.get("kind") != INDEX_FORMAT:
+        raise ModelFormatError(
+            f"{folder}: not a model folder (its manifest.json is of another kind of folder); "
+            "give the --out folder of `mpcmerge predict train`"
+        )
+    try:
+        index = json.loads(path.read_bytes())
+    except (OSError, ValueError) as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise ModelFormatError(f"{path}: not valid JSON ({exc}); {fix}") from exc
+    if not isinstance(index, dict):
+        raise ModelFormatError(f"{path}: a JSON {type(index).__name__}, expected an object; {fix}")
     if index.get("format") != INDEX_FORMAT or index.get("format_version") != INDEX_FORMAT_VERSION:
         raise ModelFormatError(
             f"{path}: format {index.get('format')!r} version {index.get('format_version')!r}; expected "
             f"{INDEX_FORMAT!r} version {INDEX_FORMAT_VERSION}; retrain with this mpcmerge ({__version__})"
         )
-    predictors: dict[str, WindowPredictor] = {}
-    for name, info in index["models"].items():
-        predictors[name] = load_predictor(folder / info["file"])
-    per = [n for n, i in index["models"].items() if not i.get("conditioned", True)]
-    if len(per) == 2:
-        by_style = {index["models"][n]["style"]: predictors[n] for n in per}
-        predictors["transformer_per_style"] = StyleMixturePredictor(
-            by_style["normal"],
-            by_style["aggressive"],
-            prior_p_aggressive=float(index["selection"].get("prior_p_aggressive", 0.5)),
-        )
-    wcfg = PipelineConfig.from_dict(index["config"]).windows
     try:
-        base = json.loads((folder / "baselines.json").read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ModelFormatError(
-            f"{folder / 'baselines.json'}: unreadable ({exc}); retrain the folder"
-        ) from exc
-    for name, pred in baseline_predictors(wcfg.step_s, wcfg.input_step_s).items():
-        if name in base:
-            pred.margins = MarginTable.from_dict(base[name]["margins"])
-            pred.max_horizon_s = pred.margins.max_horizon_s
-        predictors[name] = pred
+        predictors: dict[str, WindowPredictor] = {}
+        for name, info in index["models"].items():
+            predictors[name] = load_predictor(folder / info["file"])
+        per = [n for n, i in index["models"].items() if not i.get("conditioned", True)]
+        if len(per) == 2:
+            by_style = {index["models"][n]["style"]: predictors[n] for n in per}
+            predictors["transformer_per_style"] = StyleMixturePredictor(
+                by_style["normal"],
+                by_style["aggressive"],
+                prior_p_aggressive=float(index["selection"].get("prior_p_aggressive", 0.5)),
+            )
+        wcfg = PipelineConfig.from_dict(index["config"]).windows
+    except ModelFormatError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ModelFormatError(f"{path}: malformed model index ({type(exc).__name__}: {exc}); {fix}") from exc
+    bpath = folder / "baselines.json"
+    try:
+        base = json.loads(bpath.read_bytes())
+        for name, pred in baseline_predictors(wcfg.step_s, wcfg.input_step_s).items():
+            if name in base:
+                pred.margins = MarginTable.from_dict(base[name]["margins"])
+                pred.max_horizon_s = pred.margins.max_horizon_s
+            predictors[name] = pred
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ModelFormatError(f"{bpath}: unreadable ({type(exc).__name__}: {exc}); {fix}") from exc
     if index.get("default") not in predictors:
         raise ModelFormatError(f"{path}: default model {index.get('default')!r} is not in the folder")
+    # last, so that an unreadable file gets its own message first
+    problem = None if manifest is None else manifest_problem(folder, manifest)
+    if problem is not None:
+        raise ModelFormatError(f"{folder}: {problem}: the file is corrupted or was replaced; {fix}")
     return ModelBundle(folder=folder, index=index, predictors=predictors)
 
 
