@@ -5,6 +5,14 @@ file it read as ``source``, so a malformed file fails with a :class:`~mpcmerge.e
 that names the file, the column and the first bad row. Sampling rates are read from the data (the frame
 rate that the data set records, or its own clock), never assumed.
 
+Whatever bytes a file holds, a reader returns a validated table or raises a ``DataFormatError`` naming
+the file. Files must be UTF-8 text, with or without a byte-order mark (another encoding is refused with
+the offset of its first byte that is not UTF-8; an XML file may declare its own encoding). An exception
+that no check of a reader foresaw becomes a ``DataFormatError`` naming the file, with the original
+exception chained (its message says "unexpected error while reading"); errors of the arguments,
+``OSError`` (a missing or unreadable file), ``ImportError``, ``MemoryError`` and ``KeyboardInterrupt``
+are not changed. ``benchmarks/fuzz_readers.py`` reads mutated copies of the tests' fixtures to check it.
+
 * :func:`read_ngsim`: NGSIM US-101 and I-80 (CSV of the data portal, or the original text files);
 * :func:`read_highd`: highD (``XX_tracks.csv``, ``XX_tracksMeta.csv``, ``XX_recordingMeta.csv``);
 * :func:`read_exid`: exiD (the same file triple, with exiD's columns);

@@ -2,24 +2,125 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+import codecs
+import contextlib
+import re
+from collections.abc import Iterable, Iterator, Mapping
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from mpcmerge.exceptions import DataFormatError
+from mpcmerge.exceptions import DataFormatError, MpcMergeError
 from mpcmerge.types import LaneRole
 
+UNEXPECTED = "unexpected error while reading"
+"""Phrase of the message of the last-resort guard (:func:`_guard`): an error no check foresaw."""
 
-def _read_csv(path: Any, source: str, **kwargs: Any) -> pd.DataFrame:
-    """Read a CSV file; an empty file (no header, or a header and no rows) is a DataFormatError."""
+_UTF8_BOM = b"\xef\xbb\xbf"
+_CHUNK_BYTES = 1 << 20
+_SIGNATURES: tuple[tuple[bytes, str], ...] = (
+    (b"\xff\xfe\x00\x00", "it starts with a UTF-32 byte-order mark"),
+    (b"\x00\x00\xfe\xff", "it starts with a UTF-32 byte-order mark"),
+    (b"\xff\xfe", "it starts with a UTF-16 byte-order mark"),
+    (b"\xfe\xff", "it starts with a UTF-16 byte-order mark"),
+    (b"\x1f\x8b", "it looks gzip-compressed; decompress it first"),
+    (b"PK\x03\x04", "it looks like a zip archive; extract it first"),
+    (b"\x89PNG", "it is a PNG image"),
+)
+_XML_ENCODING = re.compile(rb"""^<\?xml[^>]*?\sencoding\s*=\s*["']([A-Za-z0-9._-]+)["']""")
+_UTF8_NAMES = frozenset({"utf-8", "utf8", "us-ascii", "ascii"})
+
+
+def _check_text(path: Any, source: str, *, xml: bool = False) -> None:
+    """Raise a DataFormatError unless the file is UTF-8 text (with or without a byte-order mark).
+
+    The file is read once in chunks (it is not held in memory). The message gives the offset and
+    line of the first byte that is not UTF-8, or of the first NUL byte (binary data), and what the
+    file looks like where its first bytes tell (UTF-16, gzip, …). An XML file that declares another
+    encoding (``<?xml … encoding="ISO-8859-1"?>``) or starts with a UTF-16 or UTF-32 byte-order
+    mark is left to the XML parser, which decodes it as declared.
+    """
+    decoder = codecs.getincrementaldecoder("utf-8")("strict")
+    fed = 0  # bytes given to the decoder before this chunk
+    lines = 0  # newlines before this chunk
+    with open(path, "rb") as fh:
+        head = fh.read(_CHUNK_BYTES)
+        if xml:
+            if head.startswith((b"\xff\xfe", b"\xfe\xff", b"\x00\x00\xfe\xff")):
+                return
+            m = _XML_ENCODING.match(head.removeprefix(_UTF8_BOM))
+            if m and m.group(1).decode("ascii").lower() not in _UTF8_NAMES:
+                return
+        chunk = head
+        while True:
+            final = not chunk
+            nul = chunk.find(b"\x00")
+            pending = decoder.getstate()[0]
+            try:
+                decoder.decode(chunk, final=final)
+            except UnicodeDecodeError as exc:
+                bad = fed - len(pending) + exc.start
+                within = exc.start - len(pending)
+                if nul < 0 or bad < fed + nul:
+                    line = lines + chunk.count(b"\n", 0, max(within, 0)) + 1
+                    raise DataFormatError(
+                        f"{source}: not UTF-8 text: first bad byte at offset {bad} (line {line}, byte "
+                        f"0x{exc.object[exc.start]:02x}){_hint(head)}; re-save the file as UTF-8"
+                    ) from None
+            if nul >= 0:
+                line = lines + chunk.count(b"\n", 0, nul) + 1
+                raise DataFormatError(
+                    f"{source}: binary data, not a text file: a NUL byte at offset {fed + nul} (line "
+                    f"{line}){_hint(head)}"
+                )
+            if final:
+                return
+            fed += len(chunk)
+            lines += chunk.count(b"\n")
+            chunk = fh.read(_CHUNK_BYTES)
+
+
+def _hint(head: bytes) -> str:
+    for signature, what in _SIGNATURES:
+        if head.startswith(signature):
+            return f" ({what})"
+    return ""
+
+
+@contextlib.contextmanager
+def _guard(source: str) -> Iterator[None]:
+    """Turn an exception that no check of the reader foresaw into a DataFormatError naming ``source``.
+
+    The library's own errors, OSError (a missing or unreadable file, not its content), ImportError
+    (a missing optional dependency), MemoryError and KeyboardInterrupt pass through unchanged; the
+    original exception is chained.
+    """
     try:
-        df = pd.read_csv(path, **kwargs)
+        yield
+    except (MpcMergeError, OSError, ImportError, MemoryError):
+        raise
+    except Exception as exc:
+        raise DataFormatError(
+            f"{source}: {UNEXPECTED} ({type(exc).__name__}: {exc}); the file does not follow the "
+            "format the reader expects"
+        ) from exc
+
+
+def _read_csv(path: Any, source: str, *, checked: bool = False, **kwargs: Any) -> pd.DataFrame:
+    """Read a CSV file; an empty file (no header, or a header and no rows) is a DataFormatError.
+
+    The file must be UTF-8 text (:func:`_check_text`, skipped if the caller has ``checked`` it); a
+    byte-order mark is dropped, so it does not become part of the first column's name.
+    """
+    if not checked:
+        _check_text(path, source)
+    try:
+        df = pd.read_csv(path, encoding="utf-8-sig", **kwargs)
     except pd.errors.EmptyDataError:
         raise DataFormatError(f"{source}: the file is empty (no header and no rows)") from None
     except pd.errors.ParserError as exc:
-        raise DataFormatError(f"{source}: not a readable CSV file ({exc})") from None
+        raise DataFormatError(f"{source}: not a readable CSV file ({str(exc).strip()})") from None
     if len(df) == 0:
         raise DataFormatError(f"{source}: the file has a header but no data rows")
     return df
@@ -34,18 +135,48 @@ def _require_columns(df: pd.DataFrame, columns: tuple[str, ...], source: str, la
         )
 
 
-def _numeric(df: pd.DataFrame, column: str, source: str) -> np.ndarray:
-    """Return ``df[column]`` as float64, or raise naming the file, the column and the first bad row."""
+MAX_ID = 2**53
+"""Identifiers and lane numbers must lie within ``±MAX_ID``: the integers that float64 holds exactly
+(the track table is validated in float64, and larger values would not cast to int64 exactly)."""
+
+
+def _numeric(df: pd.DataFrame, column: str, source: str, *, integer: bool = False) -> np.ndarray:
+    """Return ``df[column]`` as float64, or raise naming the file, the column and the first bad row.
+
+    With ``integer`` (an identifier or a lane number) the values must also lie within ``±MAX_ID``
+    (whether they are whole numbers is checked by the track table's validation).
+    """
     raw = df[column]
     values = pd.to_numeric(raw, errors="coerce").to_numpy(dtype="float64", na_value=np.nan)
     bad = ~np.isfinite(values)
     if bad.any():
         pos = int(np.flatnonzero(bad)[0])
+        what = _bad_value(raw.iloc[pos])
+        raise DataFormatError(f"{source}: column '{column}', first bad row {pos} (0-based data row): {what}")
+    if integer:
+        _check_id_range(values, raw, column, source)
+    return values
+
+
+def _check_id_range(values: np.ndarray, raw: Any, column: str, source: str) -> None:
+    """Raise unless every value lies within ``±MAX_ID`` (identifiers and lane numbers)."""
+    huge = np.abs(values) > MAX_ID
+    if huge.any():
+        pos = int(np.flatnonzero(huge)[0])
         raise DataFormatError(
             f"{source}: column '{column}', first bad row {pos} (0-based data row): value "
-            f"{raw.iloc[pos]!r} is not a finite number"
+            f"{str(raw.iloc[pos])!r} is too large for an identifier or a lane number (at most 2**53 in "
+            "magnitude)"
         )
-    return values
+
+
+def _bad_value(value: Any, expected: str = "a finite number") -> str:
+    """How a bad cell is quoted: missing, or its text (a float without numpy's ``np.float64(...)``)."""
+    if value is None or value is pd.NA or (isinstance(value, float) and np.isnan(value)):
+        return f"the value is missing (an empty field); expected {expected}"
+    if isinstance(value, float | np.floating):
+        return f"value {float(value)!r} is not {expected}"
+    return f"value {str(value)!r} is not {expected}"
 
 
 def _map_roles(lane: np.ndarray, roles: Mapping[int, str], default: str) -> np.ndarray:

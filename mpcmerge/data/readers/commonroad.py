@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -14,7 +15,14 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mpcmerge.data.readers._common import _map_roles, _run_starts, _time_derivative
+from mpcmerge.data.readers._common import (
+    MAX_ID,
+    _check_text,
+    _guard,
+    _map_roles,
+    _run_starts,
+    _time_derivative,
+)
 from mpcmerge.data.readers.lanelets import LaneletInfo, LaneletLayout, infer_layout
 from mpcmerge.data.schema import validate_tracks
 from mpcmerge.exceptions import DataFormatError
@@ -41,11 +49,35 @@ def _import_reader() -> Any:
     return CommonRoadFileReader
 
 
-def _lanelet_infos(network: Any) -> dict[int, LaneletInfo]:
+@np.errstate(all="ignore")  # coordinates too large overflow to inf: refused below
+def _lanelet_infos(network: Any, source: str) -> dict[int, LaneletInfo]:
     """The lanelet graph of a CommonRoad lanelet network (:class:`LaneletInfo` per lanelet)."""
     out: dict[int, LaneletInfo] = {}
     for ln in network.lanelets:
+        if abs(int(ln.lanelet_id)) > MAX_ID:
+            raise DataFormatError(
+                f"{source}: lanelet id {ln.lanelet_id} is too large (at most 2**53 in magnitude)"
+            )
+        for side in ("left", "center", "right"):
+            vertices = np.asarray(getattr(ln, f"{side}_vertices"), dtype="float64")
+            if vertices.ndim != 2 or vertices.shape[0] < 2 or vertices.shape[1] != 2:
+                raise DataFormatError(
+                    f"{source}: lanelet {ln.lanelet_id}: its {side} bound has {vertices.shape[0]} point(s); "
+                    "a lanelet bound needs at least two (x, y) points"
+                )
+            if not np.isfinite(vertices).all():
+                k = int(np.flatnonzero(~np.isfinite(vertices).all(axis=1))[0])
+                raise DataFormatError(
+                    f"{source}: lanelet {ln.lanelet_id}: point {k} of its {side} bound "
+                    f"{vertices[k].tolist()} is not a finite (x, y)"
+                )
         centre = np.asarray(ln.center_vertices, dtype="float64")
+        length = float(np.linalg.norm(np.diff(centre, axis=0), axis=1).sum())
+        if not math.isfinite(length):
+            raise DataFormatError(
+                f"{source}: lanelet {ln.lanelet_id}: the length of its centre line overflows (coordinates "
+                f"up to {np.abs(centre).max():.3g} m)"
+            )
         types = frozenset(getattr(x, "value", str(x)) for x in (getattr(ln, "lanelet_type", None) or ()))
         out[int(ln.lanelet_id)] = LaneletInfo(
             lanelet_id=int(ln.lanelet_id),
@@ -56,7 +88,7 @@ def _lanelet_infos(network: Any) -> dict[int, LaneletInfo]:
             types=types,
             start_xy=(float(centre[0, 0]), float(centre[0, 1])),
             end_xy=(float(centre[-1, 0]), float(centre[-1, 1])),
-            length_m=float(np.linalg.norm(np.diff(centre, axis=0), axis=1).sum()),
+            length_m=length,
         )
     return out
 
@@ -131,6 +163,8 @@ def _exact(value: Any, what: str, oid: int, source: str) -> float:
             f"{source}: dynamic obstacle {oid}: {what} {value!r} is not an exact number (uncertain "
             "states, given as intervals or shapes, are not supported)"
         ) from None
+    if not math.isfinite(out):
+        raise DataFormatError(f"{source}: dynamic obstacle {oid}: {what} {value!r} is not a finite number")
     return out
 
 
@@ -176,9 +210,10 @@ def read_commonroad(
     FileNotFoundError
         If ``path`` does not exist.
     DataFormatError
-        If the file is not a readable CommonRoad XML scenario, has no dynamic obstacle, a state is
-        not exact (intervals), a shape has no length and width, a reference lanelet is missing, or the
-        table fails :func:`~mpcmerge.data.schema.validate_tracks`.
+        If the file is not UTF-8 text (unless its XML declaration names another encoding), is not a
+        readable CommonRoad XML scenario, has no dynamic obstacle, a state is not exact (intervals) or
+        not finite, a lanelet bound is not finite, a shape has no length and width, a reference
+        lanelet is missing, or the table fails :func:`~mpcmerge.data.schema.validate_tracks`.
 
     Notes
     -----
@@ -230,10 +265,16 @@ def read_commonroad_with_layout(
         files = [root]
     else:
         raise FileNotFoundError(f"{root}: no such file or folder")
+    # bad arguments raise here, not as errors of the files
+    if lanelet_roles is not None:
+        lanelet_roles = {int(k): LaneRole(v) for k, v in lanelet_roles.items()}
+    if reference_lanelets is not None:
+        reference_lanelets = [int(k) for k in reference_lanelets]
     tables, layouts = [], {}
     t_offset = 0.0
     for i, file in enumerate(files):
-        table, layout = _read_scenario(reader_cls, file, lanelet_roles, reference_lanelets)
+        with _guard(str(file)):
+            table, layout = _read_scenario(reader_cls, file, lanelet_roles, reference_lanelets)
         if len(files) > 1:
             table = table.assign(
                 vehicle_id=table["vehicle_id"] + i * FOLDER_ID_STRIDE, t_s=table["t_s"] + t_offset
@@ -241,10 +282,12 @@ def read_commonroad_with_layout(
             t_offset = float(table["t_s"].max()) + FOLDER_GAP_S
         tables.append(table)
         layouts[str(file)] = layout
-    tracks = tables[0] if len(tables) == 1 else pd.concat(tables, ignore_index=True)
-    return validate_tracks(tracks, source=str(root)), layouts
+    with _guard(str(root)):
+        tracks = tables[0] if len(tables) == 1 else pd.concat(tables, ignore_index=True)
+        return validate_tracks(tracks, source=str(root)), layouts
 
 
+@np.errstate(all="ignore")  # numbers too large overflow to inf: refused before the table is built
 def _read_scenario(
     reader_cls: Any,
     path: Path,
@@ -253,13 +296,23 @@ def _read_scenario(
 ) -> tuple[pd.DataFrame, LaneletLayout]:
     """One scenario file: its table (not yet validated as a whole) and its layout."""
     source = str(path)
+    _check_text(path, source, xml=True)
     try:
         scenario, _ = reader_cls(str(path)).open()
+    except MemoryError:
+        raise
     except Exception as exc:  # lxml and commonroad-io raise a variety of errors on bad files
         raise DataFormatError(f"{source}: not a readable CommonRoad XML scenario ({exc})") from exc
-    dt = float(scenario.dt)
+    try:
+        dt = float(scenario.dt)
+    except (TypeError, ValueError):
+        dt = math.nan
+    if not (math.isfinite(dt) and dt > 0):
+        raise DataFormatError(
+            f"{source}: the scenario's timeStepSize {scenario.dt!r} is not a positive number of seconds"
+        )
     network = scenario.lanelet_network
-    layout = infer_layout(_lanelet_infos(network)) if network.lanelets else LaneletLayout({}, ())
+    layout = infer_layout(_lanelet_infos(network, source)) if network.lanelets else LaneletLayout({}, ())
     reference = layout.reference if reference_lanelets is None else tuple(int(k) for k in reference_lanelets)
     overrides = {int(k): LaneRole(v) for k, v in (lanelet_roles or {}).items()}
     layout = LaneletLayout(
@@ -276,6 +329,8 @@ def _read_scenario(
     sizes: list[tuple[float, float]] = []
     for obstacle in scenario.dynamic_obstacles:
         oid = int(obstacle.obstacle_id)
+        if abs(oid) > MAX_ID:
+            raise DataFormatError(f"{source}: obstacle id {oid} is too large (at most 2**53 in magnitude)")
         length, width, shift = _shape_size(obstacle.obstacle_shape, oid, source)
         states = [obstacle.initial_state]
         trajectory = getattr(obstacle.prediction, "trajectory", None)
@@ -283,9 +338,10 @@ def _read_scenario(
             states.extend(trajectory.state_list)
         for st in states:
             xy = np.asarray(st.position, dtype="float64") if np.ndim(st.position) == 1 else None
-            if xy is None or xy.shape != (2,):
+            if xy is None or xy.shape != (2,) or not np.isfinite(xy).all():
                 raise DataFormatError(
-                    f"{source}: dynamic obstacle {oid}: position {st.position!r} is not an exact point"
+                    f"{source}: dynamic obstacle {oid}: position {st.position!r} at time step "
+                    f"{st.time_step!r} is not an exact, finite point"
                 )
             theta = getattr(st, "orientation", None)
             theta_f = _exact(theta, "orientation", oid, source) if theta is not None else 0.0
@@ -336,6 +392,16 @@ def _read_scenario(
     if missing_a.any():
         a_all[missing_a] = _time_derivative(speed_all, t, starts)[missing_a]
         a_all[np.isnan(a_all)] = 0.0
+    derived = {"t_s": t, "s_m": s, "d_m": d, "vs_mps": vs, "vd_mps": vd, "v_mps": speed_all, "a_mps2": a_all}
+    for column, values in derived.items():
+        bad = ~np.isfinite(values)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise DataFormatError(
+                f"{source}: dynamic obstacle {vid[k]}, state {k} (t = {t[k]!r} s): its {column} overflows "
+                f"({values[k]!r}; position {xy_all[k].tolist()}, velocity {v_xy[k].tolist()}): the numbers "
+                "are too large for a road scenario"
+            )
 
     candidates = network.find_lanelet_by_position([np.asarray(p) for p in xy_all])
     lanes = np.full(len(t), -1, dtype="int64")

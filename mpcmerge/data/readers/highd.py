@@ -15,6 +15,9 @@ import numpy as np
 import pandas as pd
 
 from mpcmerge.data.readers._common import (
+    _bad_value,
+    _check_id_range,
+    _guard,
     _map_roles,
     _numeric,
     _read_csv,
@@ -271,7 +274,13 @@ def _frame_rate(meta: pd.DataFrame, source: str) -> float:
 
 def _lane_markings(meta: pd.DataFrame, column: str, source: str) -> np.ndarray:
     _require_columns(meta, (column,), source, "highD recordingMeta")
-    text = str(meta[column].iloc[0])
+    cell = meta[column].iloc[0]
+    if pd.isna(cell):
+        raise DataFormatError(
+            f"{source}: column '{column}', row 0: the value is missing; expected a ';'-separated list of "
+            "at least two lane-marking y positions"
+        )
+    text = str(cell)
     try:
         values = np.array([float(v) for v in text.split(";") if v.strip()], dtype="float64")
     except ValueError:
@@ -355,7 +364,8 @@ def read_highd(
     FileNotFoundError
         If one of the three files of the recording does not exist.
     DataFormatError
-        If a file is empty, lacks a column, holds a missing or non-numeric value, a vehicle of the
+        If a file is not UTF-8 text (a byte-order mark is allowed), is empty, lacks a column, holds a
+        missing or non-numeric value (or an id beyond 2**53 in magnitude), a vehicle of the
         tracks file is not in the meta file, no vehicle drives in ``driving_direction``, or the table
         fails :func:`~mpcmerge.data.schema.validate_tracks`. Messages name the file and the column.
     ConfigError
@@ -391,7 +401,23 @@ def read_highd(
     """
     if driving_direction not in (1, 2):
         raise ConfigError(f"read_highd: driving_direction={driving_direction!r}; expected 1 or 2")
-    tracks_path, tmeta_path, rmeta_path = _recording_files(recording_dir_or_prefix, recording_id)
+    files = _recording_files(recording_dir_or_prefix, recording_id)
+    # bad arguments raise here, not as errors of the files
+    accel_lane_ids = None if accel_lane_ids is None else {int(i) for i in accel_lane_ids}
+    ramp_lane_ids = {int(i) for i in ramp_lane_ids}
+    with _guard(", ".join(map(str, files))):
+        return _read_highd(files, accel_lane_ids, ramp_lane_ids, driving_direction)
+
+
+@np.errstate(all="ignore")  # values so large that they overflow give inf, refused by validate_tracks
+def _read_highd(
+    files: tuple[Path, Path, Path],
+    accel_lane_ids: Collection[int] | None,
+    ramp_lane_ids: Collection[int],
+    driving_direction: int,
+) -> pd.DataFrame:
+    """:func:`read_highd` of the resolved files, without its last-resort guard."""
+    tracks_path, tmeta_path, rmeta_path = files
     src_t, src_tm, src_rm = str(tracks_path), str(tmeta_path), str(rmeta_path)
 
     rmeta = _read_csv(rmeta_path, src_rm)
@@ -405,15 +431,15 @@ def read_highd(
     _require_columns(tmeta, ("id", "drivingDirection"), src_tm, "highD tracksMeta")
     meta_dir = dict(
         zip(
-            _numeric(tmeta, "id", src_tm).astype("int64"),
-            _numeric(tmeta, "drivingDirection", src_tm).astype("int64"),
+            _numeric(tmeta, "id", src_tm, integer=True).astype("int64"),
+            _numeric(tmeta, "drivingDirection", src_tm, integer=True).astype("int64"),
             strict=True,
         )
     )
 
     tracks = _read_csv(tracks_path, src_t)
     _require_columns(tracks, _HIGHD_TRACKS_REQUIRED, src_t, "highD tracks")
-    vid_raw = _numeric(tracks, "id", src_t)
+    vid_raw = _numeric(tracks, "id", src_t, integer=True)
     vid = vid_raw.astype("int64")
     unknown = ~np.isin(vid, np.fromiter(meta_dir, dtype="int64", count=len(meta_dir)))
     if unknown.any():
@@ -433,9 +459,13 @@ def read_highd(
         "xv": _numeric(tracks, "xVelocity", src_t),
         "yv": _numeric(tracks, "yVelocity", src_t),
         "xa": _numeric(tracks, "xAcceleration", src_t),
-        "lane": _numeric(tracks, "laneId", src_t),
-        "prec": _numeric(tracks, "precedingId", src_t) if "precedingId" in tracks.columns else np.zeros(n),
-        "foll": _numeric(tracks, "followingId", src_t) if "followingId" in tracks.columns else np.zeros(n),
+        "lane": _numeric(tracks, "laneId", src_t, integer=True),
+        "prec": _numeric(tracks, "precedingId", src_t, integer=True)
+        if "precedingId" in tracks.columns
+        else np.zeros(n),
+        "foll": _numeric(tracks, "followingId", src_t, integer=True)
+        if "followingId" in tracks.columns
+        else np.zeros(n),
     }
     keep = pd.Series(vid).map(meta_dir).to_numpy() == driving_direction
     if not keep.any():
@@ -475,17 +505,17 @@ def read_highd(
     return validate_tracks(out, source=src_t)
 
 
-def _first_of_list(df: pd.DataFrame, column: str, source: str) -> np.ndarray:
-    """First value of a ``;``-separated exiD list column, as float64 (NaN where empty)."""
+def _first_of_list(df: pd.DataFrame, column: str, source: str, *, integer: bool = False) -> np.ndarray:
+    """First value of a ``;``-separated exiD list column, as float64 (``integer``: an id, within ±2**53)."""
     text = df[column].astype("string").str.split(";").str[0].str.strip()
     values = pd.to_numeric(text, errors="coerce").to_numpy(dtype="float64", na_value=np.nan)
     bad = ~np.isfinite(values)
     if bad.any():
         pos = int(np.flatnonzero(bad)[0])
-        raise DataFormatError(
-            f"{source}: column '{column}', first bad row {pos} (0-based data row): value "
-            f"{df[column].iloc[pos]!r} is not a number or a ';'-separated list of numbers"
-        )
+        what = _bad_value(df[column].iloc[pos], "a number or a ';'-separated list of numbers")
+        raise DataFormatError(f"{source}: column '{column}', first bad row {pos} (0-based data row): {what}")
+    if integer:
+        _check_id_range(values, df[column], column, source)
     return values
 
 
@@ -542,7 +572,8 @@ def read_exid(
     FileNotFoundError
         If one of the three files of the recording does not exist.
     DataFormatError
-        If a file is empty, lacks a column, holds a missing or non-numeric value, or the table fails
+        If a file is not UTF-8 text (a byte-order mark is allowed), is empty, lacks a column, holds a
+        missing or non-numeric value (or an id beyond 2**53 in magnitude), or the table fails
         :func:`~mpcmerge.data.schema.validate_tracks`. Messages name the file and the column.
     ConfigError
         If the directory holds several recordings and ``recording_id`` is not given.
@@ -578,7 +609,17 @@ def read_exid(
     * **Not handled:** a site-wide (s, d) frame (it needs the map), vulnerable road users without a
       length (they fail validation), the ``;``-lists beyond their first value.
     """
-    tracks_path, _tmeta_path, rmeta_path = _recording_files(recording_dir_or_prefix, recording_id)
+    files = _recording_files(recording_dir_or_prefix, recording_id)
+    if lanelet_roles is not None:  # a bad argument raises here, not as an error of the files
+        lanelet_roles = {int(k): LaneRole(v) for k, v in lanelet_roles.items()}
+    with _guard(", ".join(map(str, files))):
+        return _read_exid(files, lanelet_roles)
+
+
+@np.errstate(all="ignore")  # values so large that they overflow give inf, refused by validate_tracks
+def _read_exid(files: tuple[Path, Path, Path], lanelet_roles: Mapping[int, LaneRole] | None) -> pd.DataFrame:
+    """:func:`read_exid` of the resolved files, without its last-resort guard."""
+    tracks_path, _tmeta_path, rmeta_path = files
     src_t, src_rm = str(tracks_path), str(rmeta_path)
     rate = _frame_rate(_read_csv(rmeta_path, src_rm), src_rm)
 
@@ -587,7 +628,7 @@ def read_exid(
     _require_columns(tracks, _EXID_TRACKS_REQUIRED, src_t, "exiD tracks")
     n = len(tracks)
     cols = {
-        "vid": _numeric(tracks, "trackId", src_t),
+        "vid": _numeric(tracks, "trackId", src_t, integer=True),
         "t": _numeric(tracks, "frame", src_t) / rate,
         "s": _numeric(tracks, "traveledDistance", src_t),
         "lon_v": _numeric(tracks, "lonVelocity", src_t),
@@ -597,9 +638,13 @@ def read_exid(
         "width": _numeric(tracks, "width", src_t),
         "offset": _first_of_list(tracks, "latLaneCenterOffset", src_t),
         "lane_width": _first_of_list(tracks, "laneWidth", src_t),
-        "lanelet": _first_of_list(tracks, "laneletId", src_t),
-        "lead": _numeric(tracks, "leadId", src_t) if "leadId" in tracks.columns else np.full(n, -1.0),
-        "rear": _numeric(tracks, "rearId", src_t) if "rearId" in tracks.columns else np.full(n, -1.0),
+        "lanelet": _first_of_list(tracks, "laneletId", src_t, integer=True),
+        "lead": _numeric(tracks, "leadId", src_t, integer=True)
+        if "leadId" in tracks.columns
+        else np.full(n, -1.0),
+        "rear": _numeric(tracks, "rearId", src_t, integer=True)
+        if "rearId" in tracks.columns
+        else np.full(n, -1.0),
     }
     # order by (vehicle, time) so the lane-change unwrapping and the derivative run along time; every
     # value was checked above, so error messages quote rows in file order

@@ -23,6 +23,8 @@ import numpy as np
 import pandas as pd
 
 from mpcmerge.data.readers._common import (
+    _check_text,
+    _guard,
     _map_roles,
     _numeric,
     _read_csv,
@@ -150,8 +152,9 @@ def _normalise_location(value: object) -> str:
 
 def _read_raw(path: str | os.PathLike[str], source: str) -> pd.DataFrame:
     """Read either published layout into a frame with the published column names."""
+    _check_text(path, source)
     first = ""
-    with open(path, encoding="utf-8", errors="replace") as fh:
+    with open(path, encoding="utf-8-sig") as fh:
         for line in fh:
             if line.strip():
                 first = line.strip()
@@ -161,7 +164,7 @@ def _read_raw(path: str | os.PathLike[str], source: str) -> pd.DataFrame:
     first_token = re.split(r"[,\s]+", first)[0].strip().strip('"')
     has_header = not re.fullmatch(r"[-+]?\d+(\.\d*)?([eE][-+]?\d+)?", first_token)
     if "," in first:
-        df = _read_csv(path, source, header=0 if has_header else None, low_memory=False)
+        df = _read_csv(path, source, checked=True, header=0 if has_header else None, low_memory=False)
         if not has_header:
             if df.shape[1] not in (len(NGSIM_TEXT_COLUMNS), len(NGSIM_CSV_COLUMNS)):
                 raise DataFormatError(
@@ -172,9 +175,9 @@ def _read_raw(path: str | os.PathLike[str], source: str) -> pd.DataFrame:
                 NGSIM_TEXT_COLUMNS if df.shape[1] == len(NGSIM_TEXT_COLUMNS) else NGSIM_CSV_COLUMNS
             )
     elif has_header:
-        df = _read_csv(path, source, sep=r"\s+", header=0)
+        df = _read_csv(path, source, checked=True, sep=r"\s+", header=0)
     else:
-        df = _read_csv(path, source, sep=r"\s+", header=None)
+        df = _read_csv(path, source, checked=True, sep=r"\s+", header=None)
         if df.shape[1] != len(NGSIM_TEXT_COLUMNS):
             raise DataFormatError(
                 f"{source}: the original NGSIM text layout has {len(NGSIM_TEXT_COLUMNS)} "
@@ -202,6 +205,13 @@ def _select_site(df: pd.DataFrame, site: str | None, source: str) -> tuple[pd.Da
                 "be detected; pass site='us101' or site='i80'"
             )
         return df, key
+    missing = df["Location"].isna().to_numpy()
+    if missing.any():
+        pos = int(np.flatnonzero(missing)[0])
+        raise DataFormatError(
+            f"{source}: column 'Location', first bad row {pos} (0-based data row): the value is missing; "
+            "every row must name its site ('us-101', 'i-80', …)"
+        )
     loc = df["Location"].astype(str).str.replace(r"[\s_\-]", "", regex=True).str.lower()
     present = sorted(set(loc.unique()))
     if key:
@@ -267,11 +277,13 @@ def read_ngsim(
     FileNotFoundError
         If ``path`` does not exist.
     DataFormatError
-        If the file is empty, lacks a required column (``Vehicle_ID``, ``Frame_ID``, ``Local_X``,
-        ``Local_Y``, ``v_length``, ``v_Width``, ``v_Vel``, ``v_Acc``, ``Lane_ID``), holds a non-numeric
-        or missing value in one, has a ``Lane_ID`` without a role, does not say its site, or fails
-        :func:`~mpcmerge.data.schema.validate_tracks` (duplicate vehicle and time, speeds above
-        90 m/s, i.e. values that were already in metres or km/h). Every message names the file.
+        If the file is not UTF-8 text (a byte-order mark is allowed), is empty, lacks a required
+        column (``Vehicle_ID``, ``Frame_ID``, ``Local_X``, ``Local_Y``, ``v_length``, ``v_Width``,
+        ``v_Vel``, ``v_Acc``, ``Lane_ID``), holds a non-numeric or missing value in one (or an id
+        beyond 2**53 in magnitude), has a ``Lane_ID`` without a role, does not say its site (in
+        every row), or fails :func:`~mpcmerge.data.schema.validate_tracks` (duplicate vehicle and
+        time, speeds above 90 m/s, i.e. values that were already in metres or km/h). Every message
+        names the file.
     ConfigError
         If ``site`` is not one of the supported values.
 
@@ -301,13 +313,28 @@ def read_ngsim(
       period at a time, when identity matters.
     """
     source = str(path)
+    if lane_roles is not None:  # a bad argument raises here, not as an error of the file
+        lane_roles = {int(k): LaneRole(v) for k, v in lane_roles.items()}
+    with _guard(source):
+        return _read_ngsim(path, source, site, lane_roles, drop_identical_duplicates)
+
+
+@np.errstate(all="ignore")  # values so large that they overflow give inf, refused by validate_tracks
+def _read_ngsim(
+    path: str | os.PathLike[str],
+    source: str,
+    site: str | None,
+    lane_roles: Mapping[int, LaneRole] | None,
+    drop_identical_duplicates: bool,
+) -> pd.DataFrame:
+    """:func:`read_ngsim` without its last-resort guard."""
     df = _read_raw(path, source)
     df, key = _select_site(df, site, source)
     _require_columns(df, _REQUIRED, source, "NGSIM trajectory")
     if drop_identical_duplicates:
         df = df.drop_duplicates(ignore_index=True)
 
-    vid = _numeric(df, "Vehicle_ID", source)
+    vid = _numeric(df, "Vehicle_ID", source, integer=True)
     if "Global_Time" in df.columns:
         global_ms = _numeric(df, "Global_Time", source)
         # relative to the file's first sample: epoch seconds (~1.1e9) would lose ~1e-7 s per sample
@@ -321,9 +348,13 @@ def read_ngsim(
     width_ft = _numeric(df, "v_Width", source)
     vel = _numeric(df, "v_Vel", source)
     acc = _numeric(df, "v_Acc", source)
-    lane = _numeric(df, "Lane_ID", source)
-    preceding = _numeric(df, "Preceding", source) if "Preceding" in df.columns else np.zeros(len(df))
-    following = _numeric(df, "Following", source) if "Following" in df.columns else np.zeros(len(df))
+    lane = _numeric(df, "Lane_ID", source, integer=True)
+    preceding = (
+        _numeric(df, "Preceding", source, integer=True) if "Preceding" in df.columns else np.zeros(len(df))
+    )
+    following = (
+        _numeric(df, "Following", source, integer=True) if "Following" in df.columns else np.zeros(len(df))
+    )
 
     roles: dict[int, LaneRole] = dict(_SITES[key])
     if lane_roles is not None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping
 from pathlib import Path
@@ -9,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from mpcmerge.data.readers._common import MAX_ID, _check_text, _guard, _numeric
 from mpcmerge.data.sumo.runner import lane_table, sumo_to_tracks
 from mpcmerge.data.sumo.scenario import ScenarioConfig
 from mpcmerge.exceptions import DataFormatError
@@ -17,6 +19,8 @@ from mpcmerge.types import LaneRole, Population
 __all__ = ["read_route_types", "read_sumo_fcd"]
 
 _REQUIRED = ("id", "x", "y", "angle", "speed", "lane")
+_OPTIONAL = ("acceleration", "speedLat", "length", "width")
+_POPULATIONS = frozenset(p.value for p in Population)
 
 
 def read_route_types(path: str | Path) -> dict[str, tuple[float, float, Population | None]]:
@@ -29,27 +33,55 @@ def read_route_types(path: str | Path) -> dict[str, tuple[float, float, Populati
     Raises
     ------
     DataFormatError
-        If the file is not valid XML or a vehicle names an undefined type.
+        If the file is not UTF-8 text or not valid XML, a vehicle names an undefined type, a vType's
+        length or width is not a positive number, or a population is unknown.
     """
     path = Path(path)
+    source = str(path)
+    _check_text(path, source, xml=True)
+    with _guard(source):
+        try:
+            root = ET.parse(path).getroot()
+        except ET.ParseError as exc:
+            raise DataFormatError(f"{path}: not valid XML ({exc})") from exc
+        types: dict[str, tuple[float, float, Population | None]] = {}
+        for vt in root.iter("vType"):
+            pop = None
+            tid = vt.get("id", "")
+            for par in vt.iter("param"):
+                if par.get("key") == "population":
+                    value = par.get("value", "")
+                    if value not in _POPULATIONS:
+                        raise DataFormatError(
+                            f"{path}: <vType id={tid!r}>: population {value!r} is not one of "
+                            f"{sorted(_POPULATIONS)}"
+                        )
+                    pop = Population(value)
+            size = tuple(
+                _attribute_number(vt.get(k), default, f"<vType id={tid!r}> attribute {k!r}", source)
+                for k, default in (("length", 5.0), ("width", 1.8))
+            )
+            types[tid] = (size[0], size[1], pop)
+        out: dict[str, tuple[float, float, Population | None]] = {}
+        for veh in root.iter("vehicle"):
+            tid = veh.get("type", "DEFAULT_VEHTYPE")
+            if tid not in types:
+                raise DataFormatError(f"{path}: vehicle {veh.get('id')!r} uses undefined vType {tid!r}")
+            out[veh.get("id", "")] = types[tid]
+        return out
+
+
+def _attribute_number(text: str | None, default: float, what: str, source: str) -> float:
+    """A positive finite number from an XML attribute (``default`` where it is absent)."""
+    if text is None:
+        return default
     try:
-        root = ET.parse(path).getroot()
-    except ET.ParseError as exc:
-        raise DataFormatError(f"{path}: not valid XML ({exc})") from exc
-    types: dict[str, tuple[float, float, Population | None]] = {}
-    for vt in root.iter("vType"):
-        pop = None
-        for par in vt.iter("param"):
-            if par.get("key") == "population":
-                pop = Population(par.get("value", ""))
-        types[vt.get("id", "")] = (float(vt.get("length", 5.0)), float(vt.get("width", 1.8)), pop)
-    out: dict[str, tuple[float, float, Population | None]] = {}
-    for veh in root.iter("vehicle"):
-        tid = veh.get("type", "DEFAULT_VEHTYPE")
-        if tid not in types:
-            raise DataFormatError(f"{path}: vehicle {veh.get('id')!r} uses undefined vType {tid!r}")
-        out[veh.get("id", "")] = types[tid]
-    return out
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise DataFormatError(f"{source}: {what}: {text!r} is not a positive finite number")
+    return value
 
 
 def read_sumo_fcd(
@@ -97,20 +129,64 @@ def read_sumo_fcd(
     Raises
     ------
     DataFormatError
-        If the file is not FCD XML, is empty, lacks a required attribute, or holds a vehicle id
-        that is not an integer.
+        If the file is not UTF-8 text (unless its XML declaration names another encoding), is not
+        FCD XML, is empty, lacks a required attribute, holds a time or an attribute that is not a
+        finite number, two states of one vehicle at one time, or a vehicle id that is not an integer
+        (of at most 2**53 in magnitude); or the table fails
+        :func:`~mpcmerge.data.schema.validate_tracks`. Every message names the file. Any other
+        exception while reading the content becomes a DataFormatError naming the file (the original
+        chained).
     """
     path = Path(path)
+    source = str(path)
     cfg = cfg or ScenarioConfig()
     lanes = dict(lanes) if lanes is not None else lane_table(cfg)
-    rows: dict[str, list[str]] = {k: [] for k in (*_REQUIRED, "acceleration", "speedLat", "length", "width")}
+    _check_text(path, source, xml=True)
+    with _guard(source):
+        raw = _parse_fcd(path, source)
+        pops = {str(k): v for k, v in (populations or {}).items()}
+        dims: dict[str, tuple[float, float]] = {}
+        if routes is not None:
+            for vid, (length, width, pop) in read_route_types(routes).items():
+                dims[vid] = (length, width)
+                if pop is not None:
+                    pops[vid] = pop
+        for j, (k, default) in enumerate((("length", default_length_m), ("width", default_width_m))):
+            from_routes = raw["id"].map(lambda v, j=j: dims[v][j] if v in dims else np.nan)
+            raw[k] = raw[k].fillna(from_routes).fillna(default).to_numpy()
+        grp = raw.groupby("id", sort=False)
+        with np.errstate(all="ignore"):  # overflow of absurd values: inf, refused by validation
+            acc = raw["acceleration"]
+            if acc.isna().any():
+                acc = acc.fillna(grp["speed"].transform(lambda v: _derivative(v, raw.loc[v.index, "t"])))
+            lat = raw["speedLat"]
+            if lat.isna().any():
+                lat = lat.fillna(grp["y"].transform(lambda v: _derivative(v, raw.loc[v.index, "t"])))
+            raw["accel"] = acc.to_numpy()
+            raw["speed_lat"] = lat.to_numpy()
+            raw = raw.drop(columns=["acceleration", "speedLat"]).reset_index(drop=True)
+            tracks, _ = sumo_to_tracks(raw, cfg, pops, source=source, lanes=lanes)
+        return tracks
+
+
+def _parse_fcd(path: Path, source: str) -> pd.DataFrame:
+    """The vehicle states of an FCD file, checked, sorted by (vehicle, time).
+
+    Columns ``id`` (str), ``t``, ``x``, ``y``, ``angle``, ``speed`` (finite floats), ``lane_id``
+    (str), and ``acceleration``, ``speedLat``, ``length``, ``width`` (NaN where the file does not
+    record them).
+    """
+    rows: dict[str, list[str]] = {k: [] for k in (*_REQUIRED, *_OPTIONAL)}
     times: list[float] = []
     try:
         root_seen = False
+        n_steps = 0
         for _, elem in ET.iterparse(path, events=("end",)):
             if elem.tag == "timestep":
                 root_seen = True
-                t = float(elem.get("time", "nan"))
+                text = elem.get("time")
+                t = _time_value(text, n_steps, source)
+                n_steps += 1
                 for veh in elem.iter("vehicle"):
                     for k in _REQUIRED:
                         val = veh.get(k)
@@ -120,7 +196,7 @@ def read_sumo_fcd(
                                 f"need {list(_REQUIRED)}"
                             )
                         rows[k].append(val)
-                    for k in ("acceleration", "speedLat", "length", "width"):
+                    for k in _OPTIONAL:
                         rows[k].append(veh.get(k, ""))
                     times.append(t)
                 elem.clear()
@@ -132,42 +208,55 @@ def read_sumo_fcd(
         raise DataFormatError(f"{path}: not an FCD file (no <fcd-export>/<timestep> elements)")
     if not times:
         raise DataFormatError(f"{path}: the FCD file holds no vehicle states (empty)")
-    raw = pd.DataFrame({"id": rows["id"], "t": np.asarray(times)})
-    for k in ("x", "y", "angle", "speed"):
-        raw[k] = pd.to_numeric(pd.Series(rows[k]), errors="coerce")
-    raw["lane_id"] = rows["lane"]
-    bad_id = ~raw["id"].str.fullmatch(r"-?\d+")
+    raw = pd.DataFrame({"id": pd.Series(rows["id"], dtype=object), "t": np.asarray(times)})
+    bad_id = ~raw["id"].str.fullmatch(r"-?\d+").to_numpy(dtype=bool)
+    long_id = ~bad_id & (raw["id"].str.len().to_numpy() > 15)  # may exceed MAX_ID
+    if long_id.any():
+        bad_id[long_id] = [abs(int(v)) > MAX_ID for v in raw["id"][long_id]]
     if bad_id.any():
-        pos = int(np.flatnonzero(bad_id.to_numpy())[0])
+        pos = int(np.flatnonzero(bad_id)[0])
         raise DataFormatError(
-            f"{path}: column 'id', first bad row {pos}: vehicle id {raw['id'].iloc[pos]!r} is not an integer"
+            f"{path}: column 'id', first bad row {pos}: vehicle id {raw['id'].iloc[pos]!r} is not an "
+            "integer of at most 2**53 in magnitude"
         )
-    raw = raw.sort_values(
-        ["id", "t"], kind="stable", key=lambda c: c.astype(float) if c.name == "t" else c.astype(int)
-    )
-    pops = {str(k): v for k, v in (populations or {}).items()}
-    dims: dict[str, tuple[float, float]] = {}
-    if routes is not None:
-        for vid, (length, width, pop) in read_route_types(routes).items():
-            dims[vid] = (length, width)
-            if pop is not None:
-                pops[vid] = pop
-    for j, (k, default) in enumerate((("length", default_length_m), ("width", default_width_m))):
-        col = pd.to_numeric(pd.Series(rows[k]), errors="coerce").reindex(raw.index)
-        from_routes = raw["id"].map(lambda v, j=j: dims[v][j] if v in dims else np.nan)
-        raw[k] = col.fillna(from_routes).fillna(default).to_numpy()
-    acc = pd.to_numeric(pd.Series(rows["acceleration"]), errors="coerce").reindex(raw.index)
-    lat = pd.to_numeric(pd.Series(rows["speedLat"]), errors="coerce").reindex(raw.index)
-    grp = raw.groupby("id", sort=False)
-    if acc.isna().any():
-        acc = acc.fillna(grp["speed"].transform(lambda v: _derivative(v, raw.loc[v.index, "t"])))
-    if lat.isna().any():
-        lat = lat.fillna(grp["y"].transform(lambda v: _derivative(v, raw.loc[v.index, "t"])))
-    raw["accel"] = acc.to_numpy()
-    raw["speed_lat"] = lat.to_numpy()
-    raw = raw.reset_index(drop=True)
-    tracks, _ = sumo_to_tracks(raw, cfg, pops, source=str(path), lanes=lanes)
-    return tracks
+    attrs = pd.DataFrame({k: rows[k] for k in ("x", "y", "angle", "speed")})
+    for k in ("x", "y", "angle", "speed"):
+        raw[k] = _numeric(attrs, k, source)
+    raw["lane_id"] = rows["lane"]
+    for k in _OPTIONAL:
+        text = pd.Series(rows[k], dtype=object)
+        values = pd.to_numeric(text.where(text != ""), errors="coerce").to_numpy(dtype="float64")
+        bad = (text != "").to_numpy() & ~np.isfinite(values)
+        if bad.any():
+            pos = int(np.flatnonzero(bad)[0])
+            raise DataFormatError(
+                f"{path}: column {k!r}, first bad row {pos}: value {text.iloc[pos]!r} of vehicle "
+                f"{raw['id'].iloc[pos]!r} at time {raw['t'].iloc[pos]} is not a finite number"
+            )
+        raw[k] = values
+    ids = raw["id"].map(int)
+    dup = pd.DataFrame({"id": ids, "t": raw["t"]}).duplicated().to_numpy()
+    if dup.any():
+        pos = int(np.flatnonzero(dup)[0])
+        raise DataFormatError(
+            f"{path}: column 'time', first bad row {pos}: vehicle {raw['id'].iloc[pos]!r} has a second "
+            f"state at time {raw['t'].iloc[pos]}; each vehicle may have one state per time step"
+        )
+    order = np.lexsort((raw["t"].to_numpy(), ids.to_numpy()))
+    return raw.iloc[order]
+
+
+def _time_value(text: str | None, index: int, source: str) -> float:
+    """The ``time`` attribute of the ``index``-th ``<timestep>`` as a finite float."""
+    try:
+        t = float(text) if text is not None else math.nan
+    except ValueError:
+        t = math.nan
+    if not math.isfinite(t):
+        raise DataFormatError(
+            f"{source}: <timestep> {index} (0-based): time {text!r} is not a finite number of seconds"
+        )
+    return t
 
 
 def _derivative(values: pd.Series, t: pd.Series) -> pd.Series:
