@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 EXTRAS ?= dev,commonroad,solvers,distributed
 
-.PHONY: env demo test test-all lint format clean docs
+.PHONY: env demo test test-all lint format clean docs fuzz
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,10 @@ docs: $(DOCS_STAMP)
 
 test-all: $(STAMP)
 	$(PY) -m pytest -m ""
+
+# long fuzzing runs (minutes); the readers: 10 000 mutated input files each
+fuzz: $(STAMP)
+	$(PY) -m benchmarks.fuzz_readers --n 10000
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check mpcmerge tests benchmarks examples
