@@ -16,6 +16,10 @@ from mpcmerge.prediction.base import Prediction
 
 __all__ = [
     "DEFAULT_WIDTH_M",
+    "MAX_ACCEL_MPS2",
+    "MAX_LATERAL_OFFSET_M",
+    "MAX_SPEED_MPS",
+    "ClampedInputWarning",
     "DrivingState",
     "Observation",
     "PlanResult",
@@ -25,6 +29,24 @@ __all__ = [
     "SurroundingVehicle",
     "VehicleState",
 ]
+
+
+MAX_SPEED_MPS = 90.0
+"""Largest speed magnitude a planner accepts [m/s] (324 km/h; the track schema's plausibility bound,
+:data:`mpcmerge.data.schema.MAX_PLAUSIBLE_SPEED_MPS`): a larger one is a unit error (km/h, ft/s)."""
+MAX_ACCEL_MPS2 = 50.0
+"""Largest ego acceleration magnitude a planner accepts at all [m/s^2] (5 g): a larger one is a
+sensor or unit error, not a measurement to clamp (:func:`~mpcmerge.planning.scene.check_observation`)."""
+MAX_LATERAL_OFFSET_M = 1000.0
+"""Largest lateral offset magnitude of a perceived vehicle or a lane boundary [m]: no road's cross
+section is a kilometre wide; a larger offset is a frame or unit error."""
+
+
+class ClampedInputWarning(RuntimeWarning):
+    """An observation's ego acceleration was clamped into the actuator limits.
+
+    Issued once per planner; every such step has ``PlanResult.ego_accel_clamped``.
+    """
 
 
 class DrivingState(StrEnum):
@@ -92,9 +114,20 @@ class SurroundingVehicle:
     passenger car) unless the sensor or the data tell."""
 
     def __post_init__(self) -> None:
-        w = self.width_m
+        # math on scalars: this runs for every perceived vehicle every step
+        w, length, d = self.width_m, self.length_m, self.d_m
         if not (math.isfinite(w) and w >= 0.0):
             raise ConfigError(f"SurroundingVehicle.width_m must be finite and >= 0, got {w!r}")
+        if not (math.isfinite(length) and length >= 0.0):
+            raise ConfigError(
+                f"SurroundingVehicle.length_m of vehicle {self.vehicle_id!r} must be finite and >= 0, "
+                f"got {length!r}"
+            )
+        if not (math.isfinite(d) and abs(d) <= MAX_LATERAL_OFFSET_M):
+            raise ConfigError(
+                f"SurroundingVehicle.d_m of vehicle {self.vehicle_id!r} must be finite with "
+                f"|d_m| <= {MAX_LATERAL_OFFSET_M:g} m, got {d!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -105,10 +138,18 @@ class Observation:
     (leaders), those predicted to enter it within t_p not wholly behind the ADS (mergers), the
     nearest one behind in the lane (the follower); the rest are kept for the metrics only.
 
+    What the types check when an observation is made (each :class:`ConfigError` names the field):
+    finite numbers everywhere (``lane_left_boundary_d_m`` may be ``inf``), lengths and widths
+    ``>= 0``, lateral offsets and lane boundaries within :data:`MAX_LATERAL_OFFSET_M`, unique ids.
+    What the planners check on top, every step, against their limits
+    (:func:`~mpcmerge.planning.scene.check_observation`): speeds, and the ego acceleration (clamped
+    into the actuator limits, see there).
+
     Raises
     ------
     ConfigError
-        If two perceived vehicles have the same id (the message names it).
+        If two perceived vehicles have the same id (the message names it), or a field is out of
+        the range above.
     """
 
     t_s: float
@@ -128,6 +169,22 @@ class Observation:
     two-body replay): everything left of the right boundary is the ADS's lane."""
 
     def __post_init__(self) -> None:
+        t, length = self.t_s, self.ego_length_m
+        if not math.isfinite(t):
+            raise ConfigError(f"Observation.t_s must be finite, got {t!r}")
+        if not (math.isfinite(length) and length >= 0.0):
+            raise ConfigError(f"Observation.ego_length_m must be finite and >= 0, got {length!r}")
+        right, left = self.lane_boundary_d_m, self.lane_left_boundary_d_m
+        if not (math.isfinite(right) and abs(right) <= MAX_LATERAL_OFFSET_M):
+            raise ConfigError(
+                f"Observation.lane_boundary_d_m must be finite with |d| <= {MAX_LATERAL_OFFSET_M:g} m, "
+                f"got {right!r}"
+            )
+        if not (left == math.inf or abs(left) <= MAX_LATERAL_OFFSET_M):
+            raise ConfigError(
+                f"Observation.lane_left_boundary_d_m must be inf or finite with |d| <= "
+                f"{MAX_LATERAL_OFFSET_M:g} m, got {left!r}"
+            )
         if len(self.others) > 1:
             ids = [o.vehicle_id for o in self.others]
             if len(set(ids)) != len(ids):
@@ -218,6 +275,10 @@ class PlanResult:
     solver: str = ""
     """The solver whose solution gave the command (``"osqp"``, ``"piqp"``, a qpsolvers name); ``""``
     for the rule planner, an emergency or a fallback."""
+    ego_accel_clamped: bool = False
+    """The observation's ego acceleration lay outside the actuator limits ``[−a_d, a_max]`` and the
+    step was planned from the nearest limit (:func:`~mpcmerge.planning.scene.check_observation`;
+    a :class:`ClampedInputWarning` once per planner)."""
 
 
 @runtime_checkable

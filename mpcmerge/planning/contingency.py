@@ -124,9 +124,16 @@ class ContingencyMPCPlanner(MPCPlanner):
         self._branch_last = None
 
     def plan(self, observation: Observation, prediction: Predictions) -> PlanResult:
-        """Plan one step (class notes)."""
+        """Plan one step (class notes).
+
+        The inputs are checked as :meth:`MPCPlanner.plan` checks them (its class notes, "Inputs"):
+        the same :class:`~mpcmerge.exceptions.ConfigError` for a bad forecast or observation, the
+        same clamp of the ego acceleration (``PlanResult.ego_accel_clamped``).
+        """
         t0 = time.perf_counter()
         cfg = self.config
+        # the MPC's input checks (MPCPlanner, "Inputs"): the observation, then the forecasts
+        observation, clamped = self._checked(observation)
         preds = predictions_by_id(observation, prediction)
         nominal = self.qp_data(observation, preds)
         assert nominal.scene is not None
@@ -142,8 +149,10 @@ class ContingencyMPCPlanner(MPCPlanner):
         if not branches:
             self._branch_states = [{} for _ in self._branch_states]
             self._branch_last = None
-            return self._plan_with(observation, preds, nominal, t0)
-        return self._plan_branched(observation, preds, nominal, branches, t0)
+            result = self._plan_with(observation, preds, nominal, t0)
+        else:
+            result = self._plan_branched(observation, preds, nominal, branches, t0)
+        return replace(result, ego_accel_clamped=True) if clamped else result
 
     # -- the branched step -----------------------------------------------------------------------
     def _branch_data(self, obs: Observation, branch: Branch, b: int, *, emergency: bool = False) -> QPData:

@@ -6,18 +6,33 @@ import logging
 import time
 import warnings
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from mpcmerge.exceptions import ConfigError
-from mpcmerge.planning.base import DrivingState, Observation, PlanResult, PlanStatus, Predictions
+from mpcmerge.planning.base import (
+    ClampedInputWarning,
+    DrivingState,
+    Observation,
+    PlanResult,
+    PlanStatus,
+    Predictions,
+)
 from mpcmerge.planning.bounded import PIQPProblem
 from mpcmerge.planning.model import jerk_integrator
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.qp import BIG, QPLayout, QPWeights, build_matrices, cost_vector
-from mpcmerge.planning.scene import Role, Scene, SceneVehicle, assess_scene, future_on, predictions_by_id
+from mpcmerge.planning.scene import (
+    Role,
+    Scene,
+    SceneVehicle,
+    assess_scene,
+    check_observation,
+    future_on,
+    predictions_by_id,
+)
 from mpcmerge.planning.situation import Situation
 
 __all__ = [
@@ -613,6 +628,25 @@ class MPCPlanner:
     planner's own constraint check, even after one refinement), the command is the
     maximum-braking fallback, ``a = max(−a_d, a_0 − j_emergency·dt)`` (0 at standstill), with
     ``status = FALLBACK``; one :class:`SolverFallbackWarning` is issued per planner.
+
+    **Inputs** (:func:`~mpcmerge.planning.scene.check_observation` and
+    :func:`~mpcmerge.planning.scene.predictions_by_id`, the same for the rule planner and the
+    contingency MPC). A forecast of a vehicle that is not perceived, without a step, stale (its
+    first time before the observation's) or misaligned (its first time more than
+    :data:`~mpcmerge.planning.scene.FORECAST_MAX_LEAD_S` after it), a non-finite value anywhere, a
+    negative length, an absurd lateral offset, a negative ego speed or a speed beyond
+    :data:`~mpcmerge.planning.base.MAX_SPEED_MPS` raise :class:`~mpcmerge.exceptions.ConfigError`
+    naming the field. A forecast shorter than the horizon is extended at constant speed
+    (:func:`~mpcmerge.planning.scene.future_on`). An ego acceleration ``a_0`` outside the actuator
+    limits ``[−a_d, a_max]`` is **clamped** into them, not refused: in a closed loop (SUMO, a real
+    vehicle) a measured acceleration exceeds the limits briefly, and a step that raised would leave
+    the vehicle without a command. The step plans from the nearest limit: the command lies in
+    ``[−a_d, a_max]`` and, relative to the (clamped) ``a_0``, within one interval of the jerk
+    limits, ``a_0 − j_emergency·dt ≤ a ≤ a_0 + j_max·dt`` (not at standstill, where a negative
+    command becomes 0, nor for the previous-plan fallback, which continues the last plan);
+    ``PlanResult.ego_accel_clamped`` marks the step, one
+    :class:`~mpcmerge.planning.base.ClampedInputWarning` is issued per planner. An acceleration
+    beyond :data:`~mpcmerge.planning.base.MAX_ACCEL_MPS2` is refused.
     """
 
     name = "mpc"
@@ -666,6 +700,7 @@ class MPCPlanner:
         self._state: DrivingState | None = None
         self._vehicle_states: dict[int, DrivingState] = {}
         self._warned = False
+        self._clamp_warned = False
         self.n_fallbacks = 0
         # after a step, the step's OSQP solution, origin and time (x, y, origin, time)
         self._last_step: tuple[np.ndarray, np.ndarray, float, float] | None = None
@@ -695,18 +730,21 @@ class MPCPlanner:
         ``emergency`` gives the acceleration and jerk lower bounds of maximum braking whatever the
         state (RTA has them anyway); :meth:`plan` uses it to escalate a comfort-limited plan.
         ``previous``: each vehicle's state at the last step (AIA's hysteresis; default the
-        planner's own, a contingency branch passes its own).
+        planner's own, a contingency branch passes its own). The observation is checked as in
+        :meth:`plan` (:func:`~mpcmerge.planning.scene.check_observation`: an ego acceleration
+        outside the actuator limits is clamped into them).
 
         Raises
         ------
         ConfigError
-            On a bad forecast (an unknown vehicle id, a stale or empty forecast), or if the data
-            would have a lower bound above an upper bound (a bug guard: OSQP would silently keep
-            its old bounds).
+            On a bad forecast (an unknown vehicle id, a stale, misaligned or empty forecast), a
+            speed out of range (the class notes, "Inputs"), or if the data would have a lower bound
+            above an upper bound (a bug guard: OSQP would silently keep its old bounds).
         """
         cfg = self.config
         p = cfg.strategy
         lay = self.layout
+        obs, _ = check_observation(obs, p)
         scene = assess_scene(
             obs,
             predictions_by_id(obs, prediction),
@@ -1097,10 +1135,29 @@ class MPCPlanner:
         Raises
         ------
         ConfigError
-            On a bad forecast (see :meth:`qp_data`); a failed solve is never raised (fallback).
+            On a bad forecast or observation (the class notes, "Inputs"; see :meth:`qp_data`); a
+            failed solve is never raised (fallback).
         """
         t0 = time.perf_counter()
-        return self._plan_with(observation, prediction, self.qp_data(observation, prediction), t0)
+        observation, clamped = self._checked(observation)
+        result = self._plan_with(observation, prediction, self.qp_data(observation, prediction), t0)
+        return replace(result, ego_accel_clamped=True) if clamped else result
+
+    def _checked(self, observation: Observation) -> tuple[Observation, bool]:
+        """:func:`~mpcmerge.planning.scene.check_observation` with this planner's limits; warns once."""
+        p = self.config.strategy
+        obs, clamped = check_observation(observation, p)
+        if clamped and not self._clamp_warned:
+            warnings.warn(
+                f"{type(self).__name__}: the ego acceleration {observation.ego.a_mps2!r} m/s^2 at "
+                f"t={observation.t_s:.2f} s lay outside the actuator limits [-{p.a_d_mps2:g}, "
+                f"{p.a_max_mps2:g}] and was clamped (counted in PlanResult.ego_accel_clamped; further "
+                "clamps are not warned)",
+                ClampedInputWarning,
+                stacklevel=3,
+            )
+            self._clamp_warned = True
+        return obs, clamped
 
     def _plan_with(
         self, observation: Observation, prediction: Predictions, data: QPData, t0: float
@@ -1264,6 +1321,8 @@ class MPCPlanner:
             logger.debug("fallback (%s) at t=%.2f status=%s", kind, observation.t_s, status)
         if kind != "maximum braking":
             a_cmd = float(np.clip(a_cmd, max(lo, -p.a_d_mps2), min(hi, p.a_max_mps2)))
+        else:  # the hard actuator range holds whatever a_0 (check_observation clamps it into it)
+            a_cmd = min(max(a_cmd, -p.a_d_mps2), p.a_max_mps2)
         if observation.ego.v_mps <= 0.0 and a_cmd < 0.0:
             a_cmd = 0.0
         return PlanResult(

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 
 from mpcmerge.planning.base import (
+    ClampedInputWarning,
     DrivingState,
     Observation,
     PlanResult,
@@ -15,7 +17,7 @@ from mpcmerge.planning.base import (
     SurroundingVehicle,
 )
 from mpcmerge.planning.params import StrategyParams
-from mpcmerge.planning.scene import Scene, assess_scene, future_on, predictions_by_id
+from mpcmerge.planning.scene import Scene, assess_scene, check_observation, future_on, predictions_by_id
 from mpcmerge.planning.situation import Situation
 from mpcmerge.prediction.base import Prediction
 
@@ -53,6 +55,17 @@ class RuleBasedPlanner:
     leaders and mergers), and ``v_ref`` is the lowest of the references of the vehicles whose own
     state is not CRUISE (each by its own state's law; RTA's ramp starts when the scene enters RTA).
     The law is the paper's: it does not look at the follower.
+
+    **Inputs** (:func:`~mpcmerge.planning.scene.check_observation`,
+    :func:`~mpcmerge.planning.scene.predictions_by_id`, as the MPC): a stale, misaligned or
+    unknown vehicle's forecast, or a speed out of range, raises
+    :class:`~mpcmerge.exceptions.ConfigError`; an ego acceleration ``a_0`` outside
+    ``[−a_d, a_max]`` is clamped into it (``PlanResult.ego_accel_clamped``, one
+    :class:`~mpcmerge.planning.base.ClampedInputWarning` per planner). The command always lies
+    in ``[−a_d, a_max]``; the jerk limits hold relative to the (clamped) ``a_0`` unless the
+    state's acceleration band excludes ``a_0 ± jerk·dt`` (the band wins: entering CRUISE from
+    RTA's braking, the command steps up to ``−a_comfort``), and at standstill (``v <= 0``) a
+    negative command is 0.
     """
 
     name = "rule"
@@ -63,6 +76,7 @@ class RuleBasedPlanner:
         self._state: DrivingState | None = None
         self._vehicle_states: dict[int, DrivingState] = {}
         self._rta_start: tuple[float, float] | None = None  # (t0, v0)
+        self._clamp_warned = False
 
     def reset(self) -> None:
         """Forget the driving states and the RTA start (start of a new episode)."""
@@ -123,10 +137,22 @@ class RuleBasedPlanner:
         Raises
         ------
         ConfigError
-            On a bad forecast (an unknown vehicle id, a stale or empty forecast).
+            On a bad forecast (an unknown vehicle id, a stale, misaligned or empty forecast) or a
+            speed out of range (the class notes, "Inputs").
         """
         t0 = time.perf_counter()
         p = self.params
+        measured = observation.ego.a_mps2
+        observation, clamped = check_observation(observation, p)
+        if clamped and not self._clamp_warned:
+            warnings.warn(
+                f"RuleBasedPlanner: the ego acceleration {measured!r} m/s^2 at t={observation.t_s:.2f} s "
+                f"lay outside the actuator limits [-{p.a_d_mps2:g}, {p.a_max_mps2:g}] and was clamped "
+                "(counted in PlanResult.ego_accel_clamped; further clamps are not warned)",
+                ClampedInputWarning,
+                stacklevel=2,
+            )
+            self._clamp_warned = True
         scene = assess_scene(observation, predictions_by_id(observation, prediction), p, self._vehicle_states)
         sit = scene.situation
         if sit.state is not DrivingState.RTA:
@@ -154,4 +180,5 @@ class RuleBasedPlanner:
             v_ref_mps=float(v_ref),
             critical_vehicle_id=scene.critical_id,
             vehicle_states=self._vehicle_states,
+            ego_accel_clamped=clamped,
         )

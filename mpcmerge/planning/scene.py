@@ -20,9 +20,17 @@ Both planners plan against a *scene* (docs/planning.md, "Scenes"):
 * **Forecasts.** ``plan`` takes a mapping vehicle id → :class:`Prediction`, one
   :class:`Prediction` (for ``others[0]``, as before scenes) or ``None``. A vehicle without a
   forecast moves at constant speed and keeps its lateral offset. A forecast that ends before a
-  time asked of it is extended at constant speed from its last step, its margin growing at
-  :data:`EXTENSION_MARGIN_RATE_MPS` or at the forecast's own mean growth rate if larger
-  (:func:`future_on`); it is never held still.
+  time asked of it (one step, or fewer steps than the planner's horizon) is extended at constant
+  speed from its last step, its margin growing at :data:`EXTENSION_MARGIN_RATE_MPS` or at the
+  forecast's own mean growth rate if larger (:func:`future_on`); it is never held still. Its
+  lateral offset stays at its last step's, so a lane entry is looked for on its own steps only.
+* **Inputs** (:func:`check_observation`, :func:`predictions_by_id`; every planner, the rule
+  planner, the MPC and the contingency MPC, runs both every step). A forecast must be of a
+  perceived vehicle, have a step, and start between the observation's time and
+  :data:`FORECAST_MAX_LEAD_S` after it (not stale, not misaligned); a
+  :class:`~mpcmerge.exceptions.ConfigError` names the vehicle and the field otherwise. Speeds
+  must lie within :data:`~mpcmerge.planning.base.MAX_SPEED_MPS` (the ADS's ``>= 0``); an ego
+  acceleration outside the actuator limits is clamped into them (``PlanResult.ego_accel_clamped``).
 """
 
 from __future__ import annotations
@@ -34,7 +42,15 @@ from enum import StrEnum
 import numpy as np
 
 from mpcmerge.exceptions import ConfigError
-from mpcmerge.planning.base import DrivingState, Observation, Predictions, SurroundingVehicle
+from mpcmerge.planning.base import (
+    MAX_ACCEL_MPS2,
+    MAX_SPEED_MPS,
+    DrivingState,
+    Observation,
+    Predictions,
+    SurroundingVehicle,
+    VehicleState,
+)
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.situation import (
     Situation,
@@ -49,11 +65,14 @@ from mpcmerge.prediction.base import Prediction
 __all__ = [
     "ENCROACHMENT_M",
     "EXTENSION_MARGIN_RATE_MPS",
+    "FORECAST_MAX_LEAD_S",
     "SEVERITY",
+    "TIME_TOLERANCE_S",
     "Role",
     "Scene",
     "SceneVehicle",
     "assess_scene",
+    "check_observation",
     "future_on",
     "occupies_lane",
     "predictions_by_id",
@@ -65,6 +84,19 @@ ENCROACHMENT_M = 0.1
 
 EXTENSION_MARGIN_RATE_MPS = 0.5
 """Least growth of a forecast's margin past its last step [m/s] (a speed error of 0.5 m/s)."""
+
+FORECAST_MAX_LEAD_S = 1.0
+"""Latest first forecast time after the observation's [s]. A predictor's grid starts one output
+step after the last observed time (0.1 s in the closed loops, 0.2–0.5 s for slower predictors); a
+forecast that starts later does not cover the near future, where the headway binds first
+(:func:`predictions_by_id` raises). Between the observation and the first step :func:`future_on`
+runs the first step back at its speed."""
+
+TIME_TOLERANCE_S = 1e-6
+"""Rounding allowed when a forecast's first time is compared with the observation's [s]."""
+
+ACCEL_TOLERANCE_MPS2 = 1e-6
+"""An ego acceleration this close outside the actuator limits is clamped without a flag [m/s^2]."""
 
 SEVERITY: dict[DrivingState, int] = {
     DrivingState.CRUISE: 0,
@@ -169,18 +201,84 @@ def occupies_lane(observation: Observation, vehicle: SurroundingVehicle) -> bool
     return left <= d < left + 0.5 * vehicle.width_m - ENCROACHMENT_M
 
 
+def check_observation(observation: Observation, params: StrategyParams) -> tuple[Observation, bool]:
+    """The observation a planner plans from, checked against the planner's limits; clamped or not.
+
+    What :class:`~mpcmerge.planning.base.Observation` itself checks (finite values, lengths,
+    lateral offsets) holds already; this adds, every step (math on scalars, a few microseconds for
+    30 vehicles):
+
+    * the ADS's speed in ``[0, MAX_SPEED_MPS]`` (a planner does not reverse), every perceived
+      vehicle's in ``[−MAX_SPEED_MPS, MAX_SPEED_MPS]``: a recorded longitudinal speed of a
+      standing vehicle is noisy around 0, and a vehicle backing up is planned against as it
+      moves (constant speed toward the ADS if it is ahead, the cautious reading);
+    * the ADS's acceleration ``a_0`` within :data:`~mpcmerge.planning.base.MAX_ACCEL_MPS2` at all
+      (larger is a sensor or unit error), and **clamped** into the actuator limits
+      ``[−a_d, a_max]`` of ``params``. A measured acceleration exceeds them briefly in a closed
+      loop (a bump, a road slope, SUMO's own emergency braking, a speed differentiated over one
+      step) and the step must still command something; planning from the nearest limit keeps the
+      command within the limits and its jerk relative to that limit. A clamp by more than
+      :data:`ACCEL_TOLERANCE_MPS2` is reported (the second value; ``PlanResult.ego_accel_clamped``).
+
+    Returns
+    -------
+    tuple
+        The observation to plan from (``observation`` itself when nothing was clamped) and whether
+        the ego acceleration was clamped.
+
+    Raises
+    ------
+    ConfigError
+        For a speed or acceleration outside the ranges above; the message names the field (and
+        the vehicle), the value and the valid range.
+    """
+    ego = observation.ego
+    v, a = ego.v_mps, ego.a_mps2
+    if not 0.0 <= v <= MAX_SPEED_MPS:
+        raise ConfigError(
+            f"Observation.ego.v_mps must be in [0, {MAX_SPEED_MPS:g}] m/s (the ADS does not reverse), "
+            f"got {v!r}"
+        )
+    for i, other in enumerate(observation.others):
+        vo = other.state.v_mps
+        if not -MAX_SPEED_MPS <= vo <= MAX_SPEED_MPS:
+            raise ConfigError(
+                f"Observation.others[{i}].state.v_mps (vehicle {other.vehicle_id!r}) must be in "
+                f"[-{MAX_SPEED_MPS:g}, {MAX_SPEED_MPS:g}] m/s, got {vo!r}"
+            )
+    if abs(a) > MAX_ACCEL_MPS2:
+        raise ConfigError(
+            f"Observation.ego.a_mps2 must be within +-{MAX_ACCEL_MPS2:g} m/s^2 (a measurement, clamped "
+            f"into the actuator limits [-{params.a_d_mps2:g}, {params.a_max_mps2:g}]), got {a!r}"
+        )
+    lo, hi = -params.a_d_mps2, params.a_max_mps2
+    if lo <= a <= hi:
+        return observation, False
+    clamped = lo if a < lo else hi
+    flagged = abs(a - clamped) > ACCEL_TOLERANCE_MPS2
+    ego = VehicleState(s_m=ego.s_m, v_mps=v, a_mps2=clamped)
+    return replace(observation, ego=ego), flagged
+
+
 def predictions_by_id(observation: Observation, predictions: Predictions) -> dict[int, Prediction]:
     """The forecasts of a step as a mapping vehicle id → :class:`Prediction`, checked.
 
     A single :class:`Prediction` is the forecast of ``observation.others[0]`` (ignored when
     nothing is perceived, as before scenes); ``None`` gives no forecast.
 
+    The rule for a forecast's times: its first time ``t_s[0]`` lies in
+    ``[t − TIME_TOLERANCE_S, t + FORECAST_MAX_LEAD_S]`` of the observation's time ``t``. Earlier is
+    **stale** (a forecast of an older observation: its first steps are the past); later is
+    **misaligned** (the near future is not covered). How far it reaches is free: a forecast
+    shorter than the planner's horizon (even one step) is extended at constant speed
+    (:func:`future_on`). Its values are finite (:class:`Prediction` checks them when it is made).
+
     Raises
     ------
     ConfigError
         For a forecast of an id that is not in ``observation.others``, a forecast that is not a
-        :class:`Prediction` or has no step, or one whose first time lies before the observation's
-        time (stale); the message names the vehicle.
+        :class:`Prediction` or has no step, or one that is stale or misaligned (the rule above);
+        the message names the vehicle and the field.
     """
     if predictions is None:
         return {}
@@ -209,12 +307,22 @@ def predictions_by_id(observation: Observation, predictions: Predictions) -> dic
                 f"plan: the prediction for vehicle {vid!r} is a {type(pred).__name__}, not a Prediction"
             )
         if len(pred.t_s) == 0:
-            raise ConfigError(f"plan: the prediction for vehicle {vid!r} has no step")
-        if pred.t_s[0] < t_now:
             raise ConfigError(
-                f"plan: the prediction for vehicle {vid!r} is stale: its first time "
-                f"{float(pred.t_s[0]):.3f} s lies before the observation's time {t_now:.3f} s; "
+                f"plan: the prediction for vehicle {vid!r} has no step (Prediction.t_s is empty)"
+            )
+        first = float(pred.t_s[0])
+        if first < t_now - TIME_TOLERANCE_S:
+            raise ConfigError(
+                f"plan: the prediction for vehicle {vid!r} is stale: its first time Prediction.t_s[0] = "
+                f"{first:.3f} s lies before the observation's time {t_now:.3f} s; "
                 "forecast from the latest observation"
+            )
+        if first > t_now + FORECAST_MAX_LEAD_S:
+            raise ConfigError(
+                f"plan: the prediction for vehicle {vid!r} is misaligned: its first time Prediction.t_s[0] "
+                f"= {first:.3f} s lies {first - t_now:.3f} s after the observation's time {t_now:.3f} s; "
+                f"it must start within {FORECAST_MAX_LEAD_S:g} s (FORECAST_MAX_LEAD_S) so that the near "
+                "future is covered"
             )
     return out
 
@@ -226,12 +334,19 @@ def future_on(
 
     Inside the forecast's grid: linear interpolation (as :meth:`Prediction.at`). Past its last
     step ``t_H``: constant speed, ``s = s_H + v_H (t − t_H)``, ``v = v_H``, and the margin grows,
-    ``m = m_H + r (t − t_H)`` with ``r = max(margin_rate_mps, (m_H − m_1)/(t_H − t_1))``. Before the
-    first step the first values are held.
+    ``m = m_H + r (t − t_H)`` with ``r = max(margin_rate_mps, (m_H − m_1)/(t_H − t_1))``; a
+    one-step forecast is its step continued at constant speed with ``r = margin_rate_mps``. Before
+    the first step ``t_1`` (between the observation and a forecast that starts up to
+    :data:`FORECAST_MAX_LEAD_S` later): the first step run back at its speed,
+    ``s = s_1 − v_1 (t_1 − t)``, ``v = v_1``, ``m = m_1``; a vehicle is never held still.
     """
     s = np.interp(t_s, prediction.t_s, prediction.s_m)
     v = np.interp(t_s, prediction.t_s, prediction.v_mps)
     m = np.interp(t_s, prediction.t_s, prediction.s_margin_m)
+    t_first = float(prediction.t_s[0])
+    if t_s[0] < t_first:
+        early = t_s < t_first
+        s[early] = prediction.s_m[0] - prediction.v_mps[0] * (t_first - t_s[early])
     t_end = float(prediction.t_s[-1])
     if t_s[-1] > t_end:
         past = t_s > t_end
