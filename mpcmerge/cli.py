@@ -6,15 +6,38 @@ Only this module prints. Long steps show a progress bar on stderr; results go to
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
 import sys
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from mpcmerge.exceptions import MpcMergeError
+from mpcmerge.exceptions import ConfigError, DataFormatError, MpcMergeError
+from mpcmerge.options import (
+    existing_file,
+    nonnegative_float,
+    nonnegative_int,
+    output_file,
+    output_folder,
+    positive_float,
+    positive_int,
+    probability,
+    random_seed,
+    require_events,
+)
 
-__all__ = ["main"]
+__all__ = [
+    "build_parser",
+    "main",
+    "nonnegative_float",
+    "nonnegative_int",
+    "positive_float",
+    "positive_int",
+    "probability",
+    "random_seed",
+]
 
 
 def _progress_bar(desc: str) -> tuple[Callable[[float, float], None], Callable[[], None]]:
@@ -95,20 +118,46 @@ def _lanelet_roles(items: Sequence[str]) -> dict[int, Any]:
     return out
 
 
+_READ_INPUTS = {
+    "ngsim": "one NGSIM trajectory file (the portal's CSV or the original text file)",
+    "highd": "a highD recording: a folder with one XX_tracks.csv, or the prefix XX of its CSV files",
+    "commonroad": "a CommonRoad scenario (*.xml) or a folder of them",
+    "sumo-fcd": "one SUMO FCD output file (XML)",
+}
+"""What ``data read --format F PATH`` expects as PATH."""
+
+
+def _check_read_input(fmt: str, path: Path) -> None:
+    """A clear error when PATH cannot be what the reader of ``fmt`` takes (before reading)."""
+    expected = _READ_INPUTS.get(fmt, "")
+    if fmt in ("ngsim", "sumo-fcd", "commonroad") and not path.exists():
+        raise ConfigError(f"data read --format {fmt}: {path} does not exist; expected {expected}")
+    if fmt in ("ngsim", "sumo-fcd") and path.is_dir():
+        raise ConfigError(f"data read --format {fmt}: {path} is a folder; expected {expected}")
+
+
 def _cmd_data_read(args: argparse.Namespace) -> int:
     from mpcmerge.data.dataset import read_to_folder
 
-    summary = read_to_folder(
-        args.format,
-        args.path,
-        args.out,
-        site=args.site,
-        accel_lane_ids=args.accel_lanes,
-        ramp_lane_ids=args.ramp_lanes,
-        lanelet_roles=_lanelet_roles(args.lanelet_roles) if args.lanelet_roles else None,
-        reference_lanelets=args.reference_lanelets,
-        force=args.force,
-    )
+    path = Path(args.path)
+    _check_read_input(args.format, path)
+    try:
+        summary = read_to_folder(
+            args.format,
+            path,
+            args.out,
+            site=args.site,
+            accel_lane_ids=args.accel_lanes,
+            ramp_lane_ids=args.ramp_lanes,
+            lanelet_roles=_lanelet_roles(args.lanelet_roles) if args.lanelet_roles else None,
+            reference_lanelets=args.reference_lanelets,
+            force=args.force,
+        )
+    except FileNotFoundError as exc:  # a reader's "no such file" / "no recording here"
+        what = str(exc) if exc.filename is None else f"{exc.filename}: {exc.strerror or 'not found'}"
+        raise DataFormatError(
+            f"data read --format {args.format}: {what}; expected {_READ_INPUTS[args.format]}"
+        ) from exc
     print("\n".join(summary["found"]))
     _print_summary(summary)
     return 0
@@ -118,6 +167,7 @@ def _cmd_data_figure(args: argparse.Namespace) -> int:
     from mpcmerge.data.dataset import load_dataset
     from mpcmerge.data.figures import plot_event
 
+    require_events(args.data, 1, "data figure", "to plot one")
     ds = load_dataset(args.data)
     events = ds.merge_events()
     out = plot_event(events, args.out, event_id=args.event_id)
@@ -147,16 +197,21 @@ def _cmd_style_evaluate(args: argparse.Namespace) -> int:
     cfg = StyleEvalConfig(
         n_repeats=args.repeats, max_time_s=args.max_time_s, random_state=args.seed, C=args.C
     )
-    bar = tqdm(desc="style splits", unit="split", file=sys.stderr, dynamic_ncols=True)
+    bars: list[Any] = []  # made at the first split, so that an early error stays one line
 
     def update(done: int, total: int) -> None:
-        bar.total = total
-        bar.update(done - bar.n)
+        if not bars:
+            bars.append(
+                tqdm(total=total, desc="style splits", unit="split", file=sys.stderr, dynamic_ncols=True)
+            )
+        bars[0].total = total
+        bars[0].update(done - bars[0].n)
 
     try:
         evaluation, written = evaluate_style_folder(args.data, args.out, cfg, progress=update)
     finally:
-        bar.close()
+        if bars:
+            bars[0].close()
     m = evaluation.metrics
     cl = m["clustering"]
 
@@ -201,11 +256,19 @@ def _add_style_commands(groups: Any) -> None:
         "evaluate", help="cluster the merge events, evaluate early prediction, write metrics and figures"
     )
     ev.add_argument("--data", required=True, help="data folder (mpcmerge data simulate / read)")
-    ev.add_argument("--out", required=True, help="folder for metrics.json, figures and fitted models")
+    ev.add_argument(
+        "--out", required=True, type=output_folder, help="folder for metrics.json, figures and fitted models"
+    )
     ev.add_argument("--repeats", type=int, default=30, help="grouped 80/20 splits (default 30, at least 20)")
-    ev.add_argument("--max-time-s", type=float, default=2.0, help="last time after A evaluated (default 2.0)")
-    ev.add_argument("--seed", type=int, default=0, help="seed of K-means and of the splits (default 0)")
-    ev.add_argument("--C", type=float, default=1.0, help="inverse L2 strength of the logistic regressions")
+    ev.add_argument(
+        "--max-time-s", type=positive_float, default=2.0, help="last time after A evaluated (default 2.0)"
+    )
+    ev.add_argument(
+        "--seed", type=random_seed, default=0, help="seed of K-means and of the splits (default 0)"
+    )
+    ev.add_argument(
+        "--C", type=positive_float, default=1.0, help="inverse L2 strength of the logistic regressions"
+    )
     ev.set_defaults(func=_cmd_style_evaluate)
 
 
@@ -218,10 +281,12 @@ def build_parser() -> argparse.ArgumentParser:
     data = groups.add_parser("data", help="simulate or read trajectories and extract merge events")
     data_cmds = data.add_subparsers(dest="command", required=True)
     sim = data_cmds.add_parser("simulate", help="simulate the SUMO on-ramp scenario into a data folder")
-    sim.add_argument("--out", required=True, help="data folder to write (tracks, events, summary)")
-    sim.add_argument("--seed", type=int, default=None, help="random seed (default 42)")
-    sim.add_argument("--minutes", type=float, default=None, help="simulated minutes (default 22)")
-    sim.add_argument("--config", default=None, help="JSON file of ScenarioConfig fields")
+    sim.add_argument(
+        "--out", required=True, type=output_folder, help="data folder to write (tracks, events, summary)"
+    )
+    sim.add_argument("--seed", type=random_seed, default=None, help="random seed (default 42)")
+    sim.add_argument("--minutes", type=positive_float, default=None, help="simulated minutes (default 22)")
+    sim.add_argument("--config", type=existing_file, default=None, help="JSON file of ScenarioConfig fields")
     sim.add_argument("--force", action="store_true", help="rebuild even if the folder is up to date")
     sim.set_defaults(func=_cmd_data_simulate)
 
@@ -229,7 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     from mpcmerge.data.dataset import READ_FORMATS
 
     read.add_argument("--format", required=True, choices=list(READ_FORMATS))
-    read.add_argument("--out", required=True, help="data folder to write")
+    read.add_argument("--out", required=True, type=output_folder, help="data folder to write")
     read.add_argument(
         "--site", default=None, choices=["us101", "i80"], help="NGSIM site (default: from the file)"
     )
@@ -272,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     fig = data_cmds.add_parser("figure", help="plot one merge event (lateral position with A, LCP, B)")
     fig.add_argument("--data", required=True, help="data folder")
-    fig.add_argument("--out", required=True, help="PNG file to write")
+    fig.add_argument("--out", required=True, type=output_file, help="PNG file to write")
     fig.add_argument("--event-id", type=int, default=None, help="event to plot (default: a typical one)")
     fig.set_defaults(func=_cmd_data_figure)
 
@@ -288,14 +353,19 @@ def build_parser() -> argparse.ArgumentParser:
     add_sweep_commands(groups)
 
     demo = groups.add_parser("demo", help="the main job on the embedded SUMO default")
-    demo.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     demo.add_argument(
-        "--events", type=int, default=60, help="closed-loop events, evenly spaced by id (default 60; 0: all)"
+        "--out", type=output_folder, default="runs/demo", help="output folder (default runs/demo)"
     )
-    demo.add_argument("--workers", type=int, default=2, help="closed-loop processes (default 2)")
+    demo.add_argument(
+        "--events",
+        type=nonnegative_int,
+        default=60,
+        help="closed-loop events, evenly spaced by id (default 60; 0: all)",
+    )
+    demo.add_argument("--workers", type=positive_int, default=2, help="closed-loop processes (default 2)")
     demo.add_argument(
         "--cosim-minutes",
-        type=float,
+        type=nonnegative_float,
         default=5.0,
         help="simulated minutes of each co-simulation cell (default 5, warm-up included; 0: skip)",
     )
@@ -314,14 +384,61 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         status: int = args.func(args)
     except MpcMergeError as exc:
-        print(f"mpcmerge: error: {exc}", file=sys.stderr)
+        _error(str(exc), args)
         return 2
     except KeyboardInterrupt:
         print(
             "mpcmerge: interrupted; outputs of the interrupted step were not marked complete", file=sys.stderr
         )
         return 130
+    except BrokenPipeError:  # stdout closed early (`mpcmerge ... | head`): nothing left to say
+        import contextlib
+        import os
+
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        return 1
+    except OSError as exc:  # a file the command could not read or write (permissions, disk full, ...)
+        _error(_os_error_message(exc, getattr(args, "out", None)), args)
+        return 2
+    except Exception as exc:  # a bug: still one line (the traceback with -v)
+        _error(
+            f"unexpected {type(exc).__name__}: {exc} (a bug of mpcmerge; rerun with -v for the traceback)",
+            args,
+        )
+        return 1
     return status
+
+
+def _error(message: str, args: argparse.Namespace) -> None:
+    """Print ``mpcmerge: error: MESSAGE`` on one line of stderr (with -v, the traceback first)."""
+    if args.verbose:
+        traceback.print_exc(file=sys.stderr)
+    one_line = "; ".join(part.strip() for part in message.splitlines() if part.strip())
+    print(f"mpcmerge: error: {one_line}", file=sys.stderr)
+
+
+_OS_HINTS = {
+    errno.ENOSPC: "free some space or write to another --out",
+    errno.EDQUOT: "free some space or write to another --out",
+    errno.EACCES: "check its permissions or write to another --out",
+    errno.EPERM: "check its permissions or write to another --out",
+    errno.EROFS: "the file system is read-only; write to another --out",
+}
+
+
+def _os_error_message(exc: OSError, out: Any) -> str:
+    """An OSError as one line that names the path: its own, else the command's ``--out``."""
+    reason = exc.strerror or str(exc)
+    if exc.filename is not None:
+        where = str(exc.filename) + (f" -> {exc.filename2}" if exc.filename2 is not None else "")
+        text = f"{where}: {reason}"
+    elif exc.errno in _OS_HINTS and out is not None:
+        text = f"writing {out}: {reason}"
+    else:
+        text = str(exc) or type(exc).__name__
+    hint = _OS_HINTS.get(exc.errno) if exc.errno is not None else None
+    return f"{text} ({hint})" if hint else text
 
 
 if __name__ == "__main__":  # pragma: no cover
