@@ -13,6 +13,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+from mpcmerge.options import (
+    existing_file,
+    output_folder,
+    positive_float,
+    positive_int,
+    random_seed,
+    require_events,
+)
+
 __all__ = ["add_commands", "cmd_evaluate", "cmd_train", "main"]
 
 
@@ -51,6 +60,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     from mpcmerge.prediction.training.pipeline import train_models
 
     cfg = _train_config(args)
+    require_events(
+        args.data, 1, "predict train", "to split the vehicles into training, validation and test sets"
+    )
     bars: dict[str, Any] = {}
 
     def progress(stage: str, done: int, total: int, info: dict[str, float]) -> None:
@@ -156,17 +168,25 @@ def add_commands(groups: argparse._SubParsersAction) -> None:
     train.add_argument(
         "--data", required=True, help="data folder (from `mpcmerge data simulate` or `data read`)"
     )
-    train.add_argument("--out", required=True, help="model folder to write")
-    train.add_argument("--config", default=None, help="JSON file of PipelineConfig fields")
+    train.add_argument("--out", required=True, type=output_folder, help="model folder to write")
     train.add_argument(
-        "--seed", type=int, default=None, help="seed of the split and the training (default 0)"
+        "--config", type=existing_file, default=None, help="JSON file of PipelineConfig fields"
     )
-    train.add_argument("--horizon-s", type=float, default=None, help="prediction horizon [s] (default 10)")
+    train.add_argument(
+        "--seed", type=random_seed, default=None, help="seed of the split and the training (default 0)"
+    )
+    train.add_argument(
+        "--horizon-s", type=positive_float, default=None, help="prediction horizon [s] (default 10)"
+    )
     train.add_argument(
         "--size", choices=["small", "paper"], default="small", help="transformer size (default small)"
     )
-    train.add_argument("--threads", type=int, default=None, help="torch threads during training (default 1)")
-    train.add_argument("--max-epochs", type=int, default=None, help="upper bound on epochs (default 24)")
+    train.add_argument(
+        "--threads", type=positive_int, default=None, help="torch threads during training (default 1)"
+    )
+    train.add_argument(
+        "--max-epochs", type=positive_int, default=None, help="upper bound on epochs (default 24)"
+    )
     train.add_argument(
         "--compare",
         action="store_true",
@@ -195,11 +215,19 @@ def add_commands(groups: argparse._SubParsersAction) -> None:
     ev = cmds.add_parser("evaluate", help="evaluate every predictor on the held-out test vehicles")
     ev.add_argument("--data", required=True, help="the data folder the models were trained on")
     ev.add_argument("--model", required=True, help="model folder (from `mpcmerge predict train`)")
-    ev.add_argument("--out", required=True, help="folder for metrics.json, metrics.md and the figures")
     ev.add_argument(
-        "--bootstrap", type=int, default=1000, help="bootstrap resamples of vehicles (default 1000)"
+        "--out",
+        required=True,
+        type=output_folder,
+        help="folder for metrics.json, metrics.md and the figures",
     )
-    ev.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default 0)")
+    ev.add_argument(
+        "--bootstrap",
+        type=positive_int,
+        default=1000,
+        help="bootstrap resamples of vehicles (default 1000)",
+    )
+    ev.add_argument("--seed", type=random_seed, default=0, help="seed of the bootstrap (default 0)")
     ev.add_argument("--no-figures", action="store_true", help="skip the figures")
     ev.add_argument("--quiet", action="store_true", help="no progress bars")
     ev.set_defaults(func=cmd_evaluate)
@@ -217,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         status: int = args.func(args)
-    except MpcMergeError as exc:
+    except (MpcMergeError, OSError) as exc:  # `mpcmerge` (mpcmerge.cli.main) says the same, one line
         print(f"mpcmerge: error: {exc}", file=sys.stderr)
         return 2
     return status

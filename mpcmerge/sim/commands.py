@@ -13,10 +13,21 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from mpcmerge.options import (
+    existing_file,
+    nonnegative_float,
+    output_folder,
+    positive_float,
+    positive_int,
+    random_seed,
+    require_events,
+)
+
 __all__ = [
     "add_commands",
     "add_cosim_command",
     "add_model_arguments",
+    "check_style_model",
     "cmd_cosim",
     "cmd_evaluate",
     "cmd_simulate",
@@ -65,6 +76,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from mpcmerge.sim.outputs import simulate_to_folder
 
     spec = _spec(args, planners=(args.planner,), predictors=(args.predictor,), horizons_s=(args.horizon,))
+    require_events(args.data, 1, "plan simulate", "to replay")
     update, close = _progress(f"{args.traffic}: {args.planner}+{args.predictor}")
     try:
         result = simulate_to_folder(args.data, args.out, spec, progress=update)
@@ -88,6 +100,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         paper_horizons=args.paper_horizons,
         figures=not args.no_figures,
     )
+    require_events(args.data, 1, "plan evaluate", "to replay")
     update, close = _progress(f"closed loop ({args.traffic} traffic)")
     try:
         result = evaluate_to_folder(args.data, args.out, spec, progress=update)
@@ -118,6 +131,21 @@ def _run_line(run: dict[str, Any]) -> str:
     )
 
 
+def check_style_model(path: str | None) -> None:
+    """Read the ``--style-model`` file once, so that a wrong file stops a command before its runs start.
+
+    Raises
+    ------
+    ModelFormatError
+        If the file is not a style classifier saved by :func:`mpcmerge.style.save_model`.
+    """
+    if path is not None:
+        from mpcmerge.style.classifier import StyleClassifier
+        from mpcmerge.style.persistence import load_model
+
+        load_model(path, StyleClassifier)
+
+
 def add_model_arguments(p: argparse.ArgumentParser) -> None:
     """``--model`` and ``--style-model``: the trained models a closed loop may use."""
     p.add_argument(
@@ -128,13 +156,14 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--style-model",
+        type=existing_file,
         default=None,
         help="style classifier (classifier_clusters.json of `style evaluate`): its online "
         "P(aggressive) goes to the predictor",
     )
     p.add_argument(
         "--prediction-interval",
-        type=float,
+        type=nonnegative_float,
         default=None,
         metavar="S",
         help="run the predictor again for the HDV only every S seconds, or at once when it leaves "
@@ -153,9 +182,12 @@ def add_commands(groups: Any) -> None:
 
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--data", required=True, help="data folder (from `mpcmerge data ...`)")
-        p.add_argument("--out", required=True, help="output folder")
+        p.add_argument("--out", required=True, type=output_folder, help="output folder")
         p.add_argument(
-            "--events", type=int, default=None, help="run N events, evenly spaced by id (default all)"
+            "--events",
+            type=positive_int,
+            default=None,
+            help="run N events, evenly spaced by id (default all)",
         )
         p.add_argument(
             "--traffic",
@@ -166,7 +198,7 @@ def add_commands(groups: Any) -> None:
         )
         p.add_argument(
             "--sensor-range",
-            type=float,
+            type=positive_float,
             default=150.0,
             metavar="M",
             help="recorded traffic: vehicles within M metres ahead and behind are perceived (default 150)",
@@ -184,15 +216,22 @@ def add_commands(groups: Any) -> None:
             "2026-12-18 (default: the target lane, so an HDV that goes on into the next lane leaves it)",
         )
         add_model_arguments(p)
-        p.add_argument("--workers", type=int, default=2, help="processes (default 2; 1 = sequential)")
-        p.add_argument("--n-boot", type=int, default=1000, help="bootstrap resamples (default 1000)")
-        p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+        p.add_argument(
+            "--workers", type=positive_int, default=2, help="processes (default 2; 1 = sequential)"
+        )
+        p.add_argument("--n-boot", type=positive_int, default=1000, help="bootstrap resamples (default 1000)")
+        p.add_argument("--seed", type=random_seed, default=0, help="bootstrap seed (default 0)")
 
     sim = cmds.add_parser("simulate", help="run one planner with one predictor over the events")
     common(sim)
     sim.add_argument("--planner", choices=PLANNERS, required=True)
     sim.add_argument("--predictor", choices=PREDICTORS, default="none")
-    sim.add_argument("--horizon", type=float, default=10.0, help="t_p, when AIA can trigger [s] (default 10)")
+    sim.add_argument(
+        "--horizon",
+        type=nonnegative_float,
+        default=10.0,
+        help="t_p, when AIA can trigger [s] (default 10)",
+    )
     sim.set_defaults(func=cmd_simulate)
 
     ev = cmds.add_parser(
@@ -210,7 +249,7 @@ def add_commands(groups: Any) -> None:
     ev.add_argument(
         "--horizons",
         nargs="+",
-        type=float,
+        type=nonnegative_float,
         default=[DEFAULT_HORIZON_S],
         help="prediction horizons t_p [s] (default 10)",
     )
@@ -231,6 +270,7 @@ def cmd_cosim(args: argparse.Namespace) -> int:
     from mpcmerge.sim.cosim_outputs import cosim_to_folder
 
     cfg = CosimConfig(seed=args.seed, minutes=args.minutes, ads_every_s=args.ads_every)
+    check_style_model(args.style_model)
     update, close = _progress("co-simulation (simulated seconds, all cells)", unit="s")
     try:
         metrics, notes = cosim_to_folder(
@@ -269,16 +309,19 @@ def add_cosim_command(groups: Any) -> None:
     from mpcmerge.sim.cosim import COSIM_DEFAULT_PLANNERS, COSIM_PLANNERS, CosimConfig
 
     p = groups.add_parser("cosim", help="the ADS drives inside SUMO among reactive drivers")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--seed", type=int, default=42, help="scenario seed (default 42, the data's)")
+    p.add_argument("--out", required=True, type=output_folder, help="output folder")
+    p.add_argument("--seed", type=random_seed, default=42, help="scenario seed (default 42, the data's)")
     p.add_argument(
         "--minutes",
-        type=float,
+        type=positive_float,
         default=CosimConfig.minutes,
         help=f"simulated minutes per cell, warm-up included (default {CosimConfig.minutes:g})",
     )
     p.add_argument(
-        "--ads-every", type=float, default=4.0, help="one ADS departure every this many s (default 4)"
+        "--ads-every",
+        type=positive_float,
+        default=4.0,
+        help="one ADS departure every this many s (default 4)",
     )
     p.add_argument(
         "--planners",
@@ -296,7 +339,12 @@ def add_cosim_command(groups: Any) -> None:
     )
     p.add_argument("--model", default=None, help="model folder of `mpcmerge predict train`")
     p.add_argument(
-        "--style-model", default=None, help="classifier_clusters.json of `mpcmerge style evaluate`"
+        "--style-model",
+        type=existing_file,
+        default=None,
+        help="classifier_clusters.json of `mpcmerge style evaluate`",
     )
-    p.add_argument("--workers", type=int, default=2, help="cells run in parallel processes (default 2)")
+    p.add_argument(
+        "--workers", type=positive_int, default=2, help="cells run in parallel processes (default 2)"
+    )
     p.set_defaults(func=cmd_cosim)

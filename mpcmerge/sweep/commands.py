@@ -13,6 +13,13 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from mpcmerge.exceptions import ConfigError
+from mpcmerge.options import (
+    output_folder,
+    positive_float,
+    positive_int,
+    random_seed,
+    require_events,
+)
 from mpcmerge.sweep.run import run_sweep
 from mpcmerge.sweep.spec import Sweep, parse_param
 from mpcmerge.sweep.store import PARQUET_FILE, ROWS_FILE, SUMMARY_FILE
@@ -32,8 +39,14 @@ def _with_progress(run: Callable[[Callable[[int, int], None]], R]) -> R:
     def update(done: int, total: int) -> None:
         if not bar:
             bar.append(
-                tqdm(
-                    total=total, initial=done, desc="sweep", unit="cell", file=sys.stderr, dynamic_ncols=True
+                tqdm(  # shown after 0.5 s: an error at the start stays one line
+                    total=total,
+                    initial=done,
+                    desc="sweep",
+                    unit="cell",
+                    file=sys.stderr,
+                    dynamic_ncols=True,
+                    delay=0.5,
                 )
             )
         bar[0].update(done - bar[0].n)
@@ -66,6 +79,9 @@ def _cmd_cosim_sweep(args: argparse.Namespace) -> int:
         model_path=args.model,
         style_model_path=args.style_model,
     )
+    from mpcmerge.sim.commands import check_style_model
+
+    check_style_model(args.style_model)
     result = _with_progress(
         lambda update: run_cosim_sweep(
             spec, args.out, backend=args.backend, workers=args.workers, address=args.address, progress=update
@@ -120,6 +136,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         n_boot=args.n_boot,
         seed=args.seed,
     )
+    require_events(args.data, 1, "sweep", "to replay")
+    from mpcmerge.sim.commands import check_style_model
+
+    check_style_model(args.style_model)
     result = _with_progress(
         lambda update: run_sweep(
             spec,
@@ -158,7 +178,12 @@ def add_commands(groups: Any) -> None:
         "to OUT/rows.jsonl as they finish; rerunning the same command resumes. See docs/sweep.md.",
     )
     p.add_argument("--data", default=None, help="data folder (from `mpcmerge data ...`; not with --cosim)")
-    p.add_argument("--out", required=True, help="output folder (rows.jsonl, rows.parquet, summary.json)")
+    p.add_argument(
+        "--out",
+        required=True,
+        type=output_folder,
+        help="output folder (rows.jsonl, rows.parquet, summary.json)",
+    )
     p.add_argument(
         "--planners",
         nargs="+",
@@ -178,18 +203,31 @@ def add_commands(groups: Any) -> None:
         action="store_true",
         help="co-simulation cells (the ADS inside SUMO, `mpcmerge cosim`): seeds x planners x predictors",
     )
-    p.add_argument("--seeds", nargs="+", type=int, default=None, help="--cosim: scenario seeds (default 42)")
     p.add_argument(
-        "--minutes", type=float, default=None, help="--cosim: simulated minutes per cell (default 30)"
+        "--seeds", nargs="+", type=random_seed, default=None, help="--cosim: scenario seeds (default 42)"
+    )
+    p.add_argument(
+        "--minutes",
+        type=positive_float,
+        default=None,
+        help="--cosim: simulated minutes per cell (default 30)",
     )
     p.add_argument(
         "--ads-every",
-        type=float,
+        type=positive_float,
         default=None,
         help="--cosim: one ADS departure every this many s (default 4)",
     )
-    p.add_argument("--horizons", nargs="+", type=float, default=None, help="t_p values [s] (default 10)")
-    p.add_argument("--events", type=int, default=None, help="run N events, evenly spaced by id (default all)")
+    p.add_argument(
+        "--horizons",
+        nargs="+",
+        type=float,  # run_sweep checks them (positive, finite) before any cell runs
+        default=None,
+        help="t_p values [s] (default 10)",
+    )
+    p.add_argument(
+        "--events", type=positive_int, default=None, help="run N events, evenly spaced by id (default all)"
+    )
     p.add_argument(
         "--param",
         action="append",
@@ -201,19 +239,21 @@ def add_commands(groups: Any) -> None:
     p.add_argument("--backend", choices=["process", "ray"], default="process", help="default: process")
     p.add_argument(
         "--workers",
-        type=int,
+        type=positive_int,
         default=None,
         help="parallel episodes (default: all cores; with --address: the cluster's)",
     )
     p.add_argument(
         "--address", default=None, help="Ray: an existing cluster ('auto' or HOST:PORT of its head)"
     )
-    p.add_argument("--batch-size", type=int, default=1, help="cells of one event per task (default 1)")
+    p.add_argument(
+        "--batch-size", type=positive_int, default=1, help="cells of one event per task (default 1)"
+    )
     from mpcmerge.sim.commands import add_model_arguments
 
     add_model_arguments(p)
     p.add_argument(
-        "--n-boot", type=int, default=1000, help="bootstrap resamples of the summary (default 1000)"
+        "--n-boot", type=positive_int, default=1000, help="bootstrap resamples of the summary (default 1000)"
     )
-    p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    p.add_argument("--seed", type=random_seed, default=0, help="bootstrap seed (default 0)")
     p.set_defaults(func=cmd_sweep)
