@@ -42,6 +42,7 @@ from typing import Any
 
 from mpcmerge import __version__
 from mpcmerge.data.io import atomic_open, cache_key, file_sha256, write_json
+from mpcmerge.exceptions import ConfigError
 
 __all__ = ["STAGES", "DemoConfig", "cosim_table", "run_demo", "traffic_table"]
 
@@ -79,6 +80,36 @@ class DemoConfig:
     cosim_minutes: float | None = 5.0
     """Simulated minutes of each co-simulation cell, warm-up of 2 minutes included (``None``:
     no co-simulation stage)."""
+
+    def __post_init__(self) -> None:
+        """Check every value before a stage starts (a bad one would fail minutes into the run)."""
+        if not isinstance(self.out, str | Path) or not str(self.out):
+            raise ConfigError(f"DemoConfig.out must be a folder path, got {self.out!r}")
+        for name, least in (("style_repeats", 20), ("max_epochs", 1), ("workers", 1), ("seed", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                raise ConfigError(f"DemoConfig.{name} must be an integer >= {least}, got {v!r}")
+        for name in ("max_train_windows", "plan_events", "traffic_events"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ConfigError(f"DemoConfig.{name} must be None (all) or an integer >= 1, got {v!r}")
+        h = self.plan_horizon_s
+        if isinstance(h, bool) or not isinstance(h, int | float) or not math.isfinite(h) or h < 0:
+            raise ConfigError(f"DemoConfig.plan_horizon_s must be a finite number >= 0, got {h!r}")
+        if self.sim_minutes is not None:
+            from mpcmerge.data.sumo.scenario import ScenarioConfig
+
+            ScenarioConfig(minutes=self.sim_minutes)  # its own check names the field and the range
+        if self.cosim_minutes is not None:
+            from mpcmerge.sim.cosim import CosimConfig
+
+            try:
+                CosimConfig(minutes=self.cosim_minutes)
+            except ConfigError as exc:
+                raise ConfigError(
+                    f"DemoConfig.cosim_minutes={self.cosim_minutes!r} (--cosim-minutes; 0 skips the "
+                    f"co-simulation): {exc}"
+                ) from exc
 
 
 def _stage_key(folder: Path) -> str | None:
