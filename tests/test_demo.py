@@ -45,7 +45,7 @@ def test_the_demo_end_to_end_on_a_short_simulation(tmp_path):
     cfg = DemoConfig(
         out=str(tmp_path / "demo"),
         sim_minutes=6.0,
-        style_repeats=3,
+        style_repeats=20,
         max_epochs=1,
         plan_events=4,
         traffic_events=2,
