@@ -36,9 +36,11 @@ docs: $(DOCS_STAMP)
 test-all: $(STAMP)
 	$(PY) -m pytest -m ""
 
-# long fuzzing runs (minutes); the readers: 10 000 mutated input files each
+# long fuzzing runs (minutes); the readers: 10 000 mutated input files each; the planners: 100 000
+# random scenes each (about an hour)
 fuzz: $(STAMP)
 	$(PY) -m benchmarks.fuzz_readers --n 10000
+	$(PY) -m benchmarks.fuzz_planner --n 100000
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check mpcmerge tests benchmarks examples

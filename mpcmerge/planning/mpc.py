@@ -642,8 +642,10 @@ class MPCPlanner:
     vehicle) a measured acceleration exceeds the limits briefly, and a step that raised would leave
     the vehicle without a command. The step plans from the nearest limit: the command lies in
     ``[−a_d, a_max]`` and, relative to the (clamped) ``a_0``, within one interval of the jerk
-    limits, ``a_0 − j_emergency·dt ≤ a ≤ a_0 + j_max·dt`` (not at standstill, where a negative
-    command becomes 0, nor for the previous-plan fallback, which continues the last plan);
+    limits, ``a_0 − j_emergency·dt ≤ a ≤ a_0 + j_max·dt`` to the tolerance of the planner's own
+    solution check (:func:`constraints_hold`; below 0.1 m/s² on the command, at most 0.02 seen in
+    ``benchmarks/fuzz_planner.py``), except at standstill (a negative command becomes 0) and for
+    the previous-plan fallback (it continues the last plan);
     ``PlanResult.ego_accel_clamped`` marks the step, one
     :class:`~mpcmerge.planning.base.ClampedInputWarning` is issued per planner. An acceleration
     beyond :data:`~mpcmerge.planning.base.MAX_ACCEL_MPS2` is refused.
