@@ -399,7 +399,8 @@ def load_dataset(folder: str | Path) -> Dataset:
         format version, or a file changed since it was written (the message names the file).
     CacheError
         If ``manifest.json`` or ``summary.json`` is unreadable or malformed (truncated, empty,
-        overwritten).
+        overwritten), or the manifest's key does not follow from its tracks key and the summary's
+        event thresholds (a changed byte in either).
     ConfigError
         If the folder is of another kind (a model folder).
     """
@@ -424,6 +425,11 @@ def load_dataset(folder: str | Path) -> Dataset:
             f"{folder}: not a complete mpcmerge data folder (files changed: {problem}); {fix}"
         )
     summary = _read_summary(folder)
+    if manifest["key"] != cache_key(str(manifest.get("tracks_key")), summary["event_config"]):
+        raise CacheError(
+            f"{folder / MANIFEST_NAME}: its key does not match its tracks_key and the event thresholds "
+            f"of summary.json (one of the two was corrupted or edited); {fix}"
+        )
     tracks = validate_tracks(
         pd.read_parquet(folder / "tracks.parquet"), source=str(folder / "tracks.parquet")
     )

@@ -294,11 +294,15 @@ def cosim_to_folder(
     import multiprocessing as mp
     import shutil
 
-    from mpcmerge.data.io import write_json, write_parquet
+    from mpcmerge.data.io import output_error, write_json, write_parquet
 
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "metrics.json").unlink(missing_ok=True)  # a previous run's: written last again
+    except OSError as exc:
+        raise output_error(out / "metrics.json", exc) from exc
     work = out / ".work"
     cells, notes = cosim_cells(cfg, planners, predictors, work, model=model, style_model=style_model)
     t0 = time.perf_counter()
@@ -371,11 +375,12 @@ def _save(fig: Any, path: Path) -> Path:
 
     from mpcmerge.data.io import atomic_open
 
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_open(path, "wb") as fh:
-        fig.savefig(fh, format="png", dpi=110)
-    plt.close(fig)
+    try:
+        fig.tight_layout()
+        with atomic_open(path, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=110)
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -3,7 +3,10 @@
 :class:`GridSpec` holds every option of a closed-loop run (with the defaults of the command line);
 :func:`simulate_to_folder` writes one planner × predictor's series and metrics, and
 :func:`evaluate_to_folder` the grid's rows, ``metrics.json``, Table 3 and the Scenario figures.
-Every file is written atomically (temp file + rename).
+Every file is written atomically (temp file + rename), and ``metrics.json`` last: a previous
+run's is removed before the first write, so a folder with a ``metrics.json`` is complete. A file
+that cannot be written (a full disk, a read-only folder) raises
+:class:`~mpcmerge.exceptions.OutputError` naming it and leaves no temporary file.
 """
 
 from __future__ import annotations
@@ -123,6 +126,7 @@ def simulate_to_folder(
     tasks = spec.tasks(data, keep_series=True)
     rows, episodes = run_tasks(tasks, workers=spec.workers, progress=progress)
     out = Path(out)
+    _unmark(out)
     series = pd.concat(
         [e.series.assign(event_id=e.event_id, population=e.population) for e in episodes], ignore_index=True
     )
@@ -163,6 +167,7 @@ def evaluate_to_folder(
     tasks = spec.tasks(data)
     rows, _ = run_tasks(tasks, workers=spec.workers, progress=progress)
     out = Path(out)
+    _unmark(out)
     write_parquet(rows, out / "episodes.parquet")
     summary = jsonable(summarise(rows, n_boot=spec.n_boot, seed=spec.seed))
     summary["config"] = {
@@ -184,7 +189,6 @@ def evaluate_to_folder(
         written += ["table3.json", "table3.md"]
     else:
         summary.pop("table3")
-    write_json(summary, out / "metrics.json")
     if two_body and spec.figures and "rule" in spec.planners and "none" in spec.predictors:
         by_id = {int(t.event.features["event_id"]): t for t in tasks}
         for pop in ("aggressive", "normal"):
@@ -210,7 +214,27 @@ def evaluate_to_folder(
         drawn = _contingency_figure(rows, tasks, out)
         if drawn is not None:
             written.append(drawn.name)
+    write_json(summary, out / "metrics.json")  # last: its presence means the folder is complete
     return {**summary, "table3_markdown": markdown, "written": written, "wall_s": time.perf_counter() - t0}
+
+
+def _unmark(out: Path) -> None:
+    """Remove a previous run's ``metrics.json`` before writing anything (written last again).
+
+    A run that fails part-way (a full disk, a kill) then leaves no ``metrics.json`` beside files
+    of two runs, so the folder does not look complete.
+
+    Raises
+    ------
+    OutputError
+        If it cannot be removed (a read-only folder).
+    """
+    from mpcmerge.data.io import output_error
+
+    try:
+        (out / "metrics.json").unlink(missing_ok=True)
+    except OSError as exc:
+        raise output_error(out / "metrics.json", exc) from exc
 
 
 def _contingency_figure(rows: pd.DataFrame, tasks: list[EpisodeTask], out: Path) -> Path | None:

@@ -10,7 +10,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
-from mpcmerge.exceptions import ConfigError
+from mpcmerge.exceptions import ConfigError, WorkerError
 from mpcmerge.sweep.store import _plain
 
 if TYPE_CHECKING:
@@ -130,6 +130,16 @@ def _run_process(
     _pool_map(_run_chunk, [(ch.shared, ch.cells) for ch in chunks], workers, on_done)
 
 
+def _init_pool_worker() -> None:
+    """In each pool worker: SIGTERM ends it.
+
+    A handler inherited by fork (the CLI's raises KeyboardInterrupt) would turn it into an
+    exception inside a task, and a worker the broken pool terminates would live on, holding the
+    driver's exit.
+    """
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _pool_map(
     fn: Callable[..., Any],
     arguments: Sequence[tuple[Any, ...]],
@@ -142,14 +152,21 @@ def _pool_map(
 
     At most two tasks per worker are queued at a time; ``spawn``: fresh interpreters (for code that
     is not fork-safe, such as libsumo).
+
+    Raises
+    ------
+    WorkerError
+        If a worker process dies (killed, out of memory, a crash in native code). The results
+        that had finished by then have gone to ``on_done``; the tasks in flight are lost.
     """
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
 
     todo = iter(arguments)
     pending: set[Future[Any]] = set()
     ctx = mp.get_context("spawn") if spawn else None
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_pool_worker) as pool:
         try:
 
             def submit() -> None:
@@ -161,10 +178,21 @@ def _pool_map(
                 submit()
             while pending:
                 finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in finished:
+                failed = [f for f in finished if f.exception() is not None]
+                for fut in finished:  # every result that finished is kept, even when another failed
                     pending.discard(fut)
-                    on_done(fut.result())
+                    if fut.exception() is None:
+                        on_done(fut.result())
+                if failed:
+                    failed[0].result()  # raises its exception
+                for _ in finished:
                     submit()
+        except BrokenProcessPool as exc:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise WorkerError(
+                "a worker process died before returning its result (killed by a signal, out of memory "
+                "or a crash); the results finished before it are kept"
+            ) from exc
         except BaseException:
             pool.shutdown(wait=False, cancel_futures=True)
             raise
@@ -214,7 +242,11 @@ def _ray_session(workers: int | None, address: str | None) -> Iterator[Any]:
 def _ray_drain(
     ray: Any, submit: Callable[[], Any | None], window: int, on_done: Callable[[Any], None]
 ) -> None:
-    """Keep ``window`` tasks in flight: ``submit`` starts the next one (``None``: nothing left)."""
+    """Keep ``window`` tasks in flight: ``submit`` starts the next one (``None``: nothing left).
+
+    A task whose worker dies is retried by Ray (``max_retries``, 3 by default); when its retries
+    run out a :class:`~mpcmerge.exceptions.WorkerError` is raised.
+    """
     pending: list[Any] = []
 
     def more() -> None:
@@ -224,11 +256,23 @@ def _ray_drain(
 
     for _ in range(window):
         more()
+    died = tuple(
+        getattr(ray.exceptions, n)
+        for n in ("WorkerCrashedError", "NodeDiedError", "LocalRayletDiedError", "OwnerDiedError")
+        if hasattr(ray.exceptions, n)
+    )
     try:
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
             for ref in ready:
-                on_done(ray.get(ref))
+                try:
+                    result = ray.get(ref)
+                except died as exc:
+                    raise WorkerError(
+                        f"a Ray worker died and its task ran out of retries ({type(exc).__name__}); "
+                        "the results finished before it are kept"
+                    ) from exc
+                on_done(result)
                 more()
     except BaseException:
         for ref in pending:

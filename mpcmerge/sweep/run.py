@@ -10,8 +10,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mpcmerge.data.io import jsonable
-from mpcmerge.exceptions import ConfigError
+from mpcmerge.data.io import jsonable, output_error
+from mpcmerge.exceptions import ConfigError, WorkerError
 from mpcmerge.sweep.backends import Backend, _chunks, _import_ray, _run_process, _run_ray
 from mpcmerge.sweep.spec import Cell, Sweep, scenario_params
 from mpcmerge.sweep.store import (
@@ -20,6 +20,7 @@ from mpcmerge.sweep.store import (
     SUMMARY_FILE,
     _check_context,
     _locked,
+    _remove_stale_temps,
     _RowLog,
     read_rows,
 )
@@ -135,6 +136,15 @@ def run_sweep(
     ConfigError
         On a bad backend, worker count or batch size, a missing data folder, Ray missing, an
         output folder holding another sweep's rows or in use by another sweep.
+    DataFormatError
+        If ``rows.jsonl`` has an unreadable line other than the last (a torn last line, from a
+        kill in the middle of a write, is dropped and its cell runs again).
+    OutputError
+        If the output folder cannot be written (read-only, full disk); no partial row or file is
+        left behind.
+    WorkerError
+        If a worker process died (killed, out of memory); the finished rows are kept and a rerun
+        resumes.
     """
     import pandas as pd
 
@@ -157,8 +167,12 @@ def run_sweep(
     if backend == "ray":
         _import_ray()  # fail before the data are loaded
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise output_error(out, exc) from exc
     with _locked(out):
+        _remove_stale_temps(out)
         ds = load_dataset(data)
         manifest = read_manifest(data, verify=False) or {}
         context = {
@@ -189,10 +203,16 @@ def run_sweep(
 
             t0 = time.perf_counter()
             chunks = _chunks(todo, batch_size)
-            if chunks and backend == "process":
-                _run_process(chunks, workers or os.cpu_count() or 1, on_done)
-            elif chunks:
-                _run_ray(chunks, workers, address, on_done)
+            try:
+                if chunks and backend == "process":
+                    _run_process(chunks, workers or os.cpu_count() or 1, on_done)
+                elif chunks:
+                    _run_ray(chunks, workers, address, on_done)
+            except WorkerError as exc:
+                raise WorkerError(
+                    f"{exc}: {finished} of {n_cells} cells are finished in {out / ROWS_FILE}; run the "
+                    "sweep again to resume"
+                ) from exc
             run_s = time.perf_counter() - t0
         finally:
             rows_log.close()

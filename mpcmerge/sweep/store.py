@@ -1,4 +1,12 @@
-"""The rows file of a sweep: one JSON line per finished cell (append, fsync, resume), lock, context."""
+"""The rows file of a sweep: one JSON line per finished cell (append, fsync, resume), lock, context.
+
+``rows.jsonl`` is appended one line per finished cell, unbuffered and fsynced; every line ends
+with its CRC-32. On reading, a torn last line (a kill or crash during a write) is dropped and cut
+off before the next append, so its cell runs again; any other bad line (garbage, another kind of
+line, a changed byte) is a :class:`~mpcmerge.exceptions.DataFormatError` naming it; a repeated
+key keeps its first row with a warning. A failed append (a full disk) cuts the partial line off
+before raising :class:`~mpcmerge.exceptions.OutputError`.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +14,7 @@ import contextlib
 import json
 import logging
 import os
+import zlib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, Protocol
@@ -26,6 +35,34 @@ _LOCK_FILE = ".sweep.lock"
 _FORMAT = "mpcmerge-sweep/1"
 
 
+_CHECK = "_crc32"
+"""Last field of every row line: CRC-32 of the line's JSON without it (older lines have none)."""
+
+
+def _encode(record: Mapping[str, Any]) -> bytes:
+    """One row line: compact JSON with its CRC-32 as the last field, and a newline."""
+    body = json.dumps(dict(record), allow_nan=True, separators=(",", ":"))
+    crc = zlib.crc32(body.encode())
+    return (body[:-1] + ("," if len(body) > 2 else "") + f'"{_CHECK}":{crc}}}\n').encode()
+
+
+def _decode(line: bytes) -> dict[str, Any]:
+    """The row of a line.
+
+    Raises
+    ------
+    ValueError
+        If it is not JSON, not an object with a ``cell`` string, or its CRC-32 does not match.
+    """
+    rec = json.loads(line)
+    if not isinstance(rec, dict) or not isinstance(rec.get("cell"), str):
+        raise ValueError("not a row with a 'cell' key")
+    crc = rec.pop(_CHECK, None)
+    if crc is not None and crc != zlib.crc32(json.dumps(rec, allow_nan=True, separators=(",", ":")).encode()):
+        raise ValueError("its CRC-32 does not match: the line changed after it was written")
+    return rec
+
+
 def _plain(value: Any) -> Any:
     """Python scalars for numpy ones (non-finite floats are kept)."""
     if hasattr(value, "item") and not isinstance(value, str | bytes):
@@ -34,9 +71,18 @@ def _plain(value: Any) -> Any:
 
 
 def _scan(path: Path) -> tuple[dict[str, dict[str, Any]], int, int]:
-    """``(records by key, end of the last complete line, file size)``; the first record of a key wins."""
+    """``(records by key, end of the last complete line, file size)``; the first record of a key wins.
+
+    A later line with a key already seen is ignored with a warning naming both lines (the rows of
+    a cell are the same whenever it runs, but for wall-clock columns).
+    """
     records: dict[str, dict[str, Any]] = {}
-    data = path.read_bytes()
+    first_line: dict[str, int] = {}
+    duplicates: list[str] = []
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise DataFormatError(f"{path}: cannot read the sweep rows ({exc.strerror or exc})") from exc
     end = 0
     lines = data.split(b"\n")
     for i, line in enumerate(lines):
@@ -46,10 +92,8 @@ def _scan(path: Path) -> tuple[dict[str, dict[str, Any]], int, int]:
                 end += len(line) + 1
             continue
         try:
-            rec = json.loads(line)
-            if not isinstance(rec, dict) or not isinstance(rec.get("cell"), str):
-                raise ValueError("not a row with a 'cell' key")
-        except ValueError as exc:
+            rec = _decode(line)
+        except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, another kind of line, CRC
             if last:
                 break  # a partially written last line: ignored (and cut before appending)
             raise DataFormatError(
@@ -58,21 +102,36 @@ def _scan(path: Path) -> tuple[dict[str, dict[str, Any]], int, int]:
             ) from exc
         if last:
             break  # complete JSON but no newline: the write may have been cut; run it again
-        records.setdefault(rec["cell"], rec)
+        key = rec["cell"]
+        if key in records:
+            duplicates.append(f"{key!r} (line {i + 1}, first on line {first_line[key]})")
+        else:
+            records[key] = rec
+            first_line[key] = i + 1
         end += len(line) + 1
+    if duplicates:
+        log.warning(
+            "%s: %d repeated cell key(s), the first row of each is kept: %s",
+            path,
+            len(duplicates),
+            "; ".join(duplicates[:5]) + (" ..." if len(duplicates) > 5 else ""),
+        )
     return records, end, len(data)
 
 
 def read_rows(path: str | Path) -> dict[str, dict[str, Any]]:
     """The finished rows of a ``rows.jsonl`` by cell key (empty if there is no such file).
 
-    A partially written last line (a crash mid-write) is ignored; it is cut off when the sweep
-    appends again.
+    A partially written last line (a crash mid-write, with or without its JSON complete) is
+    ignored; it is cut off when the sweep appends again, and its cell runs again. A key that
+    appears on more than one line keeps its first row (with a warning). Each line ends with its
+    CRC-32 (field ``_crc32``, not part of the returned rows), so a changed byte is detected.
 
     Raises
     ------
     DataFormatError
-        If a line other than the last is not a JSON row with a ``cell`` key.
+        If a line other than the last is not a JSON object with a ``cell`` key (garbage, another
+        kind of line), fails its CRC-32, or the file cannot be read.
     """
     path = Path(path)
     if not path.exists():
@@ -81,25 +140,47 @@ def read_rows(path: str | Path) -> dict[str, dict[str, Any]]:
 
 
 class _RowLog:
-    """Appends rows to ``rows.jsonl``: one ``write`` per line, flushed and fsynced."""
+    """Appends rows to ``rows.jsonl``: one line per row, written unbuffered and fsynced.
+
+    A failed append (a full disk) cuts the file back to its last complete line before raising, so
+    the file never holds a partial line that a later append would follow.
+    """
 
     def __init__(self, path: Path) -> None:
+        from mpcmerge.data.io import output_error
+
         self.path = path
         records, end, size = _scan(path) if path.exists() else ({}, 0, 0)
-        if end < size:
-            log.warning("%s: dropping a partially written last line (%d bytes)", path, size - end)
-            with open(path, "r+b") as fh:
-                fh.truncate(end)
-                fh.flush()
-                os.fsync(fh.fileno())
+        try:
+            if end < size:
+                log.warning("%s: dropping a partially written last line (%d bytes)", path, size - end)
+                with open(path, "r+b") as fh:
+                    fh.truncate(end)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            self._fh = open(path, "ab", buffering=0)  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise output_error(path, exc) from exc
+        self._size = end
         self.done = set(records)
-        self._fh = open(path, "ab")  # noqa: SIM115 - closed in close()
 
     def append(self, record: Mapping[str, Any]) -> None:
-        line = json.dumps(record, allow_nan=True, separators=(",", ":")).encode() + b"\n"
-        self._fh.write(line)
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
+        from mpcmerge.data.io import output_error
+
+        line = _encode(record)
+        fd = self._fh.fileno()
+        try:
+            view = memoryview(line)
+            while view:
+                n = os.write(fd, view)
+                view = view[n:]
+            os.fsync(fd)
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, self._size)  # no partial line stays behind
+                os.fsync(fd)
+            raise output_error(self.path, exc) from exc
+        self._size += len(line)
         self.done.add(str(record["cell"]))
 
     def close(self) -> None:
@@ -111,7 +192,13 @@ def _locked(folder: Path) -> Iterator[None]:
     """Hold an exclusive lock on the output folder (one sweep writes to a folder at a time)."""
     import fcntl
 
-    with open(folder / _LOCK_FILE, "a") as fh:
+    from mpcmerge.data.io import output_error
+
+    try:
+        fh = open(folder / _LOCK_FILE, "a")  # noqa: SIM115 - closed below
+    except OSError as exc:
+        raise output_error(folder / _LOCK_FILE, exc) from exc
+    with fh:
         try:
             fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -120,6 +207,15 @@ def _locked(folder: Path) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def _remove_stale_temps(folder: Path) -> None:
+    """Remove the temporary files of writes cut by a kill (only under :func:`_locked`: no writer runs)."""
+    for name in (PARQUET_FILE, SUMMARY_FILE, CONTEXT_FILE):
+        for tmp in folder.glob(f".{name}.*.tmp"):
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+                log.info("%s: removed %s, left by an interrupted write", folder, tmp.name)
 
 
 def _code_key() -> str:
