@@ -7,7 +7,9 @@ read must end in a table that passes :func:`~mpcmerge.data.schema.validate_track
 :class:`~mpcmerge.exceptions.DataFormatError` whose message names a file of the set; anything else
 (another exception, an escaped warning, a DataFormatError that names no file, a returned table that
 fails validation) is counted as ``other`` and its first examples are kept, with the mutated file, in
-``fuzz_readers_examples/`` beside the results.
+``fuzz_readers_examples/`` beside the results. DataFormatErrors of the readers' last-resort guard (an
+exception no specific check caught, "unexpected error while reading") are counted apart as
+``guarded`` (among the DataFormatErrors), with their examples.
 
     python -m benchmarks.fuzz_readers [--n 300] [--seed 0] [--readers ngsim,highd,...] [--out DIR]
 
@@ -277,7 +279,12 @@ def _text_in_number(data: bytes, rng: np.random.Generator, *, xml: bool) -> byte
 
 def _xml_break(data: bytes, rng: np.random.Generator) -> bytes:
     """XML-specific breakage: tags, attributes, entities, structure."""
-    choice = int(rng.integers(0, 12))
+    choice = int(rng.integers(0, 13))
+    if choice == 12:  # the XML declaration's encoding garbled
+        junk = bytes(rng.choice(list(b"UTF-8 _x1'\"\xc3\xa9"), int(rng.integers(0, 8))).tolist())
+        return re.sub(
+            rb"encoding=([\"'])[^\"']*\1", lambda m: b"encoding=" + m.group(1) + junk + m.group(1), data
+        )
     tags = [m.span() for m in re.finditer(rb"<[^>]*>", data)]
     if not tags:
         return data + b"<"

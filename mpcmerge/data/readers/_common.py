@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import codecs
 import contextlib
+import functools
 import re
 from collections.abc import Iterable, Iterator, Mapping
 from typing import Any
+from xml.parsers import expat
 
 import numpy as np
 import pandas as pd
@@ -28,7 +30,7 @@ _SIGNATURES: tuple[tuple[bytes, str], ...] = (
     (b"PK\x03\x04", "it looks like a zip archive; extract it first"),
     (b"\x89PNG", "it is a PNG image"),
 )
-_XML_ENCODING = re.compile(rb"""^<\?xml[^>]*?\sencoding\s*=\s*["']([A-Za-z0-9._-]+)["']""")
+_XML_ENCODING = re.compile(rb"""^<\?xml[^>]*?\sencoding\s*=\s*(["'])(.*?)\1""", re.DOTALL)
 _UTF8_NAMES = frozenset({"utf-8", "utf8", "us-ascii", "ascii"})
 
 
@@ -50,7 +52,13 @@ def _check_text(path: Any, source: str, *, xml: bool = False) -> None:
             if head.startswith((b"\xff\xfe", b"\xfe\xff", b"\x00\x00\xfe\xff")):
                 return
             m = _XML_ENCODING.match(head.removeprefix(_UTF8_BOM))
-            if m and m.group(1).decode("ascii").lower() not in _UTF8_NAMES:
+            if m and m.group(2).decode("latin-1").lower() not in _UTF8_NAMES:
+                declared = m.group(2).decode("latin-1")
+                if not _xml_parser_reads(declared):
+                    raise DataFormatError(
+                        f"{source}: the XML declaration names the encoding {declared!r}, which the XML "
+                        "parser does not read (unknown, or multi-byte); re-save the file as UTF-8"
+                    )
                 return
         chunk = head
         while True:
@@ -79,6 +87,19 @@ def _check_text(path: Any, source: str, *, xml: bool = False) -> None:
             fed += len(chunk)
             lines += chunk.count(b"\n")
             chunk = fh.read(_CHUNK_BYTES)
+
+
+@functools.lru_cache(maxsize=64)
+def _xml_parser_reads(encoding: str) -> bool:
+    """Whether expat (the parser of ``xml.etree``) decodes an XML file declared in ``encoding``."""
+    parser = expat.ParserCreate()
+    try:
+        parser.Parse(f'<?xml version="1.0" encoding="{encoding}"?><a/>'.encode("latin-1"), True)
+    except expat.ExpatError:  # a known encoding that these ASCII bytes do not match (UTF-16)
+        return True
+    except (LookupError, ValueError):  # unknown, or multi-byte (not supported)
+        return False
+    return True
 
 
 def _hint(head: bytes) -> str:

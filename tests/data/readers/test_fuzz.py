@@ -230,6 +230,35 @@ def test_xml_declaring_another_encoding_is_left_to_the_parser(tmp_path: Path) ->
         read_sumo_fcd(path)
 
 
+@pytest.mark.parametrize("name", ["sumo_fcd", "commonroad"])
+@pytest.mark.parametrize(
+    ("encoding", "message"),
+    [
+        ("UTD-8", "the XML declaration names the encoding 'UTD-8', which the XML parser does not read"),
+        ("UTF--1", "the XML declaration names the encoding 'UTF--1'"),
+        ("shift_jis", "the XML declaration names the encoding 'shift_jis'"),
+        ("", ""),
+        ("UT F-8", "XML declaration not well-formed"),  # not an encoding name: the parser says so
+        ("é", "XML declaration not well-formed"),
+    ],
+)
+def test_xml_declaring_an_encoding_the_parser_cannot_read(
+    name: str, encoding: str, message: str, targets: dict[str, fz.Target], tmp_path: Path
+) -> None:
+    if name not in targets:
+        pytest.skip("needs commonroad-io")
+    target = targets[name]
+    (file, data), *_ = target.files.items()
+    declared = data.replace(b"encoding='UTF-8'", b'encoding="UTF-8"').replace(
+        b'encoding="UTF-8"', f'encoding="{encoding}"'.encode(), 1
+    )
+    assert declared != data
+    res = fz.read_mutated(target, tmp_path, file, declared, "xml_break")
+    assert res.outcome == "data_format_error", res.message
+    assert not res.guarded, res.traceback
+    assert message in res.message
+
+
 # ------------------------------------------------------------------- specific messages by kind
 
 
