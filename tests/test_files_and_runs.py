@@ -484,6 +484,14 @@ def test_a_repeated_key_keeps_its_first_row_with_a_warning(reference, data_dir, 
     _same_rows(again.rows, reference.rows)  # each key once in the consolidated rows
 
 
+@pytest.mark.parametrize("content", [b"", b'{"format": "mpcmerge-sweep/1", "cont', b"\xff\x00", b"[]"])
+def test_a_bad_sweep_description_is_named(reference, data_dir, tmp_path, content):
+    (tmp_path / "sweep.json").write_bytes(content)
+    with pytest.raises(DataFormatError, match=r"sweep\.json: not a sweep description") as info:
+        run_sweep(_spec(data_dir), tmp_path, workers=1)
+    assert "\n" not in str(info.value) and not (tmp_path / ROWS_FILE).exists()
+
+
 # -- corrupted checkpoints, model folders and style models --------------------------------------------
 
 
@@ -577,8 +585,10 @@ def test_corrupted_checkpoints(neural, style_model, tmp_path, kind):
     refused(buf.read_bytes(), "checkpoint format version 2")
     save_model(style_model, tmp_path / "style.json")  # a style model given as a checkpoint
     refused((tmp_path / "style.json").read_bytes(), "not a readable mpcmerge prediction checkpoint")
+    with pytest.raises(ModelFormatError, match="a folder, not a checkpoint file"):
+        load_predictor(tmp_path)
     with pytest.raises(ModelFormatError, match="does not exist"):
-        load_predictor(tmp_path)  # a folder
+        load_predictor(tmp_path / "none.pt")
     old = {k: v for k, v in torch.load(good, weights_only=True).items() if k != "sha256"}
     torch.save(old, buf)  # written before checkpoints had a digest: still loads
     assert _same_predictions(load_predictor(buf), pred, neural["val"])

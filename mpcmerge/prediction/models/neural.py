@@ -525,6 +525,10 @@ def load_predictor(path: str | Path) -> NeuralPredictor:
     """
     path = Path(path)
     fix = "retrain it with `mpcmerge predict train --data DIR --out DIR`"
+    if path.is_dir():
+        raise ModelFormatError(
+            f"{path}: a folder, not a checkpoint file (a model folder is read by load_models); {fix}"
+        )
     if not path.is_file():
         raise ModelFormatError(f"{path}: checkpoint file does not exist; {fix}")
     try:
