@@ -656,7 +656,7 @@ class InteractionPredictor(WindowPredictor):
 
     def save(self, path: str | Path) -> Path:
         """Write the checkpoint atomically with its digest; returns the path."""
-        from mpcmerge.prediction.models.neural import save_checkpoint
+        from mpcmerge.prediction.models.checkpoint import save_checkpoint
 
         return save_checkpoint(self.to_checkpoint(), path)
 

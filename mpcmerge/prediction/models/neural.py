@@ -21,8 +21,6 @@ it existed) still load.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import io
 import math
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -33,7 +31,6 @@ import torch
 from torch import nn
 
 from mpcmerge import __version__
-from mpcmerge.data.io import atomic_open
 from mpcmerge.exceptions import ConfigError, ModelFormatError
 from mpcmerge.prediction.config import LSTMConfig, TrainConfig, TransformerConfig
 from mpcmerge.prediction.features import (
@@ -44,6 +41,7 @@ from mpcmerge.prediction.features import (
     input_features,
 )
 from mpcmerge.prediction.margins import MarginTable
+from mpcmerge.prediction.models.checkpoint import CHECKSUM_KEY, checkpoint_digest, save_checkpoint
 from mpcmerge.prediction.models.core import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_FORMAT_VERSION,
@@ -452,57 +450,6 @@ class LSTMPredictor(NeuralPredictor):
     ) -> str:
         """``lstm[_<style>]``."""
         return "lstm" + (f"_{style}" if style else "")
-
-
-CHECKSUM_KEY = "sha256"
-"""Field of a checkpoint holding :func:`checkpoint_digest` of the others."""
-
-
-def _feed(h: Any, value: Any) -> None:
-    if isinstance(value, torch.Tensor):
-        t = value.detach().cpu().contiguous()
-        h.update(f"T{t.dtype}{tuple(t.shape)}:".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    elif isinstance(value, Mapping):
-        h.update(f"D{len(value)}:".encode())
-        for k in sorted(value, key=repr):
-            _feed(h, k)
-            _feed(h, value[k])
-    elif isinstance(value, list | tuple):
-        h.update(f"L{len(value)}:".encode())
-        for v in value:
-            _feed(h, v)
-    else:
-        h.update(f"V{value!r};".encode())
-
-
-def checkpoint_digest(ckpt: Mapping[str, Any]) -> str:
-    """SHA-256 (hex) of a checkpoint's content: every field but ``sha256``, tensors by dtype, shape, bytes.
-
-    Independent of the order of mappings and of how ``torch.save`` laid the file out.
-    """
-    h = hashlib.sha256()
-    _feed(h, {k: v for k, v in ckpt.items() if k != CHECKSUM_KEY})
-    return h.hexdigest()
-
-
-def save_checkpoint(ckpt: Mapping[str, Any], path: str | Path) -> Path:
-    """Write a checkpoint dict with its digest (field ``sha256``) atomically; returns the path.
-
-    The file is serialised in memory first and written in one piece (a failed write, e.g. a full
-    disk, leaves no file: see :func:`~mpcmerge.data.io.atomic_open`).
-
-    Raises
-    ------
-    OutputError
-        If the file cannot be written (full disk, read-only folder).
-    """
-    path = Path(path)
-    buf = io.BytesIO()
-    torch.save({**ckpt, CHECKSUM_KEY: checkpoint_digest(ckpt)}, buf)
-    with atomic_open(path, "wb") as fh:
-        fh.write(buf.getbuffer())
-    return path
 
 
 _KINDS: dict[str, tuple[type[NeuralPredictor], type[TransformerConfig] | type[LSTMConfig]]] = {
