@@ -90,11 +90,12 @@ class CountingCV(ConstantVelocityPredictor):
 
 
 def test_every_step_perceives_the_scene_and_forecasts_it_in_one_call(data_dir):
-    from mpcmerge.planning.mpc import MPCPlanner
+    from mpcmerge.planning.mpc import MPCConfig, MPCPlanner
 
     scenario, traffic, _ = _traffic(data_dir)
     predictor = CountingCV()
-    ep = run_episode(scenario, MPCPlanner(), predictor, traffic=traffic)
+    # iteration budgets only: a loaded machine must not make a step fall back
+    ep = run_episode(scenario, MPCPlanner(MPCConfig(wall_clock_guard=False)), predictor, traffic=traffic)
     steps = len(ep.series)
     assert len(predictor.calls) == steps  # one batched call per step
     assert max(len(c) for c in predictor.calls) == 3  # HDV, leader and the lane-2 car
@@ -249,7 +250,7 @@ def test_plan_evaluate_defaults_to_t_p_10_and_the_paper_grid_is_an_option():
 
 def test_recorded_traffic_with_style_estimates_and_a_refreshed_forecast(data_dir):
     """The demo's path: online style per merging vehicle, forecasts refreshed every 0.5 s."""
-    from mpcmerge.planning.mpc import MPCPlanner
+    from mpcmerge.planning.mpc import MPCConfig, MPCPlanner
     from mpcmerge.prediction.models.refresh import RefreshingPredictor
     from tests.style.test_online import fitted
 
@@ -257,7 +258,8 @@ def test_recorded_traffic_with_style_estimates_and_a_refreshed_forecast(data_dir
     scenario, traffic, _ = _traffic(data_dir)
     inner = CountingCV()
     predictor = RefreshingPredictor(inner, interval_s=0.5)
-    ep = run_episode(scenario, MPCPlanner(), predictor, classifier, traffic)
+    # iteration budgets only: a loaded machine must not make a step fall back
+    ep = run_episode(scenario, MPCPlanner(MPCConfig(wall_clock_guard=False)), predictor, classifier, traffic)
     p = ep.series["p_aggressive"].to_numpy()
     after_a = ep.series["t_s"].to_numpy() > scenario.t_a_s + 0.05  # a sample after A
     assert np.isnan(p[~after_a]).all()
