@@ -167,6 +167,7 @@ def test_tiny_data_folders_that_are_too_small_say_so(fx, tmp_path, capsys):
     assert_one_line_error(status, err, "1 event(s) is too few", "at least 10")
     status, err, _ = run(["predict", "train", "--data", fx / "one_event", "--out", tmp_path / "m"], capsys)
     assert_one_line_error(status, err, "predict train", "split is empty", "only 1 events")
+    assert not (tmp_path / "m").exists()  # the library refused before making the model folder
 
 
 # --- data read: the input path ------------------------------------------------------------------

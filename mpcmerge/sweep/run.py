@@ -166,6 +166,7 @@ def run_sweep(
         )
     if backend == "ray":
         _import_ray()  # fail before the data are loaded
+    ds = load_dataset(data)  # bad data stop before the output folder is touched
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -173,7 +174,6 @@ def run_sweep(
         raise output_error(out, exc) from exc
     with _locked(out):
         _remove_stale_temps(out)
-        ds = load_dataset(data)
         manifest = read_manifest(data, verify=False) or {}
         context = {
             "data_key": manifest.get("key"),

@@ -144,11 +144,7 @@ def train_models(
 
     cfg = cfg or PipelineConfig()
     t_start = time.perf_counter()
-    folder = Path(out)
-    folder.mkdir(parents=True, exist_ok=True)
-    invalidate(folder)
-    (folder / "index.json").unlink(missing_ok=True)
-    ds = load_dataset(data)
+    ds = load_dataset(data)  # bad data stop before the output folder is touched
     events = ds.events
     codes = events["population"].map(style_code).to_numpy()
     split = split_vehicles(events["vehicle_id"].to_numpy(), codes, fractions=cfg.split, seed=cfg.seed)
@@ -157,6 +153,10 @@ def train_models(
             raise ConfigError(
                 f"predict train: the {part} split is empty; the data has only {len(events)} events"
             )
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    invalidate(folder)
+    (folder / "index.json").unlink(missing_ok=True)
     cal_ids = split.get("cal", split["val"])
     fit_events = events[events["vehicle_id"].isin(np.r_[split["train"], split["val"], cal_ids])]
     windows = build_windows(fit_events, ds.tracks, cfg.windows)
