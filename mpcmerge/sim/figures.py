@@ -140,7 +140,9 @@ def plot_scenario(
     fig.suptitle(title or f"event {rta.event_id} ({rta.population} HDV)")
     fig.tight_layout(rect=(0, 0.05, 1, 0.97))
     out = Path(out)
-    with atomic_open(out, "wb") as fh:
-        fig.savefig(fh, format="png", dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_open(out, "wb") as fh:
+            fig.savefig(fh, format="png", dpi=110)
+    finally:
+        plt.close(fig)  # a failed write (full disk) leaves no open figure behind
     return out

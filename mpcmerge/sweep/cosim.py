@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from mpcmerge.data.io import jsonable
+from mpcmerge.data.io import jsonable, output_error
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.sweep.backends import Backend, _import_ray, _pool_map, _ray_map
 from mpcmerge.sweep.store import (
@@ -32,6 +32,7 @@ from mpcmerge.sweep.store import (
     _check_context,
     _locked,
     _plain,
+    _remove_stale_temps,
     _RowLog,
     read_rows,
 )
@@ -229,8 +230,12 @@ def run_cosim_sweep(
         _import_ray()
     out = Path(out_dir)
     cells, notes = spec.cells(out / ".work")  # every check before SUMO starts
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise output_error(out, exc) from exc
     with _locked(out):
+        _remove_stale_temps(out)
         context = {
             "kind": "cosim",
             "minutes": spec.minutes,
