@@ -32,6 +32,11 @@ sparsity), so a row that is free at one step and active at the next needs a fini
 lies far beyond any reachable ``s + ∂ v`` of a 10 s horizon."""
 
 
+MIN_ITER_S = 1e-9
+"""Floor of :attr:`PIQPProblem.iter_s` [s]: the caller's iteration cap, time left / ``iter_s``,
+stays a finite integer."""
+
+
 class PIQPProblem:
     """The MPC's QP (``QPLayout``) in PIQP's form: set up once, then :meth:`solve` per step.
 
@@ -125,6 +130,9 @@ class PIQPProblem:
         iters = int(res.info.iter)
         if iters > 0:  # the time of one iteration, for the caller's deadline (a running mean)
             self.iter_s = 0.8 * self.iter_s + 0.2 * float(res.info.run_time) / iters
+            # floored: PIQP reports run_time 0 unless it times itself (settings.compute_timings),
+            # and the mean underflowed after ~3200 solves: time left / iter_s overflowed
+            self.iter_s = max(self.iter_s, MIN_ITER_S)
         if status == self._piqp.PIQP_SOLVED:
             return np.array(res.x), "solved", iters
         if status == self._piqp.PIQP_MAX_ITER_REACHED:

@@ -32,6 +32,7 @@ from mpcmerge.planning.base import (
     SurroundingVehicle,
     VehicleState,
 )
+from mpcmerge.planning.bounded import MIN_ITER_S
 from mpcmerge.planning.contingency import ContingencyMPCPlanner
 from mpcmerge.planning.mpc import MPCPlanner, SolverFallbackWarning
 from mpcmerge.planning.params import StrategyParams
@@ -340,6 +341,24 @@ def test_the_braking_fallback_from_a_high_measured_acceleration_stays_within_the
         res = make(name).plan(obs, None)
     assert res.emergency and res.ego_accel_clamped
     assert res.accel_mps2 == pytest.approx(P.a_max_mps2 - P.jerk_emergency_mps3 * DT)
+
+
+def test_a_planner_keeps_planning_after_thousands_of_cold_steps():
+    """The bounded solver's running mean of its iteration time (the deadline's iteration cap is
+    time left / mean) is floored at MIN_ITER_S. PIQP reports ``info.run_time`` 0 unless it times
+    itself: the mean fell by a fifth per solve, underflowed after about 3200 bounded solves, and
+    every later clocked step raised OverflowError (benchmarks/fuzz_planner.py, 100 000 scenes)."""
+    planner = MPCPlanner()
+    bounded = planner._bounded
+    assert bounded is not None
+    bounded.iter_s = 2.0 * MIN_ITER_S  # where ~50 solves had brought the mean from 1e-4
+    obs = scene(car(s=20.0, v=5.0))
+    with quiet():
+        for _ in range(10):
+            planner.reset()  # a cold step: the bounded solver
+            assert_command_in_limits(planner.plan(obs, None))
+    assert bounded.iter_s >= MIN_ITER_S
+    assert int(1.0 / bounded.iter_s) < 2**62  # a second left is still a finite iteration cap
 
 
 def test_the_observation_check_is_cheap():
