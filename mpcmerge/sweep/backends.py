@@ -45,13 +45,18 @@ _WORKER_READY = False
 
 
 def _prepare_worker(neural: bool) -> None:
-    """Once per worker process: one torch thread (the workers already share the cores)."""
+    """Before a worker's first chunk with a transformer cell: one torch thread.
+
+    The workers already share the cores. The flag is set only then: a worker whose first chunks
+    had no transformer cell limits torch before its first one all the same (it used to run it on
+    torch's default threads, so that a row depended on which worker took which chunk).
+    """
     global _WORKER_READY  # noqa: PLW0603 - a per-process flag
     if neural and not _WORKER_READY:
         import torch
 
         torch.set_num_threads(1)
-    _WORKER_READY = True
+        _WORKER_READY = True
 
 
 def _run_chunk(
@@ -124,8 +129,16 @@ def _run_process(
     chunks: Sequence[_Chunk], workers: int, on_done: Callable[[list[dict[str, Any]]], None]
 ) -> None:
     if workers <= 1 or len(chunks) <= 1:
-        for ch in chunks:
-            on_done(_run_chunk(ch.shared, ch.cells, worker=False))
+        # one torch thread, as in the workers: the same rows whatever the worker count (and more
+        # threads spin against the other jobs on shared cores)
+        limit: Any = contextlib.nullcontext()
+        if any(c[2] == "transformer" for ch in chunks for c in ch.cells):
+            from mpcmerge.prediction.models.fit import thread_limit
+
+            limit = thread_limit(1)
+        with limit:
+            for ch in chunks:
+                on_done(_run_chunk(ch.shared, ch.cells, worker=False))
         return
     _pool_map(_run_chunk, [(ch.shared, ch.cells) for ch in chunks], workers, on_done)
 
