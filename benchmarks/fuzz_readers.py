@@ -12,27 +12,33 @@ exception no specific check caught, "unexpected error while reading") are counte
 ``guarded`` (among the DataFormatErrors), with their examples.
 
     python -m benchmarks.fuzz_readers [--n 300] [--seed 0] [--readers ngsim,highd,...] [--out DIR]
+                                      [--timeout 20]
 
 Readers: ``ngsim`` (the portal CSV and the original text layout, alternately), ``highd`` and ``exid``
 (one of the three files of the recording, in turn), ``sumo_fcd``, ``commonroad`` (needs the
 ``commonroad`` extra; skipped without it). Warnings are errors during the reads, as in the test
-suite. Progress goes to stderr; ``fuzz_readers.json`` and ``fuzz_readers.md`` are written into
-``--out`` (default ``benchmarks/results``).
+suite, and a read that takes longer than ``--timeout`` seconds is stopped and counted as ``other``
+(``ReadTimeout``, a hang). Progress goes to stderr; ``fuzz_readers.json`` and ``fuzz_readers.md``
+are written into ``--out`` (default ``benchmarks/results``). (``exid``: ``read_exid`` does not read
+``tracksMeta.csv``, so that file is not mutated.)
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import gzip
 import importlib.util
 import re
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 import time
 import traceback
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -483,10 +489,43 @@ class Outcome:
     seconds: float = 0.0
 
 
-def read_mutated(target: Target, folder: Path, file: str, data: bytes, kind: str) -> Outcome:
+TIMEOUT_S = 20.0
+"""A read that takes longer is stopped and counted as ``other`` (``ReadTimeout``): a hang."""
+
+
+class ReadTimeout(BaseException):
+    """Raised into a read that exceeds its time (a BaseException: no reader's handler catches it)."""
+
+
+def _on_alarm(signum: int, frame: object) -> None:
+    raise ReadTimeout(f"the read took longer than its timeout ({signum})")
+
+
+@contextlib.contextmanager
+def _time_limit(seconds: float | None) -> Iterator[None]:
+    """Raise :class:`ReadTimeout` into the block after ``seconds`` (POSIX main thread; else no limit)."""
+    usable = (
+        seconds and hasattr(signal, "setitimer") and threading.current_thread() is threading.main_thread()
+    )
+    if not usable:
+        yield
+        return
+    previous = signal.signal(signal.SIGALRM, _on_alarm)
+    signal.setitimer(signal.ITIMER_REAL, float(seconds or 0.0))
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def read_mutated(
+    target: Target, folder: Path, file: str, data: bytes, kind: str, *, timeout_s: float | None = TIMEOUT_S
+) -> Outcome:
     """Write the fixture set with ``file`` replaced by ``data`` into ``folder``, read it, classify.
 
-    Warnings are errors during the read (as under the test suite's ``filterwarnings = error``).
+    Warnings are errors during the read (as under the test suite's ``filterwarnings = error``); a
+    read longer than ``timeout_s`` is stopped and counted as ``other`` (a hang).
     """
     folder.mkdir(parents=True, exist_ok=True)
     for name, pristine in target.files.items():
@@ -494,7 +533,7 @@ def read_mutated(target: Target, folder: Path, file: str, data: bytes, kind: str
     paths = [str(folder / name) for name in target.files]
     t0 = time.perf_counter()
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), _time_limit(timeout_s):
             warnings.simplefilter("error")
             table = target.read(folder, file)
     except DataFormatError as exc:
@@ -583,7 +622,9 @@ def _save_example(
     )
 
 
-def run(names: list[str], n: int, seed: int, examples_dir: Path | None) -> dict[str, Any]:
+def run(
+    names: list[str], n: int, seed: int, examples_dir: Path | None, timeout_s: float | None = TIMEOUT_S
+) -> dict[str, Any]:
     """Fuzz each reader with ``n`` mutated files; counts per mutation kind and first examples."""
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="fuzz_readers_") as tmp_name:
@@ -608,7 +649,7 @@ def run(names: list[str], n: int, seed: int, examples_dir: Path | None) -> dict[
             all_cases = cases(target, n, seed, reader_index)
             for j, (kind, file, i) in enumerate(all_cases):
                 data = mutate(target.files[file], kind, case_rng(seed, reader_index, i), xml=target.xml)
-                res = read_mutated(target, tmp / name / "case", file, data, kind)
+                res = read_mutated(target, tmp / name / "case", file, data, kind, timeout_s=timeout_s)
                 c = counts.setdefault(kind, dict.fromkeys(OUTCOMES, 0))
                 c[res.outcome] += 1
                 c["guarded"] += res.guarded
@@ -713,6 +754,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "--readers", default=",".join(READERS), help=f"comma-separated subset of {','.join(READERS)}"
     )
     parser.add_argument("--out", default="benchmarks/results")
+    parser.add_argument(
+        "--timeout", type=float, default=TIMEOUT_S, help=f"seconds per read (default {TIMEOUT_S:g}; 0: none)"
+    )
     args = parser.parse_args(argv)
     names = [x.strip() for x in args.readers.split(",") if x.strip()]
     unknown = [x for x in names if x not in READERS]
@@ -721,11 +765,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out = Path(args.out)
     examples_dir = out / "fuzz_readers_examples"
     shutil.rmtree(examples_dir, ignore_errors=True)
-    readers = run(names, args.n, args.seed, examples_dir)
+    readers = run(names, args.n, args.seed, examples_dir, args.timeout or None)
     result = {
         "benchmark": "fuzz_readers",
         "machine": machine_info(),
-        "config": {"n": args.n, "seed": args.seed, "readers": names},
+        "config": {"n": args.n, "seed": args.seed, "readers": names, "timeout_s": args.timeout},
         "readers": readers,
         "other_total": sum(r.get("totals", {}).get("other", 0) for r in readers.values()),
         "guarded_total": sum(r.get("totals", {}).get("guarded", 0) for r in readers.values()),

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,13 @@ from mpcmerge.data.schema import validate_tracks
 from mpcmerge.exceptions import DataFormatError
 from mpcmerge.types import LaneRole
 
-__all__ = ["FOLDER_GAP_S", "FOLDER_ID_STRIDE", "read_commonroad", "read_commonroad_with_layout"]
+__all__ = [
+    "FOLDER_GAP_S",
+    "FOLDER_ID_STRIDE",
+    "MAX_ORIENTATION_RAD",
+    "read_commonroad",
+    "read_commonroad_with_layout",
+]
 
 _INSTALL_HINT = "pip install 'mpcmerge[commonroad]'"
 _CHUNK = 1024
@@ -37,6 +44,10 @@ FOLDER_ID_STRIDE = 1_000_000
 FOLDER_GAP_S = 60.0
 """Scenarios of a folder are laid end to end in time, this far apart [s] (no vehicle of one is a
 neighbour of a vehicle of another)."""
+MAX_ORIENTATION_RAD = 1000.0
+"""Orientations (exact values and interval bounds) beyond this magnitude are refused before
+``commonroad-io`` reads the file: it brings angles into range by adding 2π in a loop, which never ends
+for an infinite or a very large value (``_precheck``)."""
 
 
 def _import_reader() -> Any:
@@ -47,6 +58,64 @@ def _import_reader() -> Any:
             f"read_commonroad needs the optional dependency commonroad-io: {_INSTALL_HINT}"
         ) from exc
     return CommonRoadFileReader
+
+
+def _precheck(path: Path, source: str) -> None:
+    """Refuse what ``commonroad-io`` would never finish reading (before it reads the file).
+
+    It brings an angle into range by adding 2π in a loop (endless for an infinite or a huge
+    ``<orientation>``), and places a traffic sign or light without a position by walking to the
+    outermost neighbour in the same direction (endless where neighbours form a circle).
+    """
+    count = 0
+    neighbour: dict[str, dict[str, str]] = {"adjacentLeft": {}, "adjacentRight": {}}
+    try:
+        for _, elem in ET.iterparse(path, events=("end",)):
+            if elem.tag == "lanelet":
+                for side, table in neighbour.items():
+                    node = elem.find(side)
+                    if node is not None and node.get("drivingDir") == "same":
+                        table[str(elem.get("id"))] = str(node.get("ref"))
+            if elem.tag != "orientation":
+                continue
+            count += 1
+            for node in elem.iter():
+                text = (node.text or "").strip()
+                try:
+                    value = float(text)  # as commonroad-io reads it
+                except ValueError:
+                    continue  # not a number: commonroad-io reports it
+                if not abs(value) <= MAX_ORIENTATION_RAD:
+                    raise DataFormatError(
+                        f"{source}: <orientation> number {count} (in file order): {text!r} is not an angle "
+                        f"within ±{MAX_ORIENTATION_RAD:g} rad"
+                    )
+    except ET.ParseError as exc:
+        raise DataFormatError(f"{source}: not a readable CommonRoad XML scenario ({exc})") from exc
+    for side, table in neighbour.items():
+        circle = _circle(table)
+        if circle:
+            raise DataFormatError(
+                f"{source}: lanelets {circle} are each other's {side} neighbours in a circle "
+                "(drivingDir 'same'); a lanelet's neighbours lead to the edge of the road"
+            )
+
+
+def _circle(successor: dict[str, str]) -> list[str]:
+    """A circle of the map ``successor`` (each key has at most one successor), or ``[]``."""
+    done: set[str] = set()
+    for start in successor:
+        path: list[str] = []
+        on_path: set[str] = set()
+        k: str | None = start
+        while k is not None and k not in done:
+            if k in on_path:
+                return path[path.index(k) :]
+            path.append(k)
+            on_path.add(k)
+            k = successor.get(k)
+        done.update(path)
+    return []
 
 
 @np.errstate(all="ignore")  # coordinates too large overflow to inf: refused below
@@ -210,10 +279,11 @@ def read_commonroad(
     FileNotFoundError
         If ``path`` does not exist.
     DataFormatError
-        If the file is not UTF-8 text (unless its XML declaration names another encoding), is not a
-        readable CommonRoad XML scenario, has no dynamic obstacle, a state is not exact (intervals) or
-        not finite, a lanelet bound is not finite, a shape has no length and width, a reference
-        lanelet is missing, or the table fails :func:`~mpcmerge.data.schema.validate_tracks`.
+        If the file is not UTF-8 text (unless its XML declaration names another encoding) or not a
+        readable CommonRoad XML scenario; if it has no dynamic obstacle, a state that is not exact
+        (intervals) or not finite, an orientation beyond :data:`MAX_ORIENTATION_RAD`, a lanelet bound
+        that is not finite, a shape without a length and width, or a missing reference lanelet; or if
+        the table fails :func:`~mpcmerge.data.schema.validate_tracks`.
 
     Notes
     -----
@@ -297,6 +367,7 @@ def _read_scenario(
     """One scenario file: its table (not yet validated as a whole) and its layout."""
     source = str(path)
     _check_text(path, source, xml=True)
+    _precheck(path, source)
     try:
         scenario, _ = reader_cls(str(path)).open()
     except MemoryError:

@@ -84,7 +84,7 @@ def test_arbitrary_bytes_in_place_of_a_file(
     folder = tmp_path_factory.mktemp(f"bytes_{name}")
     files = list(target.mutated or target.files)
 
-    @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
     @given(which=st.integers(0, len(files) - 1), data=st.binary(max_size=3000))
     def check(which: int, data: bytes) -> None:
         res = fz.read_mutated(target, folder, files[which], data, "hypothesis")
@@ -101,7 +101,7 @@ def test_bytes_spliced_into_a_fixture(
     folder = tmp_path_factory.mktemp(f"splice_{name}")
     files = list(target.mutated or target.files)
 
-    @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @settings(max_examples=40, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
     @given(which=st.integers(0, len(files) - 1), at=st.floats(0, 1), junk=st.binary(min_size=1, max_size=40))
     def check(which: int, at: float, junk: bytes) -> None:
         pristine = target.files[files[which]]
@@ -399,6 +399,9 @@ def test_fcd_route_file_errors(tmp_path: Path) -> None:
             'timeStepSize="-0.1"',
             r"the scenario's timeStepSize -0.1 is not a positive number",
         ),
+        # commonroad-io's angle normalisation would loop for ever on these
+        ("<exact>0.0918</exact>", "<exact>1e25</exact>", r"<orientation> number 1 .*'1e25' is not an angle"),
+        ("<exact>0.0918</exact>", "<exact>-inf</exact>", r"<orientation> number 1 .*'-inf' is not an angle"),
     ],
 )
 def test_commonroad_non_finite_numbers(
@@ -412,6 +415,33 @@ def test_commonroad_non_finite_numbers(
 
     with pytest.raises(DataFormatError, match=rf"{file}: {match}"):
         read_commonroad(path)
+
+
+@pytest.mark.skipif(not fz.available("commonroad"), reason="needs commonroad-io")
+def test_commonroad_neighbours_in_a_circle_are_refused(targets: dict[str, fz.Target], tmp_path: Path) -> None:
+    # with a traffic sign without a position, commonroad-io walks the right neighbours for ever
+    target = targets["commonroad"]
+    (file, data), *_ = target.files.items()
+    text = data.decode()
+    text = text.replace(
+        '<adjacentLeft ref="1" drivingDir="same"/>',
+        '<adjacentLeft ref="1" drivingDir="same"/>\n    <adjacentRight ref="1" drivingDir="same"/>',
+    )
+    text = text.replace(
+        "<laneletType>mainCarriageWay</laneletType>",
+        '<laneletType>mainCarriageWay</laneletType>\n    <trafficSignRef ref="100"/>',
+        1,
+    )
+    text = text.replace(
+        '<dynamicObstacle id="10">',
+        '<trafficSign id="100"><trafficSignElement><trafficSignID>274</trafficSignID>'
+        "<additionalValue>120</additionalValue></trafficSignElement></trafficSign>\n"
+        '<dynamicObstacle id="10">',
+        1,
+    )
+    res = fz.read_mutated(target, tmp_path, file, text.encode(), "xml_break", timeout_s=10)
+    assert res.outcome == "data_format_error", f"{res.error_type}: {res.message}"
+    assert "lanelets ['1', '2'] are each other's adjacentRight neighbours in a circle" in res.message
 
 
 # ------------------------------------------------------------------------------- the guard
@@ -480,6 +510,20 @@ def test_fuzz_benchmark_writes_counts_and_finds_nothing_else(tmp_path: Path) -> 
     assert set(saved["readers"]["sumo_fcd"]["by_kind"]) == set(fz.XML_KINDS)
     assert "| ngsim |" in (tmp_path / "fuzz_readers.md").read_text()
     assert not os.path.exists(tmp_path / "fuzz_readers_examples")
+
+
+def test_a_hanging_read_is_stopped_and_counted(tmp_path: Path) -> None:
+    import time
+
+    def hang(folder: Path, name: str) -> pd.DataFrame:
+        time.sleep(30)
+        raise AssertionError("not stopped")
+
+    target = fz.Target("slow", {"f.csv": b"a\n1\n"}, hang, xml=False)
+    t0 = time.perf_counter()
+    res = fz.read_mutated(target, tmp_path, "f.csv", b"a\n1\n", "none", timeout_s=0.2)
+    assert time.perf_counter() - t0 < 5
+    assert (res.outcome, res.error_type) == ("other", "ReadTimeout")
 
 
 def test_pristine_fixtures_read_to_validated_tables(targets: dict[str, fz.Target], tmp_path: Path) -> None:
