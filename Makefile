@@ -37,7 +37,7 @@ test-all: $(STAMP)
 	$(PY) -m pytest -m ""
 
 # long fuzzing runs (minutes); the readers: 10 000 mutated input files each; the planners: 100 000
-# random scenes each (about an hour)
+# random scenes each (about 20 minutes)
 fuzz: $(STAMP)
 	$(PY) -m benchmarks.fuzz_readers --n 10000
 	$(PY) -m benchmarks.fuzz_planner --n 100000

@@ -700,9 +700,10 @@ def _report(result: dict[str, Any]) -> list[str]:
         r = e["replay"]
         if r is not None:
             lines.append(
-                f"Steps over the deadline by CPU time: {r['steps_over_by_cpu_time']}; replayed alone "
-                f"{REPLAYS_CPU} times ({r['cpu_replayed_cases']} cases): {r['cpu_still_over']} stay over "
-                f"(largest least CPU time {r['cpu_least_max_ms']} ms). By wall time only: "
+                f"Steps over the deadline by CPU time: {r['steps_over_by_cpu_time']}; their cases replayed "
+                f"alone {REPLAYS_CPU} times (the first {r['cpu_replayed_cases']}, at most {N_REPLAY_CPU}; "
+                f"a step of a case not replayed counts as over): {r['cpu_still_over']} stay over (largest "
+                f"least CPU time of a replayed step {r['cpu_least_max_ms']} ms). By wall time only: "
                 f"{r['steps_over_by_wall_time']} in {r['wall_cases']} cases; the first "
                 f"{r['wall_replayed_cases']} cases replayed {REPLAYS} times: {r['wall_still_over']} stay "
                 "over (information)."

@@ -63,6 +63,7 @@ from mpcmerge.planning.situation import (
 from mpcmerge.prediction.base import Prediction
 
 __all__ = [
+    "ACCEL_TOLERANCE_MPS2",
     "ENCROACHMENT_M",
     "EXTENSION_MARGIN_RATE_MPS",
     "FORECAST_MAX_LEAD_S",
