@@ -44,6 +44,7 @@ nav:
       - Planning: planning.md
       - Co-simulation: cosim.md
       - Sweep: sweep.md
+  - Reliability: reliability.md
   - Benchmarks: benchmarks.md
   - Reproduction: reproduction.md
   - API reference:
