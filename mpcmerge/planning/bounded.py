@@ -16,6 +16,7 @@ headway (and TTC) rows its general inequalities. Set up once; each step updates 
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -125,14 +126,14 @@ class PIQPProblem:
         h_u = upper[self.g_rows]
         h_u = np.where(h_u >= BIG * 0.999, FREE_ROW_BOUND, h_u)
         self.solver.update(c=q, b=lower[self.eq_rows], h_u=h_u, x_l=x_l, x_u=x_u)
+        t_start = time.perf_counter()
         status = self.solver.solve()
+        elapsed = time.perf_counter() - t_start
         res = self.solver.result
         iters = int(res.info.iter)
-        if iters > 0:  # the time of one iteration, for the caller's deadline (a running mean)
-            self.iter_s = 0.8 * self.iter_s + 0.2 * float(res.info.run_time) / iters
-            # floored: PIQP reports run_time 0 unless it times itself (settings.compute_timings),
-            # and the mean underflowed after ~3200 solves: time left / iter_s overflowed
-            self.iter_s = max(self.iter_s, MIN_ITER_S)
+        if iters > 0:  # the wall time of one iteration, for the caller's deadline (a running mean)
+            # timed here: PIQP's own info.run_time is 0 unless it times itself (compute_timings)
+            self.iter_s = max(0.8 * self.iter_s + 0.2 * elapsed / iters, MIN_ITER_S)
         if status == self._piqp.PIQP_SOLVED:
             return np.array(res.x), "solved", iters
         if status == self._piqp.PIQP_MAX_ITER_REACHED:

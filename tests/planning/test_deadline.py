@@ -66,6 +66,31 @@ def test_an_osqp_solve_stopped_at_its_budget_is_replaced_by_the_bounded_solvers(
     assert res.solver == "piqp" and res.status is PlanStatus.OK
 
 
+def test_the_bounded_solvers_iteration_time_is_measured_and_caps_it_by_the_time_left():
+    """The deadline's cap on the bounded solver is time left / the running mean of its measured
+    iteration time. (PIQP's own info.run_time is 0 unless it times itself: the mean once decayed
+    from its start value 1e-4 by a fifth per solve and the cap never bound.)"""
+    import time
+
+    from mpcmerge.planning.mpc import solve_in_time
+
+    planner = MPCPlanner()
+    bounded = planner._bounded
+    assert bounded is not None
+    states = cold_start_states(40, seed=5)
+    for obs, pred in states:
+        data = planner.qp_data(obs, pred)
+        bounded.solve(data.q, data.lower, data.upper)
+    assert 1e-6 < bounded.iter_s < 1e-2  # decayed without a measurement it would be 1.3e-8
+    data = planner.qp_data(*states[0])
+    # time left for 10 iterations: the bounded solver is given about 10, not its 60
+    until = time.perf_counter() + 10.5 * bounded.iter_s
+    _, _, iters, _, _ = solve_in_time(
+        planner._qp, bounded, data.q, data.lower, data.upper, until=until, cold=True, share=0.5
+    )
+    assert iters <= 11
+
+
 def test_a_step_out_of_time_falls_back_at_once():
     planner = MPCPlanner(MPCConfig(deadline_ms=1e-3))  # no time for any solve
     with pytest.warns(SolverFallbackWarning, match="comfort braking fallback"):
