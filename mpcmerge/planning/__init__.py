@@ -1,6 +1,7 @@
 """The planning stage: the rule planner, the OSQP MPC and the contingency MPC, on one decision logic."""
 
 from mpcmerge.planning.base import (
+    ClampedInputWarning,
     DrivingState,
     Observation,
     Planner,
@@ -18,6 +19,7 @@ from mpcmerge.planning.qp import QPWeights
 from mpcmerge.planning.rule import RuleBasedPlanner
 
 __all__ = [
+    "ClampedInputWarning",
     "ContingencyConfig",
     "ContingencyMPCPlanner",
     "DrivingState",
