@@ -20,6 +20,7 @@ which no seed fixes:
   checkpoint (every tensor of the state dict, the normaliser, the margins, the losses of every
   epoch) is byte-identical. ``index.json``: ``wall_s`` (per stage), ``models.*.train_wall_s`` and
   ``models.*.fit_cpu_s``; ``manifest.json``: the SHA-256 of the files that hold those times;
+  ``metrics.json`` of ``predict evaluate``: ``wall_s``;
 * closed-loop rows (``episodes.parquet``, sweep rows): ``solve_ms_median`` and ``solve_ms_p99``,
   the measured solve times (the planners decide by iteration budgets, not by the clock:
   ``make_planner`` turns the wall-clock guard off); the summaries' ``runs[].solve_ms`` of them;
@@ -78,6 +79,8 @@ SOLVE_TIMES = ("solve_ms_median", "solve_ms_p99", "solve_ms")
 """Closed-loop rows and their summaries: measured solve times."""
 COSIM_TIMES = ("wall_s", "step_ms")
 """Co-simulation ``metrics.json``: wall times and measured step times."""
+EVALUATION_TIMES = ("wall_s",)
+"""``metrics.json`` of ``predict evaluate``: its wall time."""
 
 TRAIN_CONFIG = {
     "split": [0.4, 0.2, 0.2, 0.2],
@@ -603,7 +606,7 @@ def test_pipeline_on_sumo_data_is_identical(tmp_path):
         special={"*.pt": _same_checkpoint, "manifest.json": _same_manifest(timed)},
         roots=roots,
     )
-    _same_folder(a["peval"], b["peval"], json_masks={"metrics.json": ()}, roots=roots)
+    _same_folder(a["peval"], b["peval"], json_masks={"metrics.json": EVALUATION_TIMES}, roots=roots)
     for name in ("plan1", "plan2", "planrec"):
         _same_plan_folder(a[name], b[name], roots=roots)
     _same_plan_folder(a["plan1"], a["plan2"], workers_differ=True)
