@@ -82,7 +82,7 @@ class PIQPProblem:
         self.n_con = a_mat.shape[0]
         self.max_iter = int(max_iter)
         self.iter_s = 1e-4
-        """Running mean of the wall time of one iteration [s] (1e-4 until the first solve)."""
+        """Running mean of the CPU time of one iteration [s] (1e-4 until the first solve)."""
         self.solver = piqp.SparseSolver()
         st = self.solver.settings
         st.verbose = False
@@ -126,14 +126,18 @@ class PIQPProblem:
         h_u = upper[self.g_rows]
         h_u = np.where(h_u >= BIG * 0.999, FREE_ROW_BOUND, h_u)
         self.solver.update(c=q, b=lower[self.eq_rows], h_u=h_u, x_l=x_l, x_u=x_u)
-        t_start = time.perf_counter()
+        t_start = time.thread_time()
         status = self.solver.solve()
-        elapsed = time.perf_counter() - t_start
+        used = time.thread_time() - t_start
         res = self.solver.result
         iters = int(res.info.iter)
-        if iters > 0:  # the wall time of one iteration, for the caller's deadline (a running mean)
-            # timed here: PIQP's own info.run_time is 0 unless it times itself (compute_timings)
-            self.iter_s = max(0.8 * self.iter_s + 0.2 * elapsed / iters, MIN_ITER_S)
+        if iters > 0:  # the time of one iteration, for the caller's deadline (a running mean)
+            # timed here (PIQP's own info.run_time is 0 unless it times itself), in this thread's
+            # CPU time: with the wall time a solve that waited for a core made one iteration look
+            # 10 ms long, the time left never held MIN_BOUNDED_ITER again, and the solver, no
+            # longer called, never updated the mean; each sample is also held to 4x the mean
+            sample = min(used / iters, 4.0 * self.iter_s)
+            self.iter_s = max(0.8 * self.iter_s + 0.2 * sample, MIN_ITER_S)
         if status == self._piqp.PIQP_SOLVED:
             return np.array(res.x), "solved", iters
         if status == self._piqp.PIQP_MAX_ITER_REACHED:

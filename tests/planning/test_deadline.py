@@ -91,6 +91,40 @@ def test_the_bounded_solvers_iteration_time_is_measured_and_caps_it_by_the_time_
     assert iters <= 11
 
 
+def test_a_bounded_solve_that_waited_for_a_core_does_not_lock_the_solver_out():
+    """A solve descheduled for 50 ms (a loaded machine) must not make the mean iteration time so
+    long that the time left of later steps never holds MIN_BOUNDED_ITER iterations again (with the
+    wall time it did: 70 625 of 100 000 fuzzed contingency-MPC steps then fell back)."""
+    import time
+
+    from mpcmerge.planning.mpc import solve_in_time
+
+    planner = MPCPlanner()
+    bounded = planner._bounded
+    assert bounded is not None
+    states = cold_start_states(20, seed=5)
+    data = planner.qp_data(*states[0])
+    real = bounded.solver
+
+    class Stalled:
+        def __getattr__(self, name):
+            return getattr(real, name)
+
+        def solve(self):
+            time.sleep(0.05)
+            return real.solve()
+
+    bounded.solver = Stalled()
+    bounded.solve(data.q, data.lower, data.upper)
+    bounded.solver = real
+    assert bounded.iter_s < 1e-3
+    until = time.perf_counter() + 5e-3
+    _, _, iters, _, _ = solve_in_time(
+        planner._qp, bounded, data.q, data.lower, data.upper, until=until, cold=True, share=0.5
+    )
+    assert iters > 0  # the bounded solver still runs
+
+
 def test_a_step_out_of_time_falls_back_at_once():
     planner = MPCPlanner(MPCConfig(deadline_ms=1e-3))  # no time for any solve
     with pytest.warns(SolverFallbackWarning, match="comfort braking fallback"):
