@@ -27,7 +27,7 @@ which no seed fixes:
 * co-simulation ``metrics.json``: ``wall_s``, ``runs[].wall_s`` and ``runs[].step_ms`` (the
   planner's measured step times);
 * sweep ``rows.jsonl``: the order of its lines, which is the order the cells finished in (the
-  file is an append-only log that a crash leaves resumable), so its lines are compared as a set,
+  file is an append-only log that a crash leaves resumable), so its lines are compared sorted,
   and each line's ``_crc32``, a checksum of the line with its solve times.
 
 Besides those, ``metrics.json`` of ``plan evaluate`` records the ``--workers`` option it was run
@@ -36,8 +36,9 @@ paths of the run's own folder (``config.data``, ``config.model``, ...) are repla
 two folders are compared.
 
 The fast tests use tiny inputs; ``test_pipeline_on_sumo_data_is_identical`` (slow) runs the whole
-chain on a simulated data folder twice, each run a fresh interpreter per command, and the Ray
-backend's sweeps are in ``test_sweep_on_ray_and_the_process_pool_is_identical`` (slow).
+chain on a simulated data folder twice, a fresh interpreter per command (hash seed 1 in the first
+chain, 2 in the second), and the Ray backend's sweeps are in
+``test_sweep_on_ray_and_the_process_pool_is_identical`` (slow).
 """
 
 from __future__ import annotations
@@ -107,9 +108,9 @@ def _other_hash_seed() -> str:
     return str(mine + 1 if mine >= 0 else 1)
 
 
-def _cli(argv: Iterable[str], timeout_s: float = 900.0) -> None:
+def _cli(argv: Iterable[str], timeout_s: float = 900.0, hash_seed: str | None = None) -> None:
     """``python -m mpcmerge ARGV`` in a fresh interpreter with another hash seed; it must succeed."""
-    env = {**os.environ, "PYTHONHASHSEED": _other_hash_seed()}
+    env = {**os.environ, "PYTHONHASHSEED": hash_seed or _other_hash_seed()}
     proc = subprocess.run(
         [sys.executable, "-m", "mpcmerge", *map(str, argv)],
         cwd=REPO,
@@ -551,7 +552,7 @@ def test_cosim_command_is_identical_on_one_process_and_on_the_pool(tmp_path):
     assert {"encounters.parquet", "series.parquet", "metrics.json"} <= set(files)
 
 
-def _pipeline(root: Path, train_config: Path) -> dict[str, Path]:
+def _pipeline(root: Path, train_config: Path, hash_seed: str) -> dict[str, Path]:
     """The chain of commands on a simulated data folder, each in a fresh interpreter."""
     data, style, models = root / "data", root / "style", root / "models"
     classifier = style / "classifier_clusters.json"
@@ -585,7 +586,7 @@ def _pipeline(root: Path, train_config: Path) -> dict[str, Path]:
     ]  # fmt: skip
     for name, argv in steps:
         if name != "sweep_ray" or HAVE_RAY:
-            _cli(argv, timeout_s=1800)
+            _cli(argv, timeout_s=1800, hash_seed=hash_seed)
     return {name: root / name for name, _ in steps if (root / name).exists()}
 
 
@@ -593,7 +594,7 @@ def _pipeline(root: Path, train_config: Path) -> dict[str, Path]:
 def test_pipeline_on_sumo_data_is_identical(tmp_path):
     cfg = tmp_path / "train.json"
     cfg.write_text(json.dumps({**TRAIN_CONFIG, "decoding_modes": ["direct"]}))  # and the previous model
-    a, b = _pipeline(tmp_path / "run_a", cfg), _pipeline(tmp_path / "run_b", cfg)
+    a, b = _pipeline(tmp_path / "run_a", cfg, "1"), _pipeline(tmp_path / "run_b", cfg, "2")
     assert a.keys() == b.keys()
     roots = (tmp_path / "run_a", tmp_path / "run_b")
     timed = ["transformer.pt", "transformer_direct.pt", "index.json"]
