@@ -454,11 +454,19 @@ def test_a_bad_line_in_the_rows_is_named(reference, tmp_path, kind):
     assert len(read_rows(path)) == len(lines)
 
 
+def test_a_row_without_its_check_field_is_refused(reference, tmp_path):
+    # a flipped bit in the name "_crc32" once made a line pass as one without a check
+    data = (reference.out_dir / ROWS_FILE).read_bytes()
+    (tmp_path / ROWS_FILE).write_bytes(data.replace(b'"_crc32":', b'"_crc22":', 1))
+    _, exc = _outcome(read_rows, tmp_path / ROWS_FILE)
+    assert isinstance(exc, DataFormatError) and "no '_crc32' check field" in str(exc)
+
+
 def test_flipped_bits_in_the_rows_never_change_a_value(reference, tmp_path):
     data = (reference.out_dir / ROWS_FILE).read_bytes()
     good = read_rows(reference.out_dir / ROWS_FILE)
     path, rnd, errors = tmp_path / ROWS_FILE, random.Random(7), 0
-    for _ in range(120):
+    for _ in range(400):
         flipped = bytearray(data)
         pos = rnd.randrange(len(flipped))
         flipped[pos] ^= 1 << rnd.randrange(8)
@@ -471,7 +479,7 @@ def test_flipped_bits_in_the_rows_never_change_a_value(reference, tmp_path):
         # only a flip of the last newline loads: the last row is then a torn line, run again
         assert pos == len(data) - 1 and list(got) == list(good)[:-1]
         assert all(json.dumps(got[k]) == json.dumps(good[k]) for k in got)
-    assert errors >= 115
+    assert errors >= 395
 
 
 def test_a_repeated_key_keeps_its_first_row_with_a_warning(reference, data_dir, tmp_path, caplog):

@@ -36,7 +36,9 @@ _FORMAT = "mpcmerge-sweep/1"
 
 
 _CHECK = "_crc32"
-"""Last field of every row line: CRC-32 of the line's JSON without it (older lines have none)."""
+"""Last field of every row line: CRC-32 of the line's JSON without it. Every line must have it: a
+line without it (a flipped bit in its name, or a line of an mpcmerge from before the check) is
+refused, since a missing check cannot tell an old line from a damaged one."""
 
 
 def _encode(record: Mapping[str, Any]) -> bytes:
@@ -58,7 +60,12 @@ def _decode(line: bytes) -> dict[str, Any]:
     if not isinstance(rec, dict) or not isinstance(rec.get("cell"), str):
         raise ValueError("not a row with a 'cell' key")
     crc = rec.pop(_CHECK, None)
-    if crc is not None and crc != zlib.crc32(json.dumps(rec, allow_nan=True, separators=(",", ":")).encode()):
+    if crc is None:
+        raise ValueError(
+            f"it has no {_CHECK!r} check field (damaged, or written by an mpcmerge from before the "
+            "check: remove rows.jsonl and its cells run again)"
+        )
+    if crc != zlib.crc32(json.dumps(rec, allow_nan=True, separators=(",", ":")).encode()):
         raise ValueError("its CRC-32 does not match: the line changed after it was written")
     return rec
 
