@@ -161,13 +161,18 @@ def test_interrupted_sweep_resumes_to_the_same_rows(data_dir, reference, tmp_pat
 
 
 def test_corrupt_rows_file_is_a_clear_error(tmp_path):
+    from mpcmerge.sweep.store import _encode
+
     path = tmp_path / ROWS_FILE
-    path.write_text('{"cell": "a", "x": 1}\nnot json\n{"cell": "b", "x": 2}\n')
+    path.write_bytes(_encode({"cell": "a", "x": 1}) + b"not json\n" + _encode({"cell": "b", "x": 2}))
     with pytest.raises(DataFormatError, match="line 2"):
         read_rows(path)
-    path.write_text('{"cell": "a", "x": Infinity}\n{"cell": "b"')
+    path.write_bytes(_encode({"cell": "a", "x": float("inf")}) + b'{"cell": "b"')
     rows = read_rows(path)
     assert list(rows) == ["a"] and rows["a"]["x"] == float("inf")
+    path.write_text('{"cell": "a", "x": 1}\n')  # a line without its CRC-32
+    with pytest.raises(DataFormatError, match=r"line 1 .*no '_crc32' check field"):
+        read_rows(path)
 
 
 def test_process_pool_gives_the_same_rows(data_dir, reference, tmp_path):
