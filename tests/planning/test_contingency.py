@@ -21,6 +21,10 @@ from mpcmerge.planning.registry import make_planner
 from mpcmerge.planning.scene import assess_scene, predictions_by_id
 from mpcmerge.prediction.base import Prediction
 
+UNCLOCKED = MPCConfig(wall_clock_guard=False)
+"""The default MPC deciding by its iteration budgets alone: these tests are about decisions, and a
+loaded machine must not make a step fall back (test_deadline.py tests the clock)."""
+
 L = 4.6
 
 
@@ -54,7 +58,7 @@ def two_mode_prediction(obs, p_merge_mode, *, enter_rate=1.0, horizon=10.0, dt=0
 
 def test_branch_structure_shares_the_first_input():
     planner = ContingencyMPCPlanner(
-        MPCConfig(horizon_steps=40), ContingencyConfig(n_branches=3, shared_steps=2)
+        MPCConfig(horizon_steps=40, wall_clock_guard=False), ContingencyConfig(n_branches=3, shared_steps=2)
     )
     lay, one = planner.branch_layout, planner.layout
     assert lay.n_var == 3 * one.n_var
@@ -90,7 +94,7 @@ def test_branch_weights_floor_normalise_and_round():
 
 
 def test_new_weights_change_only_the_values_of_p():
-    planner = ContingencyMPCPlanner(MPCConfig(horizon_steps=30))
+    planner = ContingencyMPCPlanner(MPCConfig(horizon_steps=30, wall_clock_guard=False))
     p_a = planner._p_values(np.array([0.7, 0.3]))
     p_b = planner._p_values(np.array([0.9, 0.1]))
     assert (p_a.indices == p_b.indices).all() and (p_a.indptr == p_b.indptr).all()
@@ -154,8 +158,8 @@ def test_a_likely_early_merge_makes_the_first_command_brake():
     """
     obs = ramp_obs()
     pred = two_mode_prediction(obs, 0.3)
-    mpc = MPCPlanner().plan(obs, pred)
-    planner = ContingencyMPCPlanner()
+    mpc = MPCPlanner(UNCLOCKED).plan(obs, pred)
+    planner = ContingencyMPCPlanner(UNCLOCKED)
     res = planner.plan(obs, pred)
     assert mpc.state is DrivingState.CRUISE and res.state is DrivingState.CRUISE  # the nominal's
     assert res.branches == 2 and res.branch_states == (DrivingState.AIA,)
@@ -221,7 +225,7 @@ def test_random_two_mode_scenes_give_finite_commands_in_limits(
 ):
     obs = ramp_obs(gap=gap, v_ego=v_ego, v_hdv=v_hdv, a_ego=a_ego)
     pred = two_mode_prediction(obs, p_mode, enter_rate=rate)
-    planner = ContingencyMPCPlanner(contingency=ContingencyConfig(braking=braking, n_branches=n_branches))
+    planner = ContingencyMPCPlanner(UNCLOCKED, ContingencyConfig(braking=braking, n_branches=n_branches))
     preds = predictions_by_id(obs, pred)
     nominal = planner.qp_data(obs, preds)
     assert np.all(nominal.lower <= nominal.upper)
@@ -246,7 +250,7 @@ def test_a_branch_is_a_way_out_never_a_reason_to_go_faster():
     references never exceed the nominal's."""
     obs = ramp_obs()
     pred = two_mode_prediction(obs, 0.3)
-    planner = ContingencyMPCPlanner()
+    planner = ContingencyMPCPlanner(UNCLOCKED)
     preds = predictions_by_id(obs, pred)
     nominal = planner.qp_data(obs, preds)
     (branch,) = contingency_branches(
@@ -267,7 +271,7 @@ def test_a_branch_is_a_way_out_never_a_reason_to_go_faster():
 def test_the_step_after_a_branched_one_warm_starts_from_its_nominal_branch():
     """Branched, then single, then branched steps: every step solves, and the single QP's warm
     start is the nominal branch of the branched solution shifted by one step."""
-    planner = ContingencyMPCPlanner()
+    planner = ContingencyMPCPlanner(UNCLOCKED)
     seen = []
     for step, p_mode in enumerate([0.3, 0.05, 0.3, 0.3]):
         obs = ramp_obs(t=0.1 * step, s_ego=1.4 * step)

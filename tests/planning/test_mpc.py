@@ -14,6 +14,10 @@ from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.qp import BIG, QPLayout, QPWeights, build_matrices, cost_vector
 from mpcmerge.prediction.base import Prediction
 
+UNCLOCKED = MPCConfig(wall_clock_guard=False)
+"""The default MPC deciding by its iteration budgets alone: these tests are about decisions, and a
+loaded machine must not make a step fall back (test_deadline.py tests the clock)."""
+
 OSQP_ONLY = {"bounded_solver": None, "deadline_ms": None, "emergency_shortcut": False}
 """OSQP's own solves and budgets (the default's deadline and bounded solver:
 tests/planning/test_deadline.py)."""
@@ -111,7 +115,7 @@ def test_unconstrained_mpc_equals_finite_horizon_lqr():
     ],
 )
 def test_modes_change_only_vectors(obs, pred, state):
-    planner = MPCPlanner()
+    planner = MPCPlanner(UNCLOCKED)
     p0, a0 = planner.P.copy(), planner.A.copy()
     prediction = None
     if pred:
@@ -127,7 +131,7 @@ def test_modes_change_only_vectors(obs, pred, state):
 
 
 def test_rta_is_maximum_braking_and_aia_bound_starts_at_the_merge():
-    planner = MPCPlanner()
+    planner = MPCPlanner(UNCLOCKED)
     lay = planner.layout
     rta = planner.qp_data(obs_with_hdv(gap=2.0), None)
     assert rta.lower[lay.rows_state.start + 2] == pytest.approx(-6.0)
@@ -164,12 +168,12 @@ def test_leaving_rta_stays_feasible_thanks_to_the_reachability_guard(v_ego, v_hd
     z_bad, _, _ = exact._solve(bad)
     assert z_bad is None or not exact._feasible(z_bad, bad)
     # and OSQP, warm or cold, returns a solution of the guarded problem, not the fallback
-    res = MPCPlanner().plan(obs, None)
+    res = MPCPlanner(UNCLOCKED).plan(obs, None)
     assert res.status in (PlanStatus.OK, PlanStatus.INACCURATE)
 
 
 def test_infeasible_data_fall_back_to_maximum_braking(monkeypatch):
-    planner = MPCPlanner()
+    planner = MPCPlanner(UNCLOCKED)
     obs = obs_with_hdv(gap=15.0, v_ego=15.0, a_ego=-1.0, v_hdv=8.0)
 
     def broken(*args, **kw):
@@ -185,7 +189,7 @@ def test_infeasible_data_fall_back_to_maximum_braking(monkeypatch):
     assert res.accel_mps2 == pytest.approx(max(-6.0, -1.0 - 15.0 * 0.1))
     assert planner.n_fallbacks == 1
     # where braking at the comfort limits keeps the headway, that is the fallback
-    gentle = MPCPlanner()
+    gentle = MPCPlanner(UNCLOCKED)
     monkeypatch.setattr(gentle._qp, "solve", broken)
     monkeypatch.setattr(gentle._bounded, "solve", broken)
     with pytest.warns(RuntimeWarning, match="comfort braking fallback"):
@@ -235,7 +239,7 @@ def test_comfort_braking_escalates_when_it_cannot_keep_the_headway():
     # plan violates the headway and the step is escalated to maximum braking
     pred = straight_prediction(0.0, 38.0 + 4.6, 0.5, -1.0, 0.5)
     obs = obs_with_hdv(gap=38.0, v_ego=15.0, v_hdv=0.5, in_lane=False)
-    planner = MPCPlanner()
+    planner = MPCPlanner(UNCLOCKED)
     res = planner.plan(obs, pred)
     assert res.state is DrivingState.AIA and res.status is PlanStatus.OK
     assert res.braking_escalated and res.accel_mps2 < -0.5
@@ -243,7 +247,7 @@ def test_comfort_braking_escalates_when_it_cannot_keep_the_headway():
     assert hard.lower[planner.layout.rows_state.start + 2] == pytest.approx(-6.0)
     # far enough for comfort braking: no escalation
     far = straight_prediction(0.0, 70.0 + 4.6, 10.0, -1.5, 0.5)
-    relaxed = MPCPlanner().plan(obs_with_hdv(gap=70.0, v_ego=15.0, v_hdv=10.0, in_lane=False), far)
+    relaxed = MPCPlanner(UNCLOCKED).plan(obs_with_hdv(gap=70.0, v_ego=15.0, v_hdv=10.0, in_lane=False), far)
     assert not relaxed.braking_escalated
     # the decision is made before the solve: one solve, at the maximum-braking bounds
     assert planner.qp_data(obs, pred).emergency_braking

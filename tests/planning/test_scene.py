@@ -29,6 +29,10 @@ from tests.planning.golden.make_qp_digest import OUT as QP_DIGEST
 from tests.planning.golden.make_qp_digest import digest, qp_vectors, step_inputs
 from tests.planning.golden.make_qp_digest import sequences as qp_sequences
 
+UNCLOCKED = MPCConfig(wall_clock_guard=False)
+"""The default MPC deciding by its iteration budgets alone: these tests are about decisions, and a
+loaded machine must not make a step fall back (test_deadline.py tests the clock)."""
+
 L = 4.6
 HALF = L  # half of the two lengths (both 4.6 m)
 P = StrategyParams()
@@ -160,7 +164,7 @@ def test_a_braking_leader_is_taken_to_brake_until_it_stops():
     """MPCConfig.braking_leaders: the headway bound follows the leader's braking path, not CV."""
     braking = SurroundingVehicle(1, VehicleState(30.0, 12.0, -2.0), d_m=1.75, length_m=L, in_ego_lane=True)
     steady = car(1, 30.0, 12.0)
-    planner = MPCPlanner()
+    planner = MPCPlanner(UNCLOCKED)
     t = planner._t_rel
     t_stop = np.minimum(t, 6.0)
     s_brake = 30.0 + 12.0 * t_stop - t_stop**2
@@ -201,7 +205,7 @@ def test_a_margin_never_puts_the_bound_behind_where_the_vehicle_is_or_was_bound_
     pred = line(0.0, 40.0, 2.0, 1.75, 0.0)
     grow = {1: replace(pred, s_margin_m=6.0 * (pred.t_s - pred.t_s[0]))}  # 6 m/s of margin, 2 m/s of motion
     obs = scene_obs(slow, v_ego=5.0)
-    planner = MPCPlanner()
+    planner = MPCPlanner(UNCLOCKED)
     raw = MPCPlanner(MPCConfig(monotone_margins=False))
     lay = planner.layout
     bound = planner.qp_data(obs, grow).upper[lay.rows_headway]
@@ -226,7 +230,7 @@ def test_a_margin_never_puts_the_bound_behind_where_the_vehicle_is_or_was_bound_
 def test_two_leaders_the_lower_bound_binds_at_each_step():
     # B is nearer and faster, A farther and slower: B binds for t < 2.5 s, A after
     a, b = car(1, 30.0, 10.0), car(2, 20.0, 14.0)
-    planner = MPCPlanner()
+    planner = MPCPlanner(UNCLOCKED)
     obs = scene_obs(a, b)
     data = planner.qp_data(obs, None)
     lay = planner.layout
@@ -254,7 +258,7 @@ def test_a_merger_behind_a_slower_leader():
     merger = car(2, 15.0, 12.0, d=-1.75, in_lane=False)
     obs = scene_obs(leader, merger, v_ego=13.72)
     pred = {2: line(0.0, 15.0, 12.0, -1.75, 0.6)}
-    planner = MPCPlanner()
+    planner = MPCPlanner(UNCLOCKED)
     data = planner.qp_data(obs, pred)
     scene = data.scene
     assert scene.roles == {1: Role.LEADER, 2: Role.MERGER}
@@ -321,7 +325,7 @@ def test_a_vehicle_on_the_left_lane_line_is_a_leader_by_its_body():
     scene = assess_scene(obs, {}, P, {})
     assert scene.roles == {1: Role.LEADER, 2: Role.OTHER, 3: Role.OTHER, 4: Role.OTHER}
     assert scene.state is DrivingState.RTA and scene.critical_id == 1  # gap 7.4 m at 14 m/s
-    res = MPCPlanner().plan(obs, None)
+    res = MPCPlanner(UNCLOCKED).plan(obs, None)
     assert res.state is DrivingState.RTA and res.critical_vehicle_id == 1
     assert RuleBasedPlanner().plan(obs, None).critical_vehicle_id == 1
     # without a left boundary (the two-body replay) nothing changes
@@ -334,13 +338,13 @@ def test_a_vehicle_on_the_left_lane_line_is_a_leader_by_its_body():
 def test_scene_state_is_the_most_severe():
     far = car(1, 60.0, 14.0)  # FOLLOW (D_S < gap <= D_C)
     near = car(2, 8.0, 10.0)  # RTA (gap 3.4 m)
-    res = MPCPlanner().plan(scene_obs(far, near), None)
+    res = MPCPlanner(UNCLOCKED).plan(scene_obs(far, near), None)
     assert res.state is DrivingState.RTA and res.critical_vehicle_id == 2
     assert res.vehicle_states == {1: DrivingState.FOLLOW, 2: DrivingState.RTA}
     rule = RuleBasedPlanner()
     r = rule.plan(scene_obs(far, near), None)
     assert r.state is DrivingState.RTA and r.critical_vehicle_id == 2
-    assert MPCPlanner().plan(scene_obs(), None).critical_vehicle_id is None
+    assert MPCPlanner(UNCLOCKED).plan(scene_obs(), None).critical_vehicle_id is None
 
 
 def test_rule_planner_takes_the_most_restrictive_reference():
@@ -361,25 +365,25 @@ def test_close_follower_keeps_comfort_braking_when_it_suffices():
     leader = car(1, 8.0 + L, 13.0)
     follower = car(2, -(4.0 + L), 15.0)  # 4 m behind, closing at 1 m/s: rear TTC 4 s, inside D_S(15)
     obs = scene_obs(leader, follower)
-    guarded = MPCPlanner().plan(obs, None)
+    guarded = MPCPlanner(UNCLOCKED).plan(obs, None)
     comfort_step = -P.jerk_max_mps3 * 0.1  # the most the comfort jerk allows in one step from a = 0
     assert guarded.state is DrivingState.RTA and guarded.rear_limited
     assert guarded.accel_mps2 >= comfort_step - 1e-6
     free = MPCPlanner(MPCConfig(rear_guard=False)).plan(obs, None)
     assert not free.rear_limited
     assert free.accel_mps2 < comfort_step - 0.1  # RTA's braking jerk
-    alone = MPCPlanner().plan(scene_obs(leader), None)
+    alone = MPCPlanner(UNCLOCKED).plan(scene_obs(leader), None)
     assert not alone.rear_limited  # no follower: RTA's maximum-braking bounds
     data = MPCPlanner(MPCConfig(rear_guard=False)).qp_data(obs, None)
-    lay = MPCPlanner().layout
+    lay = MPCPlanner(UNCLOCKED).layout
     assert data.lower[lay.rows_jerk][0] == -P.jerk_emergency_mps3
-    assert MPCPlanner().qp_data(obs, None).lower[lay.rows_jerk][0] == -P.jerk_max_mps3
+    assert MPCPlanner(UNCLOCKED).qp_data(obs, None).lower[lay.rows_jerk][0] == -P.jerk_max_mps3
 
 
 def test_close_follower_does_not_stop_braking_that_avoids_a_collision():
     leader = car(1, 3.0 + L, 6.0)  # 3 m ahead, closing at 8 m/s: comfort braking cannot avoid it
     follower = car(2, -(3.0 + L), 14.0)
-    res = MPCPlanner().plan(scene_obs(leader, follower), None)
+    res = MPCPlanner(UNCLOCKED).plan(scene_obs(leader, follower), None)
     assert res.state is DrivingState.RTA and not res.rear_limited
     assert res.accel_mps2 < -P.jerk_max_mps3 * 0.1 - 0.1  # harder than comfort braking can start
 
@@ -391,7 +395,7 @@ def test_bad_scene_input_is_a_config_error_naming_the_vehicle():
     with pytest.raises(ConfigError, match="vehicle id 3 appears 2 times"):
         scene_obs(car(3, 10.0, 14.0), car(3, 20.0, 14.0))
     obs = scene_obs(car(1, 20.0, 14.0))
-    planner = MPCPlanner()
+    planner = MPCPlanner(UNCLOCKED)
     with pytest.raises(ConfigError, match=r"vehicle 9, which is not in Observation\.others"):
         planner.plan(obs, {9: line(0.0, 20.0, 14.0, 1.75, 0.0)})
     stale = line(-1.0, 20.0, 14.0, 1.75, 0.0)  # made a second ago: first step at -0.9 s
@@ -411,7 +415,7 @@ def test_bad_scene_input_is_a_config_error_naming_the_vehicle():
 
 
 def test_a_single_forecast_without_vehicles_is_ignored():
-    res = MPCPlanner().plan(scene_obs(), line(0.0, 20.0, 14.0, 1.75, 0.0))
+    res = MPCPlanner(UNCLOCKED).plan(scene_obs(), line(0.0, 20.0, 14.0, 1.75, 0.0))
     assert res.state is DrivingState.CRUISE
 
 
@@ -430,7 +434,7 @@ def test_short_forecast_is_extended_at_constant_speed_with_a_growing_margin():
     _, _, m2 = future_on(fast, t)
     assert m2[-1] == pytest.approx(6.0 + 2.0 * 7.0, rel=1e-9)  # (6.0 - 0.2) / (3.0 - 0.1) = 2 m/s
     # in the QP: the leader's bound keeps moving past the forecast's end
-    planner = MPCPlanner()
+    planner = MPCPlanner(UNCLOCKED)
     data = planner.qp_data(scene_obs(car(1, 20.0, 12.0)), {1: pred})
     ub = data.upper[planner.layout.rows_headway]
     expect = 20.0 + 12.0 * t - HALF - 1.5 - m
@@ -484,7 +488,7 @@ def test_random_scenes_always_give_a_feasible_command(vehicles, v_ego, a_ego, t0
         ego_length_m=L,
         lane_left_boundary_d_m=3.5,
     )
-    mpc = MPCPlanner()
+    mpc = MPCPlanner(UNCLOCKED)
     data = mpc.qp_data(obs, preds)  # raises ConfigError if any l > u
     assert np.all(data.lower <= data.upper)
     with warnings.catch_warnings():
@@ -525,7 +529,7 @@ def test_a_likely_merge_counts_before_the_mean_trajectory_enters():
 
 def test_a_slow_merger_gets_the_yield_gap_and_a_fast_one_the_plain_bound():
     """MPCConfig.yield_gap_m: toward a slow merger the ADS keeps D_s0 + buffer + ∂ v̂ ≥ yield_gap_m."""
-    planner = MPCPlanner()
+    planner = MPCPlanner(UNCLOCKED)
     plain = MPCPlanner(MPCConfig(yield_gap_m=0.0))
     cfg = planner.config
     lay = planner.layout
@@ -573,17 +577,15 @@ def test_a_merger_the_ads_cannot_get_behind_goes_behind_it():
     obs = scene_obs(beside, v_ego=0.0)
     paper = MPCPlanner(MPCConfig(go_first=False)).plan(obs, fc)
     assert paper.state is DrivingState.AIA and paper.accel_mps2 <= 1e-6  # waits for room it cannot give
-    res = MPCPlanner().plan(obs, fc)
+    res = MPCPlanner(UNCLOCKED).plan(obs, fc)
     assert res.state is DrivingState.CRUISE and res.accel_mps2 > 0.1
     # the same driver ahead of the ADS's front, or an ADS fast enough to brake behind it: AIA as before
     ahead = car(2, 6.0, 0.0, d=-0.7, in_lane=False)
-    assert MPCPlanner().plan(scene_obs(ahead, v_ego=0.0), {2: line(0.0, 6.0, 0.0, -0.7, 0.2)}).state is (
-        DrivingState.AIA
-    )
+    res = MPCPlanner(UNCLOCKED).plan(scene_obs(ahead, v_ego=0.0), {2: line(0.0, 6.0, 0.0, -0.7, 0.2)})
+    assert res.state is DrivingState.AIA
     moving = car(2, 20.0, 8.0, d=-0.7, in_lane=False)
-    assert MPCPlanner().plan(scene_obs(moving, v_ego=12.0), {2: line(0.0, 20.0, 8.0, -0.7, 0.2)}).state is (
-        DrivingState.AIA
-    )
+    res = MPCPlanner(UNCLOCKED).plan(scene_obs(moving, v_ego=12.0), {2: line(0.0, 20.0, 8.0, -0.7, 0.2)})
+    assert res.state is DrivingState.AIA
 
 
 def test_can_yield_compares_braking_and_going_first():
@@ -623,7 +625,7 @@ def test_the_conflict_probability_weighs_where_the_ads_is_when_the_vehicle_may_e
     # in the planner: with the default (0.2) and a faster-rising probability the plan stops
     # behind the waiting driver; the p* rule cruises past it
     fast = replace(mean, p_merge=np.minimum(0.1 * mean.t_s, 1.0))
-    res = MPCPlanner().plan(obs, {7: fast})
+    res = MPCPlanner(UNCLOCKED).plan(obs, {7: fast})
     assert res.state is DrivingState.AIA and res.planned_s_m[-1] <= 70.0 - HALF - P.d_s0_m
     paper = MPCPlanner(MPCConfig(conflict_probability=None)).plan(obs, {7: fast})
     assert paper.state is DrivingState.CRUISE and paper.planned_s_m[-1] > 70.0
@@ -643,7 +645,7 @@ def test_yielding_never_speeds_the_ads_up():
     fc = replace(line(0.0, 100.0, 0.0, -1.75, 0.0), p_merge=None)
     fc = replace(fc, p_merge=np.minimum(0.1 * fc.t_s, 1.0))
     obs = scene_obs(standing, v_ego=14.0)
-    capped = MPCPlanner().plan(obs, {7: fc})
+    capped = MPCPlanner(UNCLOCKED).plan(obs, {7: fc})
     free = MPCPlanner(MPCConfig(aia_cruise_cap=False)).plan(obs, {7: fc})
     assert capped.state is DrivingState.AIA and free.state is DrivingState.AIA
     assert np.max(free.planned_v_mps) > P.v_cruise_mps + 1.0
