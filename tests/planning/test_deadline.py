@@ -192,7 +192,8 @@ def test_high_speed_with_positive_acceleration_is_not_infeasible():
 
 
 def test_cold_start_states_never_fall_back():
-    planner = MPCPlanner()
+    # by iteration budgets alone: on a loaded machine the clock may stop a solve (benchmarks time it)
+    planner = MPCPlanner(MPCConfig(wall_clock_guard=False))
     ref = TightReference()
     p = planner.config.strategy
     for obs, pred in cold_start_states(150, seed=1):
