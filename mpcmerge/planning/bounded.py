@@ -33,6 +33,16 @@ sparsity), so a row that is free at one step and active at the next needs a fini
 lies far beyond any reachable ``s + ∂ v`` of a 10 s horizon."""
 
 
+CALIBRATION_FACTOR = 2.0
+"""The first :attr:`PIQPProblem.iter_s` is this many times the CPU time of one iteration of a
+solve of the set-up problem itself (zero data, at most :data:`CALIBRATION_ITERS` iterations).
+An iteration on a step's data costs more than on zero data: on the fuzzed scenes
+(``benchmarks/fuzz_planner.py``) 84 µs against 61 µs for the MPC's QP and 175–255 µs against
+123 µs for the contingency MPC's two-branch QP (fewer iterations, more time each: PIQP's fixed
+start-up cost). A fixed first guess (once 1e-4 s) held the branched QP's first solve to too many
+iterations and the step ran 1–2 ms over its deadline."""
+CALIBRATION_ITERS = 10
+"""Iteration cap of the calibration solve."""
 MIN_ITER_S = 1e-9
 """Floor of :attr:`PIQPProblem.iter_s` [s]: the caller's iteration cap, time left / ``iter_s``,
 stays a finite integer."""
@@ -81,8 +91,6 @@ class PIQPProblem:
         self.n_var = a_mat.shape[1]
         self.n_con = a_mat.shape[0]
         self.max_iter = int(max_iter)
-        self.iter_s = 1e-4
-        """Running mean of the CPU time of one iteration [s] (1e-4 until the first solve)."""
         self.solver = piqp.SparseSolver()
         st = self.solver.settings
         st.verbose = False
@@ -106,6 +114,22 @@ class PIQPProblem:
             x_l,
             x_u,
         )
+        self.iter_s = self._calibrated_iter_s()
+        """Running mean of the CPU time of one iteration [s] (before the first solve a
+        calibration's, :data:`CALIBRATION_FACTOR`)."""
+
+    def _calibrated_iter_s(self) -> float:
+        """:data:`CALIBRATION_FACTOR` × one iteration's CPU time on the set-up (zero) data."""
+        st = self.solver.settings
+        st.max_iter = min(CALIBRATION_ITERS, self.max_iter)
+        try:
+            t_start = time.thread_time()
+            self.solver.solve()
+            used = time.thread_time() - t_start
+        finally:
+            st.max_iter = self.max_iter
+        iters = max(int(self.solver.result.info.iter), 1)
+        return max(CALIBRATION_FACTOR * used / iters, MIN_ITER_S)
 
     def solve(
         self, q: np.ndarray, lower: np.ndarray, upper: np.ndarray, max_iter: int | None = None

@@ -25,7 +25,15 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState, Observation, PlanResult, Predictions
 from mpcmerge.planning.bounded import PIQPProblem
 from mpcmerge.planning.branches import Branch, ContingencyConfig, branch_weights, contingency_branches
-from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, OSQPProblem, QPData, shift_solution, solve_in_time
+from mpcmerge.planning.mpc import (
+    DATA_MARGIN,
+    MPCConfig,
+    MPCPlanner,
+    OSQPProblem,
+    QPData,
+    shift_solution,
+    solve_in_time,
+)
 from mpcmerge.planning.qp import BIG, BranchLayout, branch_matrices, cost_vector
 from mpcmerge.planning.scene import predictions_by_id
 
@@ -268,6 +276,7 @@ class ContingencyMPCPlanner(MPCPlanner):
         solve_s = time.perf_counter() - t_solve
         solution = self._bqp.last_xy  # (x, y) of z, kept if a harder re-solve is not taken
         escalate = np.isfinite(cfg.escalate_slack_m)
+        hard_nominal: QPData | None = None  # the nominal's maximum-braking data, once built
         if escalate:
             # a branch that needs headway slack at comfort braking (or a failed solve): that branch
             # again with the maximum-braking bounds, as the single-forecast MPC escalates
@@ -284,11 +293,13 @@ class ContingencyMPCPlanner(MPCPlanner):
                     )
                 )
             ]
-            if redo and (until is None or time.perf_counter() < until):
+            # the harder data are built only if the time left holds their builds (DATA_MARGIN)
+            builds = DATA_MARGIN * self._data_s * len(redo)
+            if redo and (until is None or time.perf_counter() + builds < until):
                 hard = list(datas)
                 for b in redo:
                     if b == 0:
-                        hard[0] = self.qp_data(obs, preds, emergency=True)
+                        hard[0] = hard_nominal = self.qp_data(obs, preds, emergency=True)
                     else:
                         capped = self._contingency_data(obs, hard[0], branches[b - 1], b, emergency=True)
                         hard[b] = capped if capped is not None else hard[0]
@@ -309,7 +320,7 @@ class ContingencyMPCPlanner(MPCPlanner):
             for b in range(1, len(branches) + 1):
                 scene_b = datas[b].scene
                 self._branch_states[b - 1] = scene_b.vehicle_states if scene_b is not None else {}
-            result = self._plan_with(obs, preds, nominal, t0)
+            result = self._plan_with(obs, preds, nominal, t0, hard=hard_nominal)
             return _with_branches(result, len(branches) + 1, 0, ())
         self.n_branched_steps += 1
         assert solution is not None

@@ -405,10 +405,17 @@ def shift_solution(
 MIN_BOUNDED_ITER = 8
 """Fewer bounded-solver iterations than this in the time left: no bounded solve (the MPC's QPs
 need 9–20; an emergency's more)."""
-DEADLINE_RESERVE = 0.05
-"""Share of :attr:`MPCConfig.deadline_ms` kept for the step's end (the result, a fallback's check)."""
+DEADLINE_RESERVE = 0.1
+"""Share of :attr:`MPCConfig.deadline_ms` kept for the step's end (the result, a fallback's check).
+A solve given the time left ends up to 0.2 ms after it (OSQP's ``time_limit`` is checked between
+iterations, after its vector update and any refactorisation) and the step's end takes 0.3 ms with
+the previous-plan check: with 5 % (0.5 ms of 10) fuzzed contingency-MPC steps ended at 9.95 ms."""
 BUDGET_STATUS = {"budget": "maximum iterations reached", "time": "time limit reached"}
 """Status of a solve stopped at its budget whose iterate fails the check."""
+DATA_MARGIN = 1.5
+"""An escalation builds its maximum-braking data only if the time left before the solve's end
+holds this many times the step's last :meth:`MPCPlanner.qp_data` build (otherwise the step goes
+to its fallback at once: a build finished after the deadline would leave no time to solve it)."""
 NO_TIME_LIMIT_S = 1.0e10
 """OSQP's ``time_limit`` when the planner sets none [s]."""
 
@@ -704,6 +711,7 @@ class MPCPlanner:
         self._warned = False
         self._clamp_warned = False
         self.n_fallbacks = 0
+        self._data_s = 0.0  # the last qp_data build's time [s] (DATA_MARGIN)
         # after a step, the step's OSQP solution, origin and time (x, y, origin, time)
         self._last_step: tuple[np.ndarray, np.ndarray, float, float] | None = None
 
@@ -743,6 +751,7 @@ class MPCPlanner:
             speed out of range (the class notes, "Inputs"), or if the data would have a lower bound
             above an upper bound (a bug guard: OSQP would silently keep its old bounds).
         """
+        t_start = time.perf_counter()
         cfg = self.config
         p = cfg.strategy
         lay = self.layout
@@ -889,6 +898,7 @@ class MPCPlanner:
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise ConfigError(f"QP data: row {i} has lower bound {lower[i]} > upper bound {upper[i]}")
+        self._data_s = time.perf_counter() - t_start  # what an escalation's build will take
         return QPData(
             q=q,
             lower=lower,
@@ -1162,9 +1172,19 @@ class MPCPlanner:
         return obs, clamped
 
     def _plan_with(
-        self, observation: Observation, prediction: Predictions, data: QPData, t0: float
+        self,
+        observation: Observation,
+        prediction: Predictions,
+        data: QPData,
+        t0: float,
+        hard: QPData | None = None,
     ) -> PlanResult:
-        """:meth:`plan` from the step's data (``t0``: when the step began, for ``step_time_s``)."""
+        """:meth:`plan` from the step's data (``t0``: when the step began, for ``step_time_s``).
+
+        ``hard``: the step's maximum-braking data if already built (the contingency MPC's
+        escalation); otherwise an escalation builds it, if the time left holds the build
+        (:data:`DATA_MARGIN`).
+        """
         cfg = self.config
         until = (
             None
@@ -1190,10 +1210,11 @@ class MPCPlanner:
         ):
             # the same decision (qp_data reads the previous states, not this step's), harder
             # braking; a plan kept at comfort for a close follower is expected to use slack
-            hard = self.qp_data(observation, prediction, emergency=True)
-            if hard.no_safe_plan and cfg.emergency_shortcut:
+            if hard is None and (until is None or time.perf_counter() + DATA_MARGIN * self._data_s < until):
+                hard = self.qp_data(observation, prediction, emergency=True)
+            if hard is not None and hard.no_safe_plan and cfg.emergency_shortcut:
                 return self._emergency(observation, hard, t0)
-            if until is None or time.perf_counter() < until:
+            if hard is not None and (until is None or time.perf_counter() < until):
                 t_hard = time.perf_counter()
                 z2, status2, more, feasible2 = self._solve_checked(
                     hard, until, (cold and not feasible) or hard.no_safe_plan

@@ -125,6 +125,105 @@ def test_a_bounded_solve_that_waited_for_a_core_does_not_lock_the_solver_out():
     assert iters > 0  # the bounded solver still runs
 
 
+def _emergency_builds(planner, monkeypatch, data_s=None):
+    """Count the planner's own maximum-braking data builds; ``data_s``: the build time it assumes."""
+    real = planner.qp_data
+    builds = []
+
+    def qp_data(obs, pred, *, emergency=False, previous=None):
+        data = real(obs, pred, emergency=emergency, previous=previous)
+        builds.append(emergency and previous is None)
+        if data_s is not None:
+            planner._data_s = data_s
+        return data
+
+    monkeypatch.setattr(planner, "qp_data", qp_data)
+    return builds
+
+
+def _failing(planner, monkeypatch):
+    def broken(*args, **kw):
+        return None, "primal infeasible", 5
+
+    monkeypatch.setattr(planner._qp, "solve", broken)
+    monkeypatch.setattr(planner._bounded, "solve", broken)
+
+
+@pytest.mark.parametrize(("data_s", "built"), [(None, 1), (1.0, 0)])
+def test_an_escalation_builds_its_data_only_when_the_time_left_holds_the_build(monkeypatch, data_s, built):
+    """A failed solve escalates to maximum braking; with the last build taking 1 s (it never
+    fits in a 10 ms step) the step goes to its fallback at once instead of building the data
+    after its deadline (fuzzed steps once ended 0.6–1.3 ms late so)."""
+    obs = leader_obs(30.0, 14.0, 12.0)
+    planner = MPCPlanner()
+    assert planner.config.clocked
+    builds = _emergency_builds(planner, monkeypatch, data_s)
+    _failing(planner, monkeypatch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SolverFallbackWarning)
+        res = planner.plan(obs, None)
+    assert sum(builds) == built
+    assert res.status is PlanStatus.FALLBACK and np.isfinite(res.accel_mps2)
+    # unclocked the step decides by its iteration budgets alone: the build always happens
+    unclocked = MPCPlanner(MPCConfig(wall_clock_guard=False))
+    builds = _emergency_builds(unclocked, monkeypatch, 1.0)
+    _failing(unclocked, monkeypatch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SolverFallbackWarning)
+        unclocked.plan(obs, None)
+    assert sum(builds) == 1
+
+
+def test_the_contingency_mpcs_fallback_step_reuses_the_escalations_data(monkeypatch):
+    """No branched solve passes: the single-forecast step that follows takes the nominal's
+    maximum-braking data the branched escalation built (a second build cost up to 1.3 ms)."""
+    from mpcmerge.planning.contingency import ContingencyMPCPlanner
+    from tests.planning.test_contingency import ramp_obs, two_mode_prediction
+
+    obs = ramp_obs()
+    pred = two_mode_prediction(obs, 0.3)
+    planner = ContingencyMPCPlanner(MPCConfig(wall_clock_guard=False))
+    builds = _emergency_builds(planner, monkeypatch)
+
+    def fails(q, lower, upper, **kw):
+        return None, "primal infeasible", 10, False
+
+    monkeypatch.setattr(planner._bqp, "solve_checked", fails)
+    monkeypatch.setattr(planner._bbounded, "solve", lambda *a, **k: (None, "primal infeasible", 5))
+    _failing(planner, monkeypatch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SolverFallbackWarning)
+        res = planner.plan(obs, pred)
+    assert res.branches == 2 and res.status is PlanStatus.FALLBACK
+    assert sum(builds) == 1  # built once, by the branched escalation
+
+
+def test_a_fresh_bounded_solvers_iteration_time_is_calibrated_to_its_problem():
+    """Before its first solve the bounded solver's iteration time is measured on its own problem:
+    the two-branch QP's is about twice the single one's (a fixed first guess of 0.1 ms let the
+    contingency MPC's first branched solve run 1–2 ms past its share of the deadline)."""
+    import time
+
+    from mpcmerge.planning.contingency import ContingencyMPCPlanner
+
+    single = MPCPlanner()._bounded
+    branched = ContingencyMPCPlanner()._bbounded
+    assert single is not None and branched is not None
+    assert 1e-6 < single.iter_s < 1e-2
+    assert branched.iter_s > 1.3 * single.iter_s
+    # the calibration is not far below what an iteration of a step's data takes (CPU time)
+    planner = MPCPlanner()
+    first = planner._bounded.iter_s
+    used = iters = 0
+    for obs, pred in cold_start_states(10, seed=5):
+        data = planner.qp_data(obs, pred)
+        t = time.thread_time()
+        _, _, n = planner._bounded.solve(data.q, data.lower, data.upper)
+        used += time.thread_time() - t
+        iters += n
+    assert used / iters < 2.0 * first
+
+
 def test_a_step_out_of_time_falls_back_at_once():
     planner = MPCPlanner(MPCConfig(deadline_ms=1e-3))  # no time for any solve
     with pytest.warns(SolverFallbackWarning, match="comfort braking fallback"):
