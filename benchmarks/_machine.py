@@ -11,7 +11,11 @@ from typing import Any
 
 
 def machine_info() -> dict[str, Any]:
-    """CPU, cores, memory, Python and key package versions, and the time of the run."""
+    """CPU, cores, memory, Python and key package versions, the commit and the time of the run.
+
+    The commit is marked ``+changes`` when the code (``mpcmerge/``, ``benchmarks/`` but its
+    results) differs from it.
+    """
     from importlib.metadata import PackageNotFoundError, version
 
     cpu = platform.processor()
@@ -36,6 +40,23 @@ def machine_info() -> dict[str, Any]:
         commit = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=False
         ).stdout.strip()
+        changed = subprocess.run(  # code changed since the commit: the run is not the commit's
+            [
+                "git",
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+                "--",
+                "mpcmerge",
+                "benchmarks",
+                ":!benchmarks/results",
+            ],
+            capture_output=True,
+            text=True,
+            check=False,
+        ).stdout.strip()
+        if commit and changed:
+            commit += "+changes"
     except OSError:
         commit = ""
     return {
