@@ -25,15 +25,7 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState, Observation, PlanResult, Predictions
 from mpcmerge.planning.bounded import PIQPProblem
 from mpcmerge.planning.branches import Branch, ContingencyConfig, branch_weights, contingency_branches
-from mpcmerge.planning.mpc import (
-    DATA_MARGIN,
-    MPCConfig,
-    MPCPlanner,
-    OSQPProblem,
-    QPData,
-    shift_solution,
-    solve_in_time,
-)
+from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, OSQPProblem, QPData, shift_solution, solve_in_time
 from mpcmerge.planning.qp import BIG, BranchLayout, branch_matrices, cost_vector
 from mpcmerge.planning.scene import predictions_by_id
 
@@ -294,8 +286,7 @@ class ContingencyMPCPlanner(MPCPlanner):
                 )
             ]
             # the harder data are built only if the time left holds their builds (DATA_MARGIN)
-            builds = DATA_MARGIN * self._data_s * len(redo)
-            if redo and (until is None or time.perf_counter() + builds < until):
+            if redo and self._time_for_builds(until, len(redo)):
                 hard = list(datas)
                 for b in redo:
                     if b == 0:

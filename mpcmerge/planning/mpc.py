@@ -1210,7 +1210,7 @@ class MPCPlanner:
         ):
             # the same decision (qp_data reads the previous states, not this step's), harder
             # braking; a plan kept at comfort for a close follower is expected to use slack
-            if hard is None and (until is None or time.perf_counter() + DATA_MARGIN * self._data_s < until):
+            if hard is None and self._time_for_builds(until):
                 hard = self.qp_data(observation, prediction, emergency=True)
             if hard is not None and hard.no_safe_plan and cfg.emergency_shortcut:
                 return self._emergency(observation, hard, t0)
@@ -1257,6 +1257,10 @@ class MPCPlanner:
             fallback=fallback,
             solver=solver,
         )
+
+    def _time_for_builds(self, until: float | None, n: int = 1) -> bool:
+        """Whether the time left before ``until`` holds ``n`` more data builds (:data:`DATA_MARGIN`)."""
+        return until is None or time.perf_counter() + DATA_MARGIN * n * self._data_s < until
 
     def _emergency(self, observation: Observation, data: QPData, t0: float) -> PlanResult:
         """No plan keeps the headway (:attr:`QPData.no_safe_plan`): brake as the bounds allow, no solve."""
