@@ -267,6 +267,10 @@ class PlanResult:
     """With ``status`` FALLBACK, where the command came from: ``"previous plan"`` (the last
     solved plan shifted to now, which still keeps the step's bounds), ``"comfort braking"`` (it
     keeps the headway) or ``"maximum braking"``; ``""`` otherwise."""
+    fallback_cause: str = ""
+    """With ``status`` FALLBACK, why no solution was used: the step's deadline reached (after how
+    many iterations), the QP infeasible, a solver status, or solutions that failed the planner's
+    own constraint check; ``""`` otherwise."""
     emergency: bool = False
     """The MPC recognised before solving that no plan keeps the headway (braking as hard as the
     step's bounds allow still violates it): the bounded solver solved the step at once, or, with

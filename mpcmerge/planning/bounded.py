@@ -17,6 +17,7 @@ headway (and TTC) rows its general inequalities. Set up once; each step updates 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -61,6 +62,9 @@ class PIQPProblem:
         PIQP's absolute tolerance (the relative one is a tenth of it).
     max_iter
         Iteration cap of one solve (bounds its time).
+    clock
+        The clock its iterations are timed by (default this thread's CPU time,
+        ``time.thread_time``); a test injects its own.
     """
 
     name = "piqp"
@@ -73,7 +77,9 @@ class PIQPProblem:
         *,
         eps: float,
         max_iter: int,
+        clock: Callable[[], float] | None = None,
     ) -> None:
+        self.clock = clock if clock is not None else time.thread_time
         try:
             import piqp
         except ImportError as exc:  # a core dependency; a broken install says so
@@ -123,9 +129,9 @@ class PIQPProblem:
         st = self.solver.settings
         st.max_iter = min(CALIBRATION_ITERS, self.max_iter)
         try:
-            t_start = time.thread_time()
+            t_start = self.clock()
             self.solver.solve()
-            used = time.thread_time() - t_start
+            used = self.clock() - t_start
         finally:
             st.max_iter = self.max_iter
         iters = max(int(self.solver.result.info.iter), 1)
@@ -150,9 +156,9 @@ class PIQPProblem:
         h_u = upper[self.g_rows]
         h_u = np.where(h_u >= BIG * 0.999, FREE_ROW_BOUND, h_u)
         self.solver.update(c=q, b=lower[self.eq_rows], h_u=h_u, x_l=x_l, x_u=x_u)
-        t_start = time.thread_time()
+        t_start = self.clock()
         status = self.solver.solve()
-        used = time.thread_time() - t_start
+        used = self.clock() - t_start
         res = self.solver.result
         iters = int(res.info.iter)
         if iters > 0:  # the time of one iteration, for the caller's deadline (a running mean)

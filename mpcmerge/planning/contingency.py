@@ -15,7 +15,6 @@ penalty is the same in every branch. A step without a contingency is the MPC's s
 
 from __future__ import annotations
 
-import time
 from dataclasses import replace
 from typing import Any
 
@@ -25,7 +24,15 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState, Observation, PlanResult, Predictions
 from mpcmerge.planning.bounded import PIQPProblem
 from mpcmerge.planning.branches import Branch, ContingencyConfig, branch_weights, contingency_branches
-from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, OSQPProblem, QPData, shift_solution, solve_in_time
+from mpcmerge.planning.mpc import (
+    Clock,
+    MPCConfig,
+    MPCPlanner,
+    OSQPProblem,
+    QPData,
+    shift_solution,
+    solve_in_time,
+)
 from mpcmerge.planning.qp import BIG, BranchLayout, branch_matrices, cost_vector
 from mpcmerge.planning.scene import predictions_by_id
 
@@ -52,8 +59,14 @@ class ContingencyMPCPlanner(MPCPlanner):
 
     name = "cmpc"
 
-    def __init__(self, config: MPCConfig | None = None, contingency: ContingencyConfig | None = None) -> None:
-        super().__init__(config)
+    def __init__(
+        self,
+        config: MPCConfig | None = None,
+        contingency: ContingencyConfig | None = None,
+        *,
+        clock: Clock | None = None,
+    ) -> None:
+        super().__init__(config, clock=clock)
         cfg = self.config
         if cfg.backend != "osqp":
             raise ConfigError(
@@ -65,10 +78,9 @@ class ContingencyMPCPlanner(MPCPlanner):
                 f"ContingencyConfig.shared_steps={ccfg.shared_steps} must be below the horizon "
                 f"({cfg.horizon_steps} steps)"
             )
-        self.branch_layout = lay = BranchLayout(self.layout, ccfg.n_branches, ccfg.shared_steps)
-        self._weights = branch_weights([], ccfg)
+        self.branch_layout = BranchLayout(self.layout, ccfg.n_branches, ccfg.shared_steps)
         self.branch_P, self.branch_A = branch_matrices(
-            lay,
+            self.branch_layout,
             self.a_d,
             self.b_d,
             cfg.weights,
@@ -84,32 +96,41 @@ class ContingencyMPCPlanner(MPCPlanner):
         self._p_branch = cols // self.layout.n_var
         within = cols % self.layout.n_var
         self._p_slack = within >= self.layout.slacks.start
+        self._setup_branched()
+        self._branch_states: list[dict[int, DrivingState]] = [{} for _ in range(ccfg.n_branches - 1)]
+        self._branch_last: tuple[np.ndarray, np.ndarray, float, float] | None = None
+        self.n_branched_steps = 0
+        """Steps planned with contingency branches since the planner was made or :meth:`reset`."""
+
+    def _setup_branched(self) -> None:
+        """Set the branched QP's solvers up at the default branch weights: a new planner's."""
+        cfg = self.config
+        lay = self.branch_layout
         # set up with the equality rows as equalities (initial state, dynamics, coupling), as the
         # MPC: OSQP picks each row's step size from its type at set-up
         lower = np.full(lay.n_con, -BIG)
         upper = np.full(lay.n_con, BIG)
         n_eq = self.layout.rows_dyn.stop  # initial-state and dynamics rows of a branch
-        for b in range(ccfg.n_branches):
+        for b in range(lay.n_branches):
             start = lay.con(b).start
             lower[start : start + n_eq] = upper[start : start + n_eq] = 0.0
         lower[lay.rows_coupling] = upper[lay.rows_coupling] = 0.0
+        self._weights = branch_weights([], self.contingency)
         self.branch_P = self._p_values(self._weights)
-        self._bqp = OSQPProblem(self.branch_P, self.branch_A, cfg, lower, upper)
+        self._bqp = OSQPProblem(self.branch_P, self.branch_A, cfg, lower, upper, clock=self._clock_arg)
         self._bbounded = (
             PIQPProblem(
                 self.branch_P,
                 self.branch_A,
-                self.branch_layout,
+                lay,
                 eps=cfg.bounded_eps,
                 max_iter=cfg.bounded_max_iter,
+                clock=None if self._wall else self.clock,
             )
             if cfg.bounded_solver == "piqp" and cfg.backend == "osqp"
             else None
         )
-        self._branch_states: list[dict[int, DrivingState]] = [{} for _ in range(ccfg.n_branches - 1)]
-        self._branch_last: tuple[np.ndarray, np.ndarray, float, float] | None = None
-        self.n_branched_steps = 0
-        """Steps planned with contingency branches since the planner was made."""
+        self._branched_since_setup = False
 
     def _p_values(self, weights: np.ndarray) -> Any:
         p_mat = self.branch_P.copy()
@@ -118,10 +139,17 @@ class ContingencyMPCPlanner(MPCPlanner):
         return p_mat
 
     def reset(self) -> None:
-        """As :meth:`MPCPlanner.reset`, and each branch's states."""
+        """As :meth:`MPCPlanner.reset`: a new planner's behaviour from here.
+
+        Also each branch's states, the branched QP's solvers and weights, and
+        :attr:`n_branched_steps`.
+        """
         super().reset()
         self._branch_states = [{} for _ in range(self.contingency.n_branches - 1)]
         self._branch_last = None
+        self.n_branched_steps = 0
+        if self._branched_since_setup:
+            self._setup_branched()
 
     def plan(self, observation: Observation, prediction: Predictions) -> PlanResult:
         """Plan one step (class notes).
@@ -130,7 +158,7 @@ class ContingencyMPCPlanner(MPCPlanner):
         the same :class:`~mpcmerge.exceptions.ConfigError` for a bad forecast or observation, the
         same clamp of the ego acceleration (``PlanResult.ego_accel_clamped``).
         """
-        t0 = time.perf_counter()
+        t0 = self.clock()
         cfg = self.config
         # the MPC's input checks (MPCPlanner, "Inputs"): the observation, then the forecasts
         observation, clamped = self._checked(observation)
@@ -247,7 +275,8 @@ class ContingencyMPCPlanner(MPCPlanner):
         branches = kept
         datas += [nominal] * (nb - len(datas))  # branches without a future of their own repeat the nominal
         weights = branch_weights([br.probability for br in branches], ccfg)
-        t_solve = time.perf_counter()
+        t_solve = self.clock()
+        self._branched_since_setup = True
         if not np.array_equal(weights, self._weights):
             self._bqp.solver.update(Px=self._p_values(weights).data)
             self._weights = weights
@@ -265,7 +294,7 @@ class ContingencyMPCPlanner(MPCPlanner):
         z, status, iters, feasible, solver = solve_in_time(
             self._bqp, self._bbounded, q, lower, upper, until=until, cold=cold, share=share
         )
-        solve_s = time.perf_counter() - t_solve
+        solve_s = self.clock() - t_solve
         solution = self._bqp.last_xy  # (x, y) of z, kept if a harder re-solve is not taken
         escalate = np.isfinite(cfg.escalate_slack_m)
         hard_nominal: QPData | None = None  # the nominal's maximum-braking data, once built
@@ -295,12 +324,12 @@ class ContingencyMPCPlanner(MPCPlanner):
                         capped = self._contingency_data(obs, hard[0], branches[b - 1], b, emergency=True)
                         hard[b] = capped if capped is not None else hard[0]
                 hard[len(branches) + 1 :] = [hard[0]] * (nb - len(branches) - 1)
-                t_hard = time.perf_counter()
+                t_hard = self.clock()
                 q2, lower2, upper2 = self._stack(hard, weights)
                 z2, status2, more, feasible2, solver2 = solve_in_time(
                     self._bqp, self._bbounded, q2, lower2, upper2, until=until, cold=False, share=share
                 )
-                solve_s += time.perf_counter() - t_hard
+                solve_s += self.clock() - t_hard
                 iters += more
                 if feasible2:
                     datas, z, status, feasible, solver = hard, z2, status2, True, solver2

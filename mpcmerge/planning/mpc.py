@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -36,6 +36,7 @@ from mpcmerge.planning.scene import (
 from mpcmerge.planning.situation import Situation
 
 __all__ = [
+    "Clock",
     "MPCConfig",
     "MPCPlanner",
     "OSQPProblem",
@@ -48,9 +49,25 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+Clock = Callable[[], float]
+"""A clock: seconds since any fixed point (``time.perf_counter`` for the step's deadline)."""
+DEFAULT_CLOCK: Clock | None = None
+"""The deadline clock of a planner made without ``clock=`` (``None``: the wall clock,
+``time.perf_counter``). A test suite may set it to a clock of its own, so that no result depends
+on how busy the machine is."""
+
+
+def _clock(clock: Clock | None) -> tuple[Clock, bool]:
+    """The clock a planner uses and whether it is the real one (wall time)."""
+    chosen = clock if clock is not None else DEFAULT_CLOCK
+    return (time.perf_counter, True) if chosen is None else (chosen, chosen is time.perf_counter)
+
 
 class SolverFallbackWarning(RuntimeWarning):
-    """A QP solve failed and the planner used its maximum-braking fallback (once per planner)."""
+    """A step had no solution and the planner used a fallback; the message names the cause.
+
+    Once per planner and episode: after :meth:`MPCPlanner.reset` a fallback warns again.
+    """
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -427,13 +444,23 @@ class OSQPProblem:
     check decides on) gives a solution; otherwise the iterate is forgotten (after a failed solve
     OSQP's iterate is garbage, not NaN). A solution that fails the check is refined once at
     :attr:`MPCConfig.refine_eps`.
+
+    ``clock``: the deadline's clock (default the wall clock). OSQP's own ``time_limit`` follows the
+    wall clock only, so with another clock a solve is bounded by its iteration budget alone.
     """
 
     def __init__(
-        self, p_mat: Any, a_mat: Any, config: MPCConfig, lower: np.ndarray, upper: np.ndarray
+        self,
+        p_mat: Any,
+        a_mat: Any,
+        config: MPCConfig,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        clock: Clock | None = None,
     ) -> None:
         import osqp
 
+        self.clock, self.wall = _clock(clock)
         self.config = cfg = config
         self.A = a_mat
         # with a bounded solver OSQP's solve and refinement stop at its budget and the bounded
@@ -466,6 +493,8 @@ class OSQPProblem:
         """The last solve stopped at its ``time_limit``."""
         self.stopped = False
         """The last solve stopped at its iteration budget or its ``time_limit``."""
+        self.cause = ""
+        """Why the last :func:`solve_in_time` gave no solution that passed the check (``""``: it did)."""
 
     def adopt(self, x: np.ndarray, y: np.ndarray) -> None:
         """Take another solver's solution as the last one (and as OSQP's iterate)."""
@@ -499,14 +528,17 @@ class OSQPProblem:
     ) -> tuple[np.ndarray | None, str, int, bool]:
         """Solve, check the solution, refine once if OSQP's answer fails the check.
 
-        ``until``: the ``time.perf_counter()`` by which the solve must end (``None``: no deadline);
-        the solve gets ``share`` of the time left, the refinement ``share`` of what is left then.
+        ``until``: the :attr:`clock` time by which the solve must end (``None``: no deadline);
+        the solve gets ``share`` of the time left, the refinement ``share`` of what is left then
+        (as OSQP's ``time_limit`` when the clock is the wall clock).
         """
-        limit = None if until is None else share * (until - time.perf_counter())
+        now = self.clock
+        timed = until is not None and self.wall
+        limit = share * (until - now()) if timed and until is not None else None
         z, status, iters = self.solve(q, lower, upper, limit)
         feasible = z is not None and self.feasible(z, lower, upper)
-        if z is not None and not feasible and not (until is not None and time.perf_counter() >= until):
-            self._time_limit(None if until is None else share * (until - time.perf_counter()))
+        if z is not None and not feasible and not (until is not None and now() >= until):
+            self._time_limit(share * (until - now()) if timed and until is not None else None)
             z, status, more = self.refine()
             iters += more
             feasible = z is not None and self.feasible(z, lower, upper)
@@ -574,30 +606,60 @@ def solve_in_time(
 ) -> tuple[np.ndarray | None, str, int, bool, str]:
     """OSQP, then the bounded solver if OSQP's answer fails the check (at once if ``cold``).
 
-    ``until``: the ``time.perf_counter()`` by which the solve must end (``None``: no deadline);
+    ``until``: the ``qp.clock`` time by which the solve must end (``None``: no deadline);
     OSQP gets ``share`` of the time left. A bounded solution that passes the check becomes OSQP's
     last solution and iterate. (solution, status, iterations, passed, the solver that passed).
+    Without a solution that passed, ``qp.cause`` says why (:func:`_cause`).
     """
     z, status, iters, feasible = None, "not solved", 0, False
+    tried: list[str] = []  # what each solver gave, for the cause
+    deadline = False
+    qp.cause = ""
     if not (cold and bounded is not None):
         z, status, iters, feasible = qp.solve_checked(q, lower, upper, until=until, share=share)
+        deadline = qp.timed_out or (until is not None and not feasible and qp.clock() >= until)
         if qp.stopped and bounded is not None:
             # an iterate at the budget (or the clock) is left for the bounded solver's solution:
             # more accurate, and what the clock decides would not repeat
             feasible = False
+        tried.append(f"osqp {_outcome(status, z is not None and not feasible, iters)}")
         if feasible or bounded is None:
+            if not feasible:
+                qp.cause = _cause(tried, deadline, iters, status)
             return z, status, iters, feasible, "osqp" if feasible else ""
     cap = None
     if until is not None:  # as many iterations as the time left holds
-        cap = int((until - time.perf_counter()) / bounded.iter_s)
+        cap = int((until - qp.clock()) / bounded.iter_s)
         if cap < MIN_BOUNDED_ITER:
+            tried.append(f"{bounded.name} not started: the time left held {max(cap, 0)} iterations")
+            qp.cause = _cause(tried, True, iters, status)
             return z, status, iters, False, ""
     zb, status_b, more = bounded.solve(q, lower, upper, cap)
     iters += more
     if zb is not None and qp.feasible(zb, lower, upper):
         qp.adopt(zb, bounded.dual())
         return zb, "solved" if status_b == "solved" else "inaccurate", iters, True, bounded.name
+    deadline = deadline or (status_b == "budget" and cap is not None and cap < bounded.max_iter)
+    shown = BUDGET_STATUS["budget"] if status_b == "budget" else status_b
+    tried.append(f"{bounded.name} {_outcome(shown, zb is not None, more)}")
+    qp.cause = _cause(tried, deadline, iters, status_b)
     return z, status if z is not None else f"{bounded.name}: {status_b}", iters, False, ""
+
+
+def _outcome(status: str, failed_check: bool, iters: int) -> str:
+    """One solver's result for a fallback's cause, e.g. ``'solved' in 12 iterations, failed the check``."""
+    return f"{status!r} in {iters} iterations" + (", failed the constraint check" if failed_check else "")
+
+
+def _cause(tried: list[str], deadline: bool, iters: int, status: str) -> str:
+    """Why a step has no solution: the deadline, infeasibility, or what the solvers gave."""
+    if deadline:
+        head = f"deadline reached after {iters} iterations"
+    elif "infeasible" in status:
+        head = "the QP is infeasible"
+    else:
+        head = "no solution passed the constraint check"
+    return f"{head} ({'; '.join(tried)})"
 
 
 class MPCPlanner:
@@ -634,7 +696,8 @@ class MPCPlanner:
     solution — solved, solved-inaccurate, or an iterate at the iteration budget — passes the
     planner's own constraint check, even after one refinement), the command is the
     maximum-braking fallback, ``a = max(−a_d, a_0 − j_emergency·dt)`` (0 at standstill), with
-    ``status = FALLBACK``; one :class:`SolverFallbackWarning` is issued per planner.
+    ``status = FALLBACK`` and the cause in ``fallback_cause``; one :class:`SolverFallbackWarning`
+    is issued per planner and episode.
 
     **Inputs** (:func:`~mpcmerge.planning.scene.check_observation` and
     :func:`~mpcmerge.planning.scene.predictions_by_id`, the same for the rule planner and the
@@ -660,8 +723,12 @@ class MPCPlanner:
 
     name = "mpc"
 
-    def __init__(self, config: MPCConfig | None = None) -> None:
+    def __init__(self, config: MPCConfig | None = None, *, clock: Clock | None = None) -> None:
         self.config = cfg = config or MPCConfig()
+        self.clock, self._wall = _clock(clock)
+        """The deadline's clock (``clock=``; default the wall clock, :data:`DEFAULT_CLOCK`). Inject
+        one to test the deadline machinery without depending on the machine's speed or load."""
+        self._clock_arg = clock
         self.layout = QPLayout(n_steps=cfg.horizon_steps, with_ttc_row=cfg.ttc_row)
         self.a_d, self.b_d = jerk_integrator(cfg.dt_s)
         self.P, self.A = build_matrices(
@@ -683,17 +750,7 @@ class MPCPlanner:
         # after a solved step: its solution, origin and time (the previous-plan fallback)
         self._last_plan: tuple[np.ndarray, float, float] | None = None
         if cfg.backend == "osqp":
-            n = self.layout
-            lower = np.full(n.n_con, -BIG)
-            upper = np.full(n.n_con, BIG)
-            lower[n.rows_init] = upper[n.rows_init] = 0.0
-            lower[n.rows_dyn] = upper[n.rows_dyn] = 0.0
-            self._qp = OSQPProblem(self.P, self.A, cfg, lower, upper)
-            self._solver = self._qp.solver
-            if cfg.bounded_solver == "piqp":
-                self._bounded = PIQPProblem(
-                    self.P, self.A, self.layout, eps=cfg.bounded_eps, max_iter=cfg.bounded_max_iter
-                )
+            self._setup_solvers()
         else:
             import qpsolvers
             import scipy.sparse as sp
@@ -711,17 +768,54 @@ class MPCPlanner:
         self._warned = False
         self._clamp_warned = False
         self.n_fallbacks = 0
+        """Fallback steps since the planner was made or :meth:`reset`."""
         self._data_s = 0.0  # the last qp_data build's time [s] (DATA_MARGIN)
         # after a step, the step's OSQP solution, origin and time (x, y, origin, time)
         self._last_step: tuple[np.ndarray, np.ndarray, float, float] | None = None
+        self._solved_since_setup = False  # whether reset() must set the solvers up anew
+
+    def _setup_solvers(self) -> None:
+        """Set OSQP (and the bounded solver) up on the constant matrices: a new planner's solvers."""
+        cfg = self.config
+        n = self.layout
+        lower = np.full(n.n_con, -BIG)
+        upper = np.full(n.n_con, BIG)
+        lower[n.rows_init] = upper[n.rows_init] = 0.0
+        lower[n.rows_dyn] = upper[n.rows_dyn] = 0.0
+        self._qp = OSQPProblem(self.P, self.A, cfg, lower, upper, clock=self._clock_arg)
+        self._solver = self._qp.solver
+        if cfg.bounded_solver == "piqp":
+            self._bounded = PIQPProblem(
+                self.P,
+                self.A,
+                self.layout,
+                eps=cfg.bounded_eps,
+                max_iter=cfg.bounded_max_iter,
+                clock=None if self._wall else self.clock,
+            )
+        self._solved_since_setup = False
 
     # -- data of one step ------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget the driving states (start of a new episode); the factorisation is kept."""
+        """Start a new episode: from here the planner behaves exactly as a new one.
+
+        The driving states and their hysteresis, the previous plan, the fallback counter and the
+        warnings issued are forgotten; if the planner has solved since it was set up, its solvers
+        are set up anew (OSQP keeps its iterate, its step size rho and its adaptive-rho history
+        across solves, PIQP its iteration-time estimate: a planner that kept them planned the
+        same episode differently the second time, by 1e-14 at first, which a closed loop
+        amplifies). The matrices are not rebuilt.
+        """
         self._state = None
         self._last_step = None
         self._last_plan = None
         self._vehicle_states = {}
+        self._warned = False
+        self._clamp_warned = False
+        self.n_fallbacks = 0
+        self._data_s = 0.0
+        if self._qp is not None and self._solved_since_setup:
+            self._setup_solvers()
 
     def qp_data(
         self,
@@ -751,7 +845,7 @@ class MPCPlanner:
             speed out of range (the class notes, "Inputs"), or if the data would have a lower bound
             above an upper bound (a bug guard: OSQP would silently keep its old bounds).
         """
-        t_start = time.perf_counter()
+        t_start = self.clock()
         cfg = self.config
         p = cfg.strategy
         lay = self.layout
@@ -898,7 +992,7 @@ class MPCPlanner:
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise ConfigError(f"QP data: row {i} has lower bound {lower[i]} > upper bound {upper[i]}")
-        self._data_s = time.perf_counter() - t_start  # what an escalation's build will take
+        self._data_s = self.clock() - t_start  # what an escalation's build will take
         return QPData(
             q=q,
             lower=lower,
@@ -1048,7 +1142,7 @@ class MPCPlanner:
     ) -> tuple[np.ndarray | None, str, int, bool]:
         """Solve, check the solution, refine once if OSQP's answer fails the check.
 
-        ``until``: the ``time.perf_counter()`` by which the solve must end (``None``: no deadline).
+        ``until``: the :attr:`clock` time by which the solve must end (``None``: no deadline).
         OSQP gets :attr:`MPCConfig.osqp_share` of the time left; if its answer fails the check (or
         at once, for a ``cold`` step) the bounded solver solves the QP and its solution becomes
         OSQP's warm start. ``self._solver_used`` names the solver whose solution passed.
@@ -1059,6 +1153,7 @@ class MPCPlanner:
             self._solver_used = self.config.backend if feasible else ""
             return z, status, iters, feasible
         share = self.config.osqp_share if self._bounded is not None else 1.0
+        self._solved_since_setup = True
         z, status, iters, feasible, self._solver_used = solve_in_time(
             self._qp, self._bounded, data.q, data.lower, data.upper, until=until, cold=cold, share=share
         )
@@ -1150,7 +1245,7 @@ class MPCPlanner:
             On a bad forecast or observation (the class notes, "Inputs"; see :meth:`qp_data`); a
             failed solve is never raised (fallback).
         """
-        t0 = time.perf_counter()
+        t0 = self.clock()
         observation, clamped = self._checked(observation)
         result = self._plan_with(observation, prediction, self.qp_data(observation, prediction), t0)
         return replace(result, ego_accel_clamped=True) if clamped else result
@@ -1193,13 +1288,14 @@ class MPCPlanner:
         )
         if data.no_safe_plan and cfg.emergency_shortcut:
             return self._emergency(observation, data, t0)
-        t_solve = time.perf_counter()
+        t_solve = self.clock()
         warm = cfg.shift_warm_start and cfg.warm_start and self._shift_iterate(observation)
         cold = cfg.warm_start and not warm and (cfg.shift_warm_start or self._last_step is None)
         cold = cold or data.no_safe_plan  # recognised before solving: the bounded solver at once
         z, status, iters, feasible = self._solve_checked(data, until, cold)
+        cause = "" if feasible else self._cause(status, z)
         solver = self._solver_used
-        solve_s = time.perf_counter() - t_solve
+        solve_s = self.clock() - t_solve
         escalated = data.emergency_braking
         lay = self.layout
         needs_slack = not feasible or z is None or float(np.max(z[lay.slacks])) > cfg.escalate_slack_m
@@ -1214,16 +1310,20 @@ class MPCPlanner:
                 hard = self.qp_data(observation, prediction, emergency=True)
             if hard is not None and hard.no_safe_plan and cfg.emergency_shortcut:
                 return self._emergency(observation, hard, t0)
-            if hard is not None and (until is None or time.perf_counter() < until):
-                t_hard = time.perf_counter()
+            if hard is not None and (until is None or self.clock() < until):
+                t_hard = self.clock()
                 z2, status2, more, feasible2 = self._solve_checked(
                     hard, until, (cold and not feasible) or hard.no_safe_plan
                 )
-                solve_s += time.perf_counter() - t_hard
+                solve_s += self.clock() - t_hard
                 iters += more
                 if feasible2:
                     data, z, status, feasible, escalated = hard, z2, status2, True, True
                     solver = self._solver_used
+                elif not feasible:
+                    cause = f"{self._cause(status2, z2)}; at maximum braking too"
+            elif not feasible and not cause.startswith("deadline"):
+                cause = f"deadline reached before the maximum-braking re-solve (first solve: {cause})"
         if feasible and self._last_xy is not None:
             self._last_step = (*self._last_xy, data.origin_s_m, observation.t_s)
         else:
@@ -1256,11 +1356,20 @@ class MPCPlanner:
             t0,
             fallback=fallback,
             solver=solver,
+            cause=cause,
         )
+
+    def _cause(self, status: str, z: np.ndarray | None) -> str:
+        """Why the last solve gave no solution that passed the check (:attr:`PlanResult.fallback_cause`)."""
+        if self._qp is not None:
+            return self._qp.cause
+        if z is None:
+            return f"{self.config.backend} status {status!r}"
+        return f"{self.config.backend} {status!r}, failed the constraint check"
 
     def _time_for_builds(self, until: float | None, n: int = 1) -> bool:
         """Whether the time left before ``until`` holds ``n`` more data builds (:data:`DATA_MARGIN`)."""
-        return until is None or time.perf_counter() + DATA_MARGIN * n * self._data_s < until
+        return until is None or self.clock() + DATA_MARGIN * n * self._data_s < until
 
     def _emergency(self, observation: Observation, data: QPData, t0: float) -> PlanResult:
         """No plan keeps the headway (:attr:`QPData.no_safe_plan`): brake as the bounds allow, no solve."""
@@ -1298,12 +1407,13 @@ class MPCPlanner:
         fallback: tuple[float, np.ndarray, np.ndarray, str] | None = None,
         emergency: bool = False,
         solver: str = "",
+        cause: str = "",
     ) -> PlanResult:
         """The step's command and result from its (checked) solution ``z``.
 
         Without one: ``fallback`` (command, planned stations, speeds, kind) or, if ``None``, the
         maximum-braking fallback; ``emergency`` marks the braking path of a step without a safe
-        plan (status OK, no fallback).
+        plan (status OK, no fallback); ``cause``: why there is no solution (a fallback's).
         """
         p = self.config.strategy
         lay = self.layout
@@ -1338,9 +1448,10 @@ class MPCPlanner:
             self.n_fallbacks += 1
             if not self._warned:
                 warnings.warn(
-                    f"MPC solve failed at t={observation.t_s:.2f} s (status {status!r}); "
-                    f"using the {kind} fallback (counted in PlanResult.status; further failures are "
-                    "not warned)",
+                    f"{type(self).__name__}: no plan at t={observation.t_s:.2f} s: "
+                    f"{cause or f'solver status {status!r}'}; using the {kind} fallback (counted in "
+                    "PlanResult.status, the cause in PlanResult.fallback_cause; further fallbacks "
+                    "of this episode are not warned)",
                     SolverFallbackWarning,
                     stacklevel=2,
                 )
@@ -1357,7 +1468,7 @@ class MPCPlanner:
             state=data.situation.state,
             status=plan_status,
             solve_time_s=solve_s,
-            step_time_s=time.perf_counter() - t0,
+            step_time_s=self.clock() - t0,
             planned_s_m=planned_s,
             planned_v_mps=planned_v,
             iterations=iters,
@@ -1368,4 +1479,7 @@ class MPCPlanner:
             fallback=kind,
             emergency=emergency or data.no_safe_plan,
             solver=solver,
+            fallback_cause=(cause or f"solver status {status!r}")
+            if plan_status is PlanStatus.FALLBACK
+            else "",
         )

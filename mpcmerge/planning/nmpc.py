@@ -309,10 +309,16 @@ class NMPCReference:
 
     # -- data of one step ------------------------------------------------------------------------
     def reset(self) -> None:
-        """Forget the driving state and the warm start (start of a new episode)."""
+        """Start a new episode: from here the reference behaves as a new one.
+
+        The driving state, the warm start, the fallback counter and the warnings issued are
+        forgotten.
+        """
         self._state = None
         self._vehicle_states = {}
         self._last = None
+        self._warned = False
+        self.n_fallbacks = 0
         self.qp.reset()
 
     def qp_data(self, obs: Observation, prediction: Predictions, *, emergency: bool = False) -> QPData:

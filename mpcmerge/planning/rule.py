@@ -79,10 +79,14 @@ class RuleBasedPlanner:
         self._clamp_warned = False
 
     def reset(self) -> None:
-        """Forget the driving states and the RTA start (start of a new episode)."""
+        """Start a new episode: from here the planner behaves exactly as a new one.
+
+        The driving states, the RTA start and the warnings issued are forgotten.
+        """
         self._state = None
         self._vehicle_states = {}
         self._rta_start = None
+        self._clamp_warned = False
 
     def reference_speed(
         self,
