@@ -476,10 +476,34 @@ def test_flipped_bits_in_the_rows_never_change_a_value(reference, tmp_path):
             errors += 1
             assert isinstance(exc, DataFormatError) and "is not a sweep row" in str(exc)
             continue
-        # only a flip of the last newline loads: the last row is then a torn line, run again
-        assert pos == len(data) - 1 and list(got) == list(good)[:-1]
+        # a flip that loads changes no value: the last newline (the last row is then a torn line,
+        # run again), or an exponent's case (1e-05 and 1E-05 are one number; the rows hold timings,
+        # so whether a drawn position is an exponent depends on the machine)
+        if pos == len(data) - 1:
+            assert list(got) == list(good)[:-1]
+        else:
+            assert chr(data[pos]) in "eE" and chr(flipped[pos]) in "eE" and list(got) == list(good)
         assert all(json.dumps(got[k]) == json.dumps(good[k]) for k in got)
-    assert errors >= 395
+    assert errors >= 390
+
+
+def test_a_flip_that_changes_no_value_loads_and_one_that_does_is_refused(tmp_path):
+    """The CRC-32 is of the row's canonical JSON: a flip that parses to the same values (an
+    exponent's e and E differ by one bit) loads those values; any flip that changes one is refused."""
+    from mpcmerge.sweep.store import _encode
+
+    line = _encode({"cell": "a", "solve_ms": 1.25e-05, "n": 3})
+    path = tmp_path / ROWS_FILE
+    exp = line.index(b"e-")
+    for pos, harmless in ((exp, True), (exp + 3, False), (line.index(b"3"), False)):
+        flipped = bytearray(line)
+        flipped[pos] ^= 0x20 if harmless else 0x01
+        path.write_bytes(bytes(flipped))
+        got, exc = _outcome(read_rows, path)
+        if harmless:
+            assert exc is None and got == {"a": {"cell": "a", "solve_ms": 1.25e-05, "n": 3}}
+        else:
+            assert isinstance(exc, DataFormatError) and "CRC-32 does not match" in str(exc)
 
 
 def test_a_repeated_key_keeps_its_first_row_with_a_warning(reference, data_dir, tmp_path, caplog):

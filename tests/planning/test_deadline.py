@@ -1,6 +1,7 @@
 """A step that finishes in time: the bounded solver, the emergency shortcut, the fallbacks."""
 
 import json
+import re
 import warnings
 
 import numpy as np
@@ -12,6 +13,7 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import Observation, PlanStatus, SurroundingVehicle, VehicleState
 from mpcmerge.planning.bounded import PIQPProblem
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
+from tests.conftest import TickClock
 
 
 def leader_obs(gap, v_ego, v_lead, a_ego=0.0, t=0.0, s_ego=0.0):
@@ -66,59 +68,72 @@ def test_an_osqp_solve_stopped_at_its_budget_is_replaced_by_the_bounded_solvers(
     assert res.solver == "piqp" and res.status is PlanStatus.OK
 
 
+class Charged:
+    """PIQP's solver whose iterations cost ``cost`` seconds each on an injected clock (and one
+    solve ``stall`` seconds more: a solve that waited for a core)."""
+
+    def __init__(self, real, clock, cost, stall=0.0):
+        self._real, self._clock, self._cost, self.stall = real, clock, cost, stall
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+    def solve(self):
+        status = self._real.solve()
+        self._clock.advance(self._cost * self._real.result.info.iter + self.stall)
+        self.stall = 0.0
+        return status
+
+
+def _charged_planner(cost=1e-4):
+    """An MPC on a manual clock whose bounded solver costs ``cost`` s per iteration."""
+    clock = TickClock(tick=0.0)
+    planner = MPCPlanner(clock=clock)
+    bounded = planner._bounded
+    assert bounded is not None and bounded.clock is clock
+    bounded.solver = Charged(bounded.solver, clock, cost)
+    return planner, bounded, clock
+
+
 def test_the_bounded_solvers_iteration_time_is_measured_and_caps_it_by_the_time_left():
     """The deadline's cap on the bounded solver is time left / the running mean of its measured
     iteration time. (PIQP's own info.run_time is 0 unless it times itself: the mean once decayed
     from its start value 1e-4 by a fifth per solve and the cap never bound.)"""
-    import time
-
     from mpcmerge.planning.mpc import solve_in_time
 
-    planner = MPCPlanner()
-    bounded = planner._bounded
-    assert bounded is not None
-    states = cold_start_states(40, seed=5)
+    planner, bounded, clock = _charged_planner(1e-4)
+    states = cold_start_states(60, seed=5)
     for obs, pred in states:
         data = planner.qp_data(obs, pred)
         bounded.solve(data.q, data.lower, data.upper)
-    assert 1e-6 < bounded.iter_s < 1e-2  # decayed without a measurement it would be 1.3e-8
+    # the mean follows the measured cost (from the calibration's 0 on a clock that had not moved,
+    # each sample held to 4x the mean: x1.6 per solve at most, then a fifth of the error per solve)
+    assert bounded.iter_s == pytest.approx(1e-4, rel=1e-2)
     data = planner.qp_data(*states[0])
-    # time left for 10 iterations: the bounded solver is given about 10, not its 60
-    until = time.perf_counter() + 10.5 * bounded.iter_s
+    # time left for 10.5 iterations: the bounded solver is given 10, not its 60
+    until = clock() + 10.5 * bounded.iter_s
     _, _, iters, _, _ = solve_in_time(
         planner._qp, bounded, data.q, data.lower, data.upper, until=until, cold=True, share=0.5
     )
-    assert iters <= 11
+    assert iters <= 10
 
 
 def test_a_bounded_solve_that_waited_for_a_core_does_not_lock_the_solver_out():
     """A solve descheduled for 50 ms (a loaded machine) must not make the mean iteration time so
     long that the time left of later steps never holds MIN_BOUNDED_ITER iterations again (with the
     wall time it did: 70 625 of 100 000 fuzzed contingency-MPC steps then fell back)."""
-    import time
-
     from mpcmerge.planning.mpc import solve_in_time
 
-    planner = MPCPlanner()
-    bounded = planner._bounded
-    assert bounded is not None
-    states = cold_start_states(20, seed=5)
-    data = planner.qp_data(*states[0])
-    real = bounded.solver
-
-    class Stalled:
-        def __getattr__(self, name):
-            return getattr(real, name)
-
-        def solve(self):
-            time.sleep(0.05)
-            return real.solve()
-
-    bounded.solver = Stalled()
+    planner, bounded, clock = _charged_planner(1e-4)
+    states = cold_start_states(60, seed=5)
+    for obs, pred in states:
+        data = planner.qp_data(obs, pred)
+        bounded.solve(data.q, data.lower, data.upper)
+    before = bounded.iter_s
+    bounded.solver.stall = 0.05
     bounded.solve(data.q, data.lower, data.upper)
-    bounded.solver = real
-    assert bounded.iter_s < 1e-3
-    until = time.perf_counter() + 5e-3
+    assert bounded.iter_s == pytest.approx(0.8 * before + 0.2 * 4.0 * before)  # the sample held to 4x
+    until = clock() + 5e-3
     _, _, iters, _, _ = solve_in_time(
         planner._qp, bounded, data.q, data.lower, data.upper, until=until, cold=True, share=0.5
     )
@@ -200,28 +215,21 @@ def test_the_contingency_mpcs_fallback_step_reuses_the_escalations_data(monkeypa
 
 def test_a_fresh_bounded_solvers_iteration_time_is_calibrated_to_its_problem():
     """Before its first solve the bounded solver's iteration time is measured on its own problem:
-    the two-branch QP's is about twice the single one's (a fixed first guess of 0.1 ms let the
-    contingency MPC's first branched solve run 1–2 ms past its share of the deadline)."""
-    import time
-
+    CALIBRATION_FACTOR x the time per iteration of a solve of the set-up problem (a fixed first
+    guess of 0.1 ms let the contingency MPC's first branched solve run 1-2 ms past its share of the
+    deadline). Here on an injected clock; the wall-clock figures (the two-branch QP's calibration
+    is about twice the single one's) are measured in benchmarks/bench_worst_case.py."""
+    from mpcmerge.planning.bounded import CALIBRATION_FACTOR, CALIBRATION_ITERS
     from mpcmerge.planning.contingency import ContingencyMPCPlanner
 
-    single = MPCPlanner()._bounded
-    branched = ContingencyMPCPlanner()._bbounded
-    assert single is not None and branched is not None
-    assert 1e-6 < single.iter_s < 1e-2
-    assert branched.iter_s > 1.3 * single.iter_s
-    # the calibration is not far below what an iteration of a step's data takes (CPU time)
-    planner = MPCPlanner()
-    first = planner._bounded.iter_s
-    used = iters = 0
-    for obs, pred in cold_start_states(10, seed=5):
-        data = planner.qp_data(obs, pred)
-        t = time.thread_time()
-        _, _, n = planner._bounded.solve(data.q, data.lower, data.upper)
-        used += time.thread_time() - t
-        iters += n
-    assert used / iters < 2.0 * first
+    for make, attr in ((MPCPlanner, "_bounded"), (ContingencyMPCPlanner, "_bbounded")):
+        clock = TickClock(tick=3e-3)  # the calibration solve reads the clock twice: 3 ms apart
+        bounded = getattr(make(clock=clock), attr)
+        assert bounded is not None and bounded.clock is clock
+        iters = bounded.solver.result.info.iter  # the calibration's (no solve since)
+        assert 1 <= iters <= CALIBRATION_ITERS
+        assert bounded.iter_s == pytest.approx(CALIBRATION_FACTOR * 3e-3 / iters)
+        assert bounded.solver.settings.max_iter == MPCConfig().bounded_max_iter  # restored after it
 
 
 def test_a_step_out_of_time_falls_back_at_once():
@@ -230,6 +238,40 @@ def test_a_step_out_of_time_falls_back_at_once():
         res = planner.plan(leader_obs(30.0, 14.0, 12.0), None)
     assert res.status is PlanStatus.FALLBACK and res.fallback == "comfort braking"
     assert np.isfinite(res.accel_mps2) and res.iterations == 0
+
+
+def _fallback(planner, obs):
+    with pytest.warns(SolverFallbackWarning) as caught:
+        res = planner.plan(obs, None)
+    assert res.status is PlanStatus.FALLBACK and len(caught) == 1
+    message = str(caught[0].message)
+    assert res.fallback_cause and res.fallback_cause in message and "solve failed" not in message
+    return res, message
+
+
+def test_a_fallbacks_warning_names_its_cause(monkeypatch):
+    """The deadline, an infeasible QP, or solutions that failed the check: never "solve failed"
+    for a solved QP (a wall-clock guard that fired read "MPC solve failed ... (status 'solved')")."""
+    obs = leader_obs(30.0, 14.0, 12.0)
+    # the deadline: a clock on which every reading takes 2 ms (a step's 9 ms go by in 5 readings)
+    res, message = _fallback(MPCPlanner(clock=TickClock(tick=2e-3)), obs)
+    assert res.fallback_cause.startswith("deadline reached after ")
+    assert re.search(r"deadline reached after \d+ iterations", message)
+    # an infeasible QP, as both solvers report it
+    planner = MPCPlanner(MPCConfig(wall_clock_guard=False))
+    _failing(planner, monkeypatch)
+    res, _ = _fallback(planner, obs)
+    assert res.fallback_cause.startswith("the QP is infeasible")
+    assert "'primal infeasible'" in res.fallback_cause
+    # solved, but the planner's own check refuses every solution
+    planner = MPCPlanner(MPCConfig(wall_clock_guard=False))
+    monkeypatch.setattr(planner._qp, "feasible", lambda *a: False)
+    res, _ = _fallback(planner, obs)
+    assert res.fallback_cause.startswith("no solution passed the constraint check")
+    assert "failed the constraint check" in res.fallback_cause.split("(", 1)[1]
+    # a step with a solution has no cause
+    ok = MPCPlanner(MPCConfig(wall_clock_guard=False)).plan(obs, None)
+    assert ok.status is PlanStatus.OK and ok.fallback_cause == ""
 
 
 def test_no_safe_plan_is_recognised_before_solving():

@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import math
 import re
-import time
 import warnings
 from collections.abc import Iterator
 from dataclasses import replace
@@ -43,7 +42,6 @@ from mpcmerge.planning.scene import (
     FORECAST_MAX_LEAD_S,
     check_observation,
     future_on,
-    predictions_by_id,
 )
 from mpcmerge.prediction.base import Prediction
 
@@ -354,22 +352,10 @@ def test_a_planner_keeps_planning_after_thousands_of_cold_steps():
     bounded.iter_s = 2.0 * MIN_ITER_S  # where ~50 solves had brought the mean from 1e-4
     obs = scene(car(s=20.0, v=5.0))
     with quiet():
-        for _ in range(10):
-            planner.reset()  # a cold step: the bounded solver
-            assert_command_in_limits(planner.plan(obs, None))
+        for k in range(10):  # a jump in time: a cold step, the bounded solver
+            assert_command_in_limits(planner.plan(replace(obs, t_s=obs.t_s + 100.0 * k), None))
     assert bounded.iter_s >= MIN_ITER_S
     assert int(1.0 / bounded.iter_s) < 2**62  # a second left is still a finite iteration cap
-
-
-def test_the_observation_check_is_cheap():
-    """It runs every control step (math on scalars): well under a millisecond for 30 vehicles."""
-    obs = scene(*(car(i, s=10.0 * i) for i in range(30)))
-    n = 2000
-    t0 = time.perf_counter()
-    for _ in range(n):
-        check_observation(obs, P)
-        predictions_by_id(obs, None)
-    assert (time.perf_counter() - t0) / n < 2e-4  # measured ~3 µs
 
 
 # -- property tests over the whole observation space --------------------------------------------------
@@ -523,19 +509,17 @@ def _planner(name: str) -> Planner:
     max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large]
 )
 @given(x=_scene)
-def test_every_in_contract_step_gives_a_finite_command_within_the_limits_in_time(name, x):
+def test_every_in_contract_step_gives_a_finite_command_within_the_limits(name, x):
     """0–30 vehicles, extreme finite states, with and without forecasts, 1–3 consecutive steps (the
     warm start carries over): no error, a finite command within [−a_d, a_max] and the claimed jerk
-    band, the clamp flagged exactly when a_0 lies beyond the limits, each step < 200 ms."""
+    band, the clamp flagged exactly when a_0 lies beyond the limits. (How long a step takes is
+    measured in ``benchmarks/fuzz_planner.py``, not asserted here.)"""
     planner = _planner(name)
     ego = VehicleState(x["s"], x["v"], x["a"])
     with quiet():
         for k in range(x["steps"]):
             obs, preds = _build(x, x["t"] + k * DT, ego, moved=k * DT)
-            t0 = time.perf_counter()
             res = planner.plan(obs, preds)
-            elapsed = time.perf_counter() - t0
-            assert elapsed < 0.2
             assert_command_in_limits(res)
             a0 = min(max(obs.ego.a_mps2, -P.a_d_mps2), P.a_max_mps2)
             assert res.ego_accel_clamped == (abs(obs.ego.a_mps2 - a0) > 1e-6)

@@ -117,44 +117,54 @@ def test_the_yield_gap_changes_only_the_steps_with_a_slow_merger():
     assert n_room == 32
 
 
-def test_one_vehicle_scenes_give_the_stored_commands():
+OSQP_ACCURACY_MPS2 = 0.25
+"""How far a command of OSQP at the MPC's tolerances (eps_abs = eps_rel = 1e-3) may lie from the
+exact optimum of its step's QP. OSQP stops on its residuals, not on the distance to the optimum;
+on the 1200 steps of the golden sequences that distance was at most 0.200 m/s^2 (median 0.0017,
+p99 0.151), for the stored commands and for a replay alike; the tolerance is that maximum with a
+quarter more. Which iterate OSQP stops at depends on the CPU's last bits, so the stored commands
+are compared with the optimum, which does not."""
+
+
+def test_one_vehicle_scenes_give_the_stored_decisions():
     """10 recorded sequences (tests/planning/golden/make_one_vehicle.py, planners of c63de1f).
 
     The planners of c63de1f warm-started each solve from the unshifted previous solution, so the
     MPC replays them with ``shift_warm_start=False``; ``test_warm_start.py`` compares the default
-    (shifted) warm start with it. States, statuses and the rule planner's commands are identical;
-    the MPC's commands are identical up to the floating-point arithmetic of the CPU: the file was
-    made on another machine (1e-9 there, an Intel Xeon), and on another CPU a last-bit difference can
-    make a warm-started OSQP solve stop at another iteration, so that single commands move within
-    OSQP's tolerance (up to 0.06 m/s² measured on an AMD EPYC, with 87 % of the steps within
-    1e-9). The QP data themselves are checked exactly by the test above."""
+    (shifted) warm start with it. States and statuses are discrete: identical. The rule planner's
+    commands are closed-form arithmetic: identical to 1e-9. The MPC's commands are OSQP's answers
+    at its tolerances, whose last bits (and so the iteration it stops at) depend on the CPU: the
+    stored ones (made on an Intel Xeon) and the replayed ones are each compared with the exact
+    optimum of the step's QP (Clarabel, on the same QP data, which the test above checks
+    exactly), within :data:`OSQP_ACCURACY_MPS2`."""
     seqs = list(_sequences())
     assert len(seqs) == 10
     kinds = {str(seq["kind"]) for _, seq in seqs}
     assert kinds == {"oracle", "cv", "none"}
+    settings = {
+        "shift_warm_start": False,
+        "aia_cruise_cap": False,
+        "bounded_solver": None,
+        "deadline_ms": None,
+        "emergency_shortcut": False,
+    }
     states = set()
-    deltas = []
+    stored, replayed = [], []
     for _, seq in seqs:
-        out = replay(
-            seq,
-            MPCConfig(
-                shift_warm_start=False,
-                aia_cruise_cap=False,
-                bounded_solver=None,
-                deadline_ms=None,
-                emergency_shortcut=False,
-            ),
-        )
-        deltas.append(np.abs(out["mpc_a"] - seq["mpc_a"]))
+        out = replay(seq, MPCConfig(**settings))
+        exact = replay(seq, MPCConfig(backend="clarabel", **settings))
         assert np.max(np.abs(out["rule_a"] - seq["rule_a"])) <= 1e-9
         assert (out["mpc_state"] == seq["mpc_state"]).all()
+        assert (exact["mpc_state"] == seq["mpc_state"]).all()
         assert (out["rule_state"] == seq["rule_state"]).all()
         assert (out["mpc_status"] == seq["mpc_status"]).all()
+        stored.append(np.abs(seq["mpc_a"] - exact["mpc_a"]))
+        replayed.append(np.abs(out["mpc_a"] - exact["mpc_a"]))
         states |= {str(s) for s in seq["mpc_state"]}
     assert states == {"cruise", "follow", "aia", "rta"}  # the reference covers every state
-    deltas = np.concatenate(deltas)
-    assert np.max(deltas) <= 0.1
-    assert np.mean(deltas <= 1e-9) >= 0.75
+    for deltas in (np.concatenate(stored), np.concatenate(replayed)):
+        assert np.max(deltas) <= OSQP_ACCURACY_MPS2
+        assert np.mean(deltas <= 0.02) >= 0.9  # most steps far closer (p90 0.009 measured)
 
 
 # -- several vehicles, one QP ----------------------------------------------------------------------

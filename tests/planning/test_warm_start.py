@@ -80,18 +80,21 @@ def _spy(planner):
 
 
 def test_reset_forgets_the_step_to_shift():
-    """After ``reset()`` the first solve starts from OSQP's own iterate; the next ones are shifted."""
+    """After ``reset()`` the first solve starts from a new OSQP workspace's iterate (zero); the next
+    ones are shifted."""
     steps = list(_steps(_sequence(0)))[:14]
     planner = MPCPlanner(MPCConfig(shift_warm_start=True, **OSQP_ONLY))
     calls = _spy(planner)
     _run(planner, steps[:10])
     assert len(calls) == 9  # every step but the first
+    old = planner._solver
     planner.reset()
-    assert planner._last_step is None
+    assert planner._last_step is None and planner._solver is not old  # set up anew
+    calls = _spy(planner)
     _run(planner, steps[10:11])
-    assert len(calls) == 9
+    assert len(calls) == 0
     _run(planner, steps[11:14])
-    assert len(calls) == 12
+    assert len(calls) == 3
     assert MPCConfig().shift_warm_start  # on by default
     plain = MPCPlanner(MPCConfig(shift_warm_start=False, **OSQP_ONLY))
     plain_calls = _spy(plain)

@@ -520,9 +520,9 @@ def test_a_hanging_read_is_stopped_and_counted(tmp_path: Path) -> None:
         raise AssertionError("not stopped")
 
     target = fz.Target("slow", {"f.csv": b"a\n1\n"}, hang, xml=False)
-    t0 = time.perf_counter()
+    # stopped: not stopped, the read would end after 30 s with an AssertionError (outcome "other",
+    # error type AssertionError), however long stopping it takes on a busy machine
     res = fz.read_mutated(target, tmp_path, "f.csv", b"a\n1\n", "none", timeout_s=0.2)
-    assert time.perf_counter() - t0 < 5
     assert (res.outcome, res.error_type) == ("other", "ReadTimeout")
 
 
