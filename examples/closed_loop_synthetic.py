@@ -63,8 +63,10 @@ def main() -> None:
     for planner, predictor in (
         (RuleBasedPlanner(), None),
         (RuleBasedPlanner(), oracle),
-        (MPCPlanner(MPCConfig(horizon_steps=100)), None),
-        (MPCPlanner(MPCConfig(horizon_steps=100)), oracle),
+        # iteration budgets alone, as the closed loops' planners (mpcmerge.planning.make_planner):
+        # the same episode on a busy machine; MPCConfig's default also watches the wall clock
+        (MPCPlanner(MPCConfig(horizon_steps=100, wall_clock_guard=False)), None),
+        (MPCPlanner(MPCConfig(horizon_steps=100, wall_clock_guard=False)), oracle),
     ):
         ep = run_episode(scenario, planner, predictor)
         m = ep.metrics

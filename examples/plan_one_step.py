@@ -56,7 +56,9 @@ def main() -> None:
     # the HDV has merged 2 s later, with the ADS having kept its speed
     after = Observation(t_s=2.0, ego=VehicleState(s_m=27.44, v_mps=13.72), others=(hdv(s_m=38.6, d_m=0.1),))
 
-    for planner in (MPCPlanner(MPCConfig(horizon_steps=100)), RuleBasedPlanner()):
+    # wall_clock_guard=False: the deadline by iteration budgets alone, the same output on any machine
+    # (the default also stops a step on the wall clock, as on a vehicle)
+    for planner in (MPCPlanner(MPCConfig(horizon_steps=100, wall_clock_guard=False)), RuleBasedPlanner()):
         for label, obs, pred in (
             ("before the merge, with prediction", before, prediction),
             ("before the merge, no prediction  ", before, None),

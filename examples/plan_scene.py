@@ -19,7 +19,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from mpcmerge.planning import MPCPlanner, Observation, RuleBasedPlanner, SurroundingVehicle, VehicleState
+from mpcmerge.planning import (
+    MPCConfig,
+    MPCPlanner,
+    Observation,
+    RuleBasedPlanner,
+    SurroundingVehicle,
+    VehicleState,
+)
 from mpcmerge.prediction import Prediction
 
 L = 4.6  # every vehicle's length [m]
@@ -65,7 +72,9 @@ def main() -> None:
         9: forecast(m9, 0.45),
         4: forecast(left, 0.0),
     }  # the follower has none: it moves at constant speed
-    mpc = MPCPlanner()
+    # iteration budgets alone (the same output on a busy machine); MPCPlanner() also watches the
+    # wall clock for its 10 ms deadline (real time)
+    mpc = MPCPlanner(MPCConfig(wall_clock_guard=False))
     data = mpc.qp_data(scene, predictions)
     assert data.scene is not None
     print("roles:", {vid: role.value for vid, role in data.scene.roles.items()})

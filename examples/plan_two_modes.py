@@ -23,6 +23,7 @@ import numpy as np
 from mpcmerge.planning import (
     ContingencyConfig,
     ContingencyMPCPlanner,
+    MPCConfig,
     MPCPlanner,
     Observation,
     SurroundingVehicle,
@@ -55,8 +56,11 @@ def main() -> None:
         modes=np.stack([stay, merge]),  # (K, H, 3)
         mode_probs=probs,
     )
-    single = MPCPlanner().plan(obs, prediction)
-    planner = ContingencyMPCPlanner(contingency=ContingencyConfig(n_branches=2, p_min=0.1))
+    # wall_clock_guard=False: the 10 ms deadline by iteration budgets alone, so this prints the same
+    # on a busy machine; the default MPCConfig() also stops a step on the wall clock (real time)
+    unclocked = MPCConfig(wall_clock_guard=False)
+    single = MPCPlanner(unclocked).plan(obs, prediction)
+    planner = ContingencyMPCPlanner(unclocked, ContingencyConfig(n_branches=2, p_min=0.1))
     branched = planner.plan(obs, prediction)
     print(f"single-forecast MPC: a = {single.accel_mps2:+.3f} m/s², state {single.state.value}")
     print(
