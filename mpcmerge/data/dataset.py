@@ -5,6 +5,7 @@ Layout of a data folder::
     DIR/tracks.parquet    canonical track table (mpcmerge.data.schema)
     DIR/events.parquet    tidy events table, one row per merge (mpcmerge.data.events.EVENT_COLUMNS)
     DIR/summary.json      counts, wall time, distributions per population, the configuration
+    DIR/road.json         the site's road (mpcmerge.road.Road.to_dict), where the source has a map
     DIR/manifest.json     cache keys and file hashes; written last, removed first
     DIR/sumo/             network, routes, SUMO log and statistics (simulated data only)
 
@@ -41,11 +42,13 @@ from mpcmerge.data.io import (
 )
 from mpcmerge.data.schema import sampling_interval_s, validate_tracks
 from mpcmerge.exceptions import CacheError, ConfigError, DataFormatError
+from mpcmerge.road import Road
 from mpcmerge.types import LaneRole, Population
 
 __all__ = [
     "DATA_FORMAT_VERSION",
     "READ_FORMATS",
+    "ROAD_FILE",
     "Dataset",
     "build_from_tracks",
     "load_dataset",
@@ -56,6 +59,8 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 DATA_FORMAT_VERSION = 1
+ROAD_FILE = "road.json"
+"""The road of a data folder (where its source has a map)."""
 """Bumped whenever the tracks or events layout changes; part of every cache key."""
 
 _DISTRIBUTION_COLUMNS = (
@@ -82,6 +87,9 @@ class Dataset:
     """Tidy events table."""
     summary: dict[str, Any]
     """Contents of ``summary.json``."""
+    road: Road | None = None
+    """The site's road (``road.json``), ``None`` where the source has no map (the planners then
+    see the ADS's lane as a lateral band)."""
 
     def merge_events(self) -> list[MergeEvent]:
         """The events with their time series, rebuilt from the tracks with the stored thresholds."""
@@ -131,9 +139,15 @@ def _write_events(
     event_cfg: EventConfig,
     info: dict[str, Any],
     t_start: float,
+    road: Road | None = None,
 ) -> dict[str, Any]:
     events = events_table(list(iter_events(tracks, event_cfg)))
     write_parquet(events, folder / "events.parquet")
+    files = {"tracks": folder / "tracks.parquet", "events": folder / "events.parquet"}
+    if road is not None:
+        write_json(road.to_dict(), folder / ROAD_FILE)
+        files["road"] = folder / ROAD_FILE
+        info = {**info, "road": {"source": road.source, "lanes": road.lane_ids}}
     summary = {
         **info,
         **_events_summary(tracks, events),
@@ -145,7 +159,7 @@ def _write_events(
     write_manifest(
         folder,
         cache_key(tracks_key, event_cfg.to_dict()),
-        {"tracks": folder / "tracks.parquet", "events": folder / "events.parquet"},
+        files,
         {"tracks_key": tracks_key, "data_format_version": DATA_FORMAT_VERSION},
     )
     return summary
@@ -235,8 +249,9 @@ def simulate_dataset(
     dict
         The summary (also in ``summary.json``), with ``"cached"`` telling whether it was reused.
     """
-    from mpcmerge.data.sumo.runner import simulate
-    from mpcmerge.data.sumo.scenario import ScenarioConfig
+    from mpcmerge.data.sumo.road import road_from_net
+    from mpcmerge.data.sumo.runner import lane_table, simulate
+    from mpcmerge.data.sumo.scenario import ScenarioConfig, build_network
 
     t_start = time.perf_counter()
     folder = Path(out)
@@ -244,8 +259,10 @@ def simulate_dataset(
     event_cfg = event_cfg or EventConfig(boundary_d_m=0.0)
     tracks_key = cache_key("sumo", cfg.to_dict(), str(DATA_FORMAT_VERSION))
     state, summary = ("", None) if force else _reuse(folder, tracks_key, event_cfg)
-    if state == "full" and summary is not None:
+    if state == "full" and summary is not None and (folder / ROAD_FILE).is_file():
         return {**summary, "cached": True}
+    if state == "full":  # a folder from before the road: its tracks are kept, the rest made anew
+        state = "tracks"
     invalidate(folder)
     if state == "tracks":
         tracks = pd.read_parquet(folder / "tracks.parquet")
@@ -263,7 +280,11 @@ def simulate_dataset(
             "sim_dropped_vehicles": result.dropped_vehicles,
             "sim_wall_s": round(result.wall_s, 2),
         }
-    summary = _write_events(folder, tracks, tracks_key, event_cfg, info, t_start)
+    net = folder / "sumo" / "merge.net.xml"
+    if not net.is_file():
+        net = build_network(cfg, folder / "sumo")
+    road = road_from_net(net, lane_table(cfg), origin_y_m=cfg.boundary_y_m)
+    summary = _write_events(folder, tracks, tracks_key, event_cfg, info, t_start, road)
     return {**summary, "cached": False}
 
 
@@ -434,4 +455,24 @@ def load_dataset(folder: str | Path) -> Dataset:
         pd.read_parquet(folder / "tracks.parquet"), source=str(folder / "tracks.parquet")
     )
     events = pd.read_parquet(folder / "events.parquet")
-    return Dataset(folder=folder, tracks=tracks, events=events, summary=summary)
+    return Dataset(folder=folder, tracks=tracks, events=events, summary=summary, road=_load_road(folder))
+
+
+def _load_road(folder: Path) -> Road | None:
+    """A data folder's road (``None`` without ``road.json``).
+
+    Raises
+    ------
+    DataFormatError
+        Naming the file: unreadable, not JSON, or a road that :meth:`Road.from_dict` refuses (the
+        lane and the field named).
+    """
+    path = folder / ROAD_FILE
+    if not path.is_file():
+        return None
+    try:
+        return Road.from_dict(json.loads(path.read_bytes()))
+    except OSError as exc:
+        raise DataFormatError(f"{path}: cannot read the road ({exc.strerror or exc})") from exc
+    except (ValueError, ConfigError) as exc:  # JSONDecodeError, UnicodeDecodeError, a bad field
+        raise DataFormatError(f"{path}: not a valid road ({exc})") from exc

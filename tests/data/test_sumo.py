@@ -135,3 +135,61 @@ def test_fcd_reader_defaults_missing_attributes(tmp_path):
 
 def _frames_equal(a: pd.DataFrame, b: pd.DataFrame) -> None:
     pd.testing.assert_frame_equal(a.reset_index(drop=True), b.reset_index(drop=True))
+
+
+def test_the_networks_road_matches_the_scenario(tmp_path):
+    """The road of the default network (sumolib): three main lanes, the ramp and acceleration lane
+    as lane 0, which converges, ends at the acceleration lane's end and merges into lane 1."""
+    from mpcmerge.data.sumo.road import road_from_net
+    from mpcmerge.data.sumo.runner import lane_table
+    from mpcmerge.types import LaneRole
+
+    cfg = ScenarioConfig()
+    road = road_from_net(build_network(cfg, tmp_path), lane_table(cfg), origin_y_m=cfg.boundary_y_m)
+    w = cfg.lane_width_m
+    assert road.lane_ids == [0, 1, 2, 3]
+    assert [road.lane(k).role for k in range(4)] == [LaneRole.ACCELERATION] + [LaneRole.MAINLINE] * 3
+    for k in (1, 2, 3):
+        lane = road.lane(k)
+        assert lane.start_s == 0.0 and lane.end_s == pytest.approx(
+            cfg.accel_end_x_m + cfg.downstream_length_m
+        )
+        np.testing.assert_allclose(lane.right_d, (k - 1) * w, atol=1e-6)
+        np.testing.assert_allclose(lane.left_d, k * w, atol=1e-6)
+        assert lane.merges_into is None and lane.speed_limit_mps == pytest.approx(cfg.mainline_speed_mps)
+    acc = road.lane(0)
+    assert acc.merges_into == 1 and acc.end_s == pytest.approx(cfg.accel_end_x_m - 4.0, abs=4.0)
+    assert road.merge_point(0) == (acc.end_s, 1)
+    assert road.centre_d(0, cfg.merge_x_m + 10.0) == pytest.approx(-w / 2, abs=1e-6)  # parallel part
+    start = cfg.merge_x_m - cfg.ramp_length_m + 1.0
+    assert road.centre_d(0, start) < -cfg.ramp_offset_m  # the ramp starts far to the right
+    assert road.lane_at(cfg.merge_x_m + 50.0, -1.0) == 0 and road.lane_at(cfg.merge_x_m + 50.0, 1.0) == 1
+
+
+def test_a_bad_network_is_a_data_format_error_naming_the_file(tmp_path):
+    from mpcmerge.data.sumo.road import road_from_net
+    from mpcmerge.data.sumo.runner import lane_table
+
+    cfg = ScenarioConfig()
+    bad = tmp_path / "bad.net.xml"
+    bad.write_text("<net><edge id='x'><lane id='x_0' shape='0,0 1,1'")
+    with pytest.raises(DataFormatError, match=r"bad\.net\.xml: not a readable SUMO network"):
+        road_from_net(bad, lane_table(cfg), origin_y_m=0.0)
+    with pytest.raises(DataFormatError, match=r"missing\.net\.xml: no such SUMO network file"):
+        road_from_net(tmp_path / "missing.net.xml", lane_table(cfg), origin_y_m=0.0)
+    net = build_network(cfg, tmp_path / "net")
+    with pytest.raises(
+        DataFormatError, match=r"merge\.net\.xml: <lane id='accel_0'> is not in the site's lane table"
+    ):
+        road_from_net(net, {k: v for k, v in lane_table(cfg).items() if k != "accel_0"}, origin_y_m=0.0)
+
+
+def test_a_simulated_folder_holds_its_road(short_dataset):
+    folder, summary = short_dataset
+    ds = load_dataset(folder)
+    assert ds.road is not None and ds.road.lane_ids == [0, 1, 2, 3]
+    assert summary["road"]["lanes"] == [0, 1, 2, 3]
+    # every track row of a main lane lies on its road lane
+    rows = ds.tracks[(ds.tracks["lane_role"] == "mainline")].sample(200, random_state=0)
+    got = [ds.road.lane_at(s, d) for s, d in zip(rows["s_m"], rows["d_m"], strict=True)]
+    assert (np.array(got) == rows["lane"].to_numpy()).mean() > 0.95
