@@ -13,6 +13,7 @@ import numpy as np
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import Prediction
+from mpcmerge.road import Road
 
 __all__ = [
     "DEFAULT_WIDTH_M",
@@ -112,6 +113,12 @@ class SurroundingVehicle:
     """Its width [m]. A vehicle whose centre lies left of the ADS's lane but whose body reaches
     into it counts as in the lane (docs/planning.md, "Scenes"); :data:`DEFAULT_WIDTH_M` (a
     passenger car) unless the sensor or the data tell."""
+    lane_id: int | None = None
+    """The lane its centre is in (:meth:`mpcmerge.road.Road.lane_at`; ``None``: not known, or off
+    the road). Informative: with ``Observation.road`` the planners decide lane membership from the
+    road's geometry and the vehicle's body."""
+    lane_offset_m: float | None = None
+    """Offset of its centre from its lane's centre [m] (positive to the left; ``None``: not known)."""
 
     def __post_init__(self) -> None:
         # math on scalars: this runs for every perceived vehicle every step
@@ -127,6 +134,12 @@ class SurroundingVehicle:
             raise ConfigError(
                 f"SurroundingVehicle.d_m of vehicle {self.vehicle_id!r} must be finite with "
                 f"|d_m| <= {MAX_LATERAL_OFFSET_M:g} m, got {d!r}"
+            )
+        off = self.lane_offset_m
+        if off is not None and not (math.isfinite(off) and abs(off) <= MAX_LATERAL_OFFSET_M):
+            raise ConfigError(
+                f"SurroundingVehicle.lane_offset_m of vehicle {self.vehicle_id!r} must be finite with "
+                f"|offset| <= {MAX_LATERAL_OFFSET_M:g} m or None, got {off!r}"
             )
 
 
@@ -167,6 +180,13 @@ class Observation:
     """Lateral position of the left boundary of the ADS's lane [m]: a forecast entering the band
     ``[lane_boundary_d_m, lane_left_boundary_d_m)`` enters the lane. ``inf`` (the default, the
     two-body replay): everything left of the right boundary is the ADS's lane."""
+    road: Road | None = None
+    """The road (:class:`~mpcmerge.road.Road`, optional). With it, the ADS's lane is
+    ``ego_lane_id``'s strip of the road, not the band of the two boundaries above: a vehicle is
+    in the lane when its body reaches into that strip from either side, and a forecast enters
+    the lane at its first step whose body does (docs/planning.md, "Scenes")."""
+    ego_lane_id: int | None = None
+    """The ADS's lane in ``road`` (needed with a road, and only with one)."""
 
     def __post_init__(self) -> None:
         t, length = self.t_s, self.ego_length_m
@@ -193,6 +213,18 @@ class Observation:
                     f"Observation.others: vehicle id {dup} appears {ids.count(dup)} times; "
                     "every perceived vehicle needs its own id"
                 )
+        if self.road is not None:
+            if not isinstance(self.road, Road):
+                raise ConfigError(f"Observation.road must be a Road or None, got {type(self.road).__name__}")
+            if self.ego_lane_id is None or self.ego_lane_id not in self.road.lane_ids:
+                raise ConfigError(
+                    f"Observation.ego_lane_id must name a lane of Observation.road (lanes "
+                    f"{self.road.lane_ids}), got {self.ego_lane_id!r}"
+                )
+        elif self.ego_lane_id is not None:
+            raise ConfigError(
+                f"Observation.ego_lane_id={self.ego_lane_id!r} needs Observation.road (the lanes it names)"
+            )
         if not self.lane_left_boundary_d_m > self.lane_boundary_d_m:
             raise ConfigError(
                 f"Observation.lane_left_boundary_d_m={self.lane_left_boundary_d_m!r} must lie left of "

@@ -40,7 +40,7 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState, Observation
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.scene import Role, Scene, future_on
-from mpcmerge.planning.situation import assess_entry, steps_within
+from mpcmerge.planning.situation import assess_entry, lane_mask, steps_within
 from mpcmerge.prediction.base import Prediction
 
 __all__ = ["Branch", "ContingencyConfig", "branch_weights", "contingency_branches", "mode_prediction"]
@@ -184,10 +184,7 @@ def contingency_branches(
             nominal_aia = sv is not None and sv.situation.state is DrivingState.AIA
             # every mode's first step in the lane within t_p at once (merge_index of each mode)
             n = steps_within(pred, obs.t_s, params.prediction_horizon_s)
-            d = pred.modes[ks, :n, 1]
-            inside = d >= obs.lane_boundary_d_m
-            if obs.lane_left_boundary_d_m != float("inf"):
-                inside &= d < obs.lane_left_boundary_d_m
+            inside = lane_mask(obs, vehicle, pred.modes[ks, :n, 0], pred.modes[ks, :n, 1])
             entering = inside.any(axis=1)
             first = inside.argmax(axis=1) if n else np.zeros(len(ks), dtype=int)
             for k, index in zip(ks[entering].tolist(), first[entering].tolist(), strict=True):

@@ -56,11 +56,13 @@ from mpcmerge.planning.situation import (
     Situation,
     assess_entry,
     assess_vehicle,
+    entry_index,
     gap_m,
-    merge_index,
+    lane_mask,
     probable_entry,
 )
 from mpcmerge.prediction.base import Prediction
+from mpcmerge.road import ENCROACHMENT_M as _ROAD_ENCROACHMENT_M
 
 __all__ = [
     "ACCEL_TOLERANCE_MPS2",
@@ -79,9 +81,10 @@ __all__ = [
     "predictions_by_id",
 ]
 
-ENCROACHMENT_M = 0.1
-"""How far a vehicle's body must reach over the ADS's left lane line to count as in the lane [m]
-(:func:`occupies_lane`): less is lane-keeping wander, a body on the line, a passing car."""
+ENCROACHMENT_M = _ROAD_ENCROACHMENT_M
+"""How far a vehicle's body must reach over the ADS's left lane line (or, with a road, over
+either) to count as in the lane [m] (:func:`occupies_lane`): less is lane-keeping wander, a body
+on the line, a passing car. The road's :data:`mpcmerge.road.ENCROACHMENT_M`."""
 
 EXTENSION_MARGIN_RATE_MPS = 0.5
 """Least growth of a forecast's margin past its last step [m/s] (a speed error of 0.5 m/s)."""
@@ -189,12 +192,19 @@ class Scene:
 def occupies_lane(observation: Observation, vehicle: SurroundingVehicle) -> bool:
     """Whether a perceived vehicle is in the ADS's lane for the planner.
 
-    Its centre is in the lane (``in_ego_lane``), or its centre lies left of the lane
+    With ``observation.road``: its body reaches more than :data:`ENCROACHMENT_M` into the ADS's
+    lane strip, from the right or the left, whatever the reader's lane numbering
+    (:func:`~mpcmerge.planning.situation.lane_mask`; ``in_ego_lane`` is not read). Without a road:
+    its centre is in the lane (``in_ego_lane``), or its centre lies left of the lane
     (``d ≥ lane_left_boundary_d_m``) and its body reaches more than :data:`ENCROACHMENT_M` into
-    it (``d − width/2 <`` the left boundary − :data:`ENCROACHMENT_M`). The right boundary is the
-    merge boundary: there a vehicle counts from its centre's crossing, the paper's lane-change
+    it (``d − width/2 <`` the left boundary − :data:`ENCROACHMENT_M`). The right boundary is then
+    the merge boundary: there a vehicle counts from its centre's crossing, the paper's lane-change
     point, and before it through its forecast (a merger).
     """
+    if observation.road is not None:
+        return bool(
+            lane_mask(observation, vehicle, np.array([vehicle.state.s_m]), np.array([vehicle.d_m]))[0]
+        )
     if vehicle.in_ego_lane:
         return True
     left = observation.lane_left_boundary_d_m
@@ -376,9 +386,11 @@ def _entry_steps(
     vehicle.
     """
     right, left = observation.lane_boundary_d_m, observation.lane_left_boundary_d_m
-    if len(outside) == 1:
-        pred = outside[0][2]
-        return [merge_index(pred, right, observation.t_s, params.prediction_horizon_s, left, p_star)]
+    if len(outside) == 1 or observation.road is not None:  # the road's lane: vehicle by vehicle
+        return [
+            entry_index(observation, vehicle, pred, params.prediction_horizon_s, p_star)
+            for _, vehicle, pred in outside
+        ]
     limit = observation.t_s + params.prediction_horizon_s + 1e-9
     counts = []
     for _, _, pred in outside:
@@ -444,8 +456,10 @@ def assess_scene(
         vehicle = perceived
         vid = vehicle.vehicle_id
         pred = predictions.get(vid)
-        if not vehicle.in_ego_lane and occupies_lane(observation, vehicle):
-            vehicle = replace(vehicle, in_ego_lane=True)  # on the lane line: in the way now
+        inside = occupies_lane(observation, vehicle)
+        if inside != vehicle.in_ego_lane:
+            # on the lane line: in the way now; with a road, the road decides either way
+            vehicle = replace(vehicle, in_ego_lane=inside)
         if vehicle.in_ego_lane:
             gap = gap_m(vehicle.state.s_m, ego.s_m, vehicle.length_m, observation.ego_length_m)
             if gap <= -(vehicle.length_m + observation.ego_length_m):  # wholly behind in the lane

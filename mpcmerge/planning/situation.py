@@ -10,6 +10,7 @@ import numpy as np
 from mpcmerge.planning.base import DrivingState, Observation, SurroundingVehicle
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.prediction.base import Prediction
+from mpcmerge.road import ENCROACHMENT_M
 
 __all__ = [
     "Situation",
@@ -18,7 +19,9 @@ __all__ = [
     "assess_vehicle",
     "can_yield",
     "conflict_entry",
+    "entry_index",
     "gap_m",
+    "lane_mask",
     "merge_index",
     "predicted_merge_time",
     "probable_entry",
@@ -94,6 +97,40 @@ def merge_index(
     return probable_entry(prediction, n, i if inside[i] else -1, p_threshold)
 
 
+def lane_mask(obs: Observation, vehicle: SurroundingVehicle, s_m: np.ndarray, d_m: np.ndarray) -> np.ndarray:
+    """Which positions ``(s_m[k], d_m[k])`` of ``vehicle`` put it in the ADS's lane.
+
+    With ``obs.road``: its body reaches more than :data:`~mpcmerge.road.ENCROACHMENT_M` into the
+    ADS's lane strip (:meth:`~mpcmerge.road.Road.overlap_array`), from either side. Without: its
+    centre lies in the band ``[lane_boundary_d_m, lane_left_boundary_d_m)``.
+    """
+    d = np.asarray(d_m, dtype=float)
+    road = obs.road
+    if road is not None and obs.ego_lane_id is not None:
+        reach = road.overlap_array(obs.ego_lane_id, s_m, d, vehicle.length_m, vehicle.width_m)
+        return reach > ENCROACHMENT_M
+    inside = d >= obs.lane_boundary_d_m
+    if obs.lane_left_boundary_d_m != float("inf"):
+        inside &= d < obs.lane_left_boundary_d_m
+    return inside
+
+
+def entry_index(
+    obs: Observation,
+    vehicle: SurroundingVehicle,
+    prediction: Prediction,
+    horizon_s: float,
+    p_threshold: float | None = None,
+) -> int:
+    """:func:`merge_index` in the observation's lane (:func:`lane_mask`: the road's, or the band)."""
+    n = steps_within(prediction, obs.t_s, horizon_s)
+    if n == 0:
+        return -1
+    inside = lane_mask(obs, vehicle, prediction.s_m[:n], prediction.d_m[:n])
+    i = int(inside.argmax())
+    return probable_entry(prediction, n, i if inside[i] else -1, p_threshold)
+
+
 def probable_entry(prediction: Prediction, n: int, index: int, p_threshold: float | None) -> int:
     """The earlier of ``index`` (-1: none) and the first step (of ``n``) with ``p_merge >= p_threshold``.
 
@@ -165,14 +202,7 @@ def assess_vehicle(
         return Situation(state, gap, True, obs.t_s, gap)
     if prediction is None:
         return Situation(DrivingState.CRUISE, gap, False, inf, inf)
-    i = merge_index(
-        prediction,
-        obs.lane_boundary_d_m,
-        obs.t_s,
-        params.prediction_horizon_s,
-        obs.lane_left_boundary_d_m,
-        params.merge_probability_threshold,
-    )
+    i = entry_index(obs, hdv, prediction, params.prediction_horizon_s, params.merge_probability_threshold)
     return assess_entry(obs, hdv, prediction, i, params, previous)
 
 
