@@ -18,7 +18,7 @@ from mpcmerge.sim.closed_loop import ScenarioConfig, make_scenario, run_episode
 from mpcmerge.sim.evaluate import build_tasks, run_tasks
 from tests.data.synthetic import merge_scene
 
-COLUMNS = ("a_cmd", "state", "status", "escalated", "branches", "binding_branch", "critical_id")
+COLUMNS = ("a_cmd_mps2", "state", "status", "escalated", "branches", "binding_branch", "critical_id")
 """What a step decided (its timings aside)."""
 
 
@@ -65,10 +65,9 @@ def merge():
 
 def _decisions(episode):
     out = {}
-    for c in COLUMNS:
-        if c in episode.series:
-            x = episode.series[c].to_numpy()
-            out[c] = x.astype(str) if x.dtype == object else x  # the strings, not their addresses
+    for c in COLUMNS:  # every one of them, so that a renamed column cannot leave the test empty
+        x = episode.series[c].to_numpy()
+        out[c] = x.astype(str) if x.dtype == object else x  # the strings, not their addresses
     return out
 
 
