@@ -10,7 +10,7 @@ Stages, each into its own folder under ``--out`` (default ``runs/demo``):
    :attr:`DemoConfig.max_train_windows` windows per epoch) and the kinematic baselines
    (``mpcmerge predict train``);
 4. ``prediction``: the predictors on held-out vehicles (``mpcmerge predict evaluate``);
-5. ``planning``: the closed loop, rule and MPC planners × no prediction, the oracle and the
+5. ``planning``: the closed loop, rule, MPC and IDM planners × no prediction, the oracle and the
    transformer (fed the online style estimate), on :attr:`DemoConfig.plan_events` events evenly
    spaced by id, with the Scenario figures (``mpcmerge plan evaluate``; the two-body replay);
 6. ``traffic``: the same planners and predictors (and constant velocity) in recorded traffic,
@@ -268,7 +268,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         style_model=str(folders["style"] / "classifier_clusters.json"),
         workers=cfg.workers,
         seed=cfg.seed,
-        planners=("rule", "mpc"),
+        planners=("rule", "mpc", "idm"),
         horizons_s=(float(cfg.plan_horizon_s),),
     )
     grids = {
@@ -464,7 +464,7 @@ def report_markdown(out: Path, data_summary: dict[str, Any], walls: dict[str, An
     for fig in pred.get("figures", []):
         lines += [f"![{Path(fig).stem}](prediction/{Path(fig).name})", ""]
     lines += [
-        "## Closed loop (rule and MPC planners)",
+        "## Closed loop (rule, MPC and IDM planners)",
         "",
         f"{plan['config']['n_events_run']} events, t_p = {plan['config']['horizons_s']} s. "
         "min TTC: `∞` means the ADS never closed on the HDV in its lane.",

@@ -14,8 +14,9 @@ from mpcmerge.planning.rule import RuleBasedPlanner
 
 __all__ = ["DEFAULT_HORIZON_S", "DEFAULT_PLANNERS", "PLANNERS", "make_planner"]
 
-PLANNERS = ("rule", "mpc", "cmpc")
-"""Planner names: the paper's rule planner, the MPC and the contingency MPC."""
+PLANNERS = ("rule", "mpc", "cmpc", "idm")
+"""Planner names: the paper's rule planner, the MPC, the contingency MPC and the IDM baseline
+(:class:`~mpcmerge.planning.idm.IDMPlanner`)."""
 DEFAULT_PLANNERS = ("rule", "mpc")
 """The planners a command runs when none are named: the contingency MPC is asked for by name
 (``--planners rule mpc cmpc``); with a forecast without modes it plans as the MPC."""
@@ -36,9 +37,10 @@ def make_planner(
     Parameters
     ----------
     name
-        ``"rule"``, ``"mpc"`` or ``"cmpc"`` (:data:`PLANNERS`; ``"cmpc"``: the contingency MPC,
-        :class:`~mpcmerge.planning.contingency.ContingencyMPCPlanner` with its default
-        :class:`~mpcmerge.planning.branches.ContingencyConfig`).
+        ``"rule"``, ``"mpc"``, ``"cmpc"`` or ``"idm"`` (:data:`PLANNERS`; ``"cmpc"``: the
+        contingency MPC, :class:`~mpcmerge.planning.contingency.ContingencyMPCPlanner` with its
+        default :class:`~mpcmerge.planning.branches.ContingencyConfig`; ``"idm"``: the IDM baseline,
+        :class:`~mpcmerge.planning.idm.IDMPlanner` with the published parameters).
     horizon_s
         t_p, how far ahead a predicted merge triggers AIA [s]. For the MPC its QP horizon stays at
         :class:`MPCConfig`'s default.
@@ -69,4 +71,8 @@ def make_planner(
         return ContingencyMPCPlanner(
             MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard, wall_clock_guard=wall_clock_guard)
         )
+    if name == "idm":
+        from mpcmerge.planning.idm import IDMPlanner
+
+        return IDMPlanner(params, dt_s=dt_s)
     raise ConfigError(f"unknown planner {name!r}; expected one of {PLANNERS}")

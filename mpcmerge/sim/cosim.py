@@ -52,7 +52,7 @@ from mpcmerge.types import LaneRole
 
 __all__ = ["COSIM_DEFAULT_PLANNERS", "COSIM_PLANNERS", "CosimConfig", "Encounter", "choose_ads", "run_cosim"]
 
-COSIM_PLANNERS = ("sumo", "rule", "mpc", "cmpc")
+COSIM_PLANNERS = ("sumo", "rule", "mpc", "cmpc", "idm")
 COSIM_DEFAULT_PLANNERS = ("sumo", "rule", "mpc")
 """The co-simulation's planners when none are named (``cmpc`` is asked for by name)."""
 """``sumo``: SUMO's own driver in the ADS's seat (the paired baseline); ``rule``, ``mpc``: ours."""
