@@ -23,7 +23,7 @@ from mpcmerge.planning.base import (
 from mpcmerge.planning.model import actuator_lag_model
 from mpcmerge.prediction.base import Prediction, Predictor
 from mpcmerge.prediction.context import SceneContext, SiteGeometry
-from mpcmerge.sim.metrics import rms_jerk_mps3, scene_safety, tet_s, tit_s2
+from mpcmerge.sim.metrics import hard_braking, rms_jerk_mps3, scene_safety, tet_s, tit_s2
 from mpcmerge.sim.traffic import Traffic, hdv_traffic
 from mpcmerge.style.classifier import StyleClassifier
 from mpcmerge.style.online import OnlineStyleEstimator
@@ -203,6 +203,17 @@ def episode_metrics(
     solve = series["solve_time_s"].to_numpy()
     counts = Counter(series["state"])
     seen = series["n_seen"].to_numpy() if "n_seen" in series else np.ones(len(series))
+    trigger = series["critical_id"].to_numpy() if "critical_id" in series else np.full(len(series), -1)
+    braking = hard_braking(
+        series["t_s"].to_numpy(),
+        a,
+        series["v_ego_mps"].to_numpy(dtype=float),
+        series["s_ego_m"].to_numpy(dtype=float),
+        lead_gap,
+        trigger,
+        dt_s,
+    )
+    unwarranted = [(t, vid) for t, vid, ok in braking if not ok]
     return {
         "collision": bool(np.any(at_fault | not_at_fault)),
         "collision_at_fault": bool(np.any(at_fault)),
@@ -231,6 +242,9 @@ def episode_metrics(
         "mean_vehicles_perceived": float(np.mean(seen)) if len(seen) else 0.0,
         "max_decel_mps2": float(max(0.0, -a.min())),
         "rms_jerk_mps3": rms_jerk_mps3(a, dt_s),
+        "hard_braking": len(braking),
+        "unwarranted_hard_braking": len(unwarranted),
+        "unwarranted_hard_braking_at": ";".join(f"{t:.2f}@{vid}" for t, vid in unwarranted),
         "mean_speed_mps": float(series["v_ego_mps"].mean()),
         "distance_m": float(series["s_ego_m"].iloc[-1] - series["s_ego_m"].iloc[0]),
         "time_in_state_s": {k: round(v * dt_s, 3) for k, v in sorted(counts.items())},

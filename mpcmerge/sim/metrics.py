@@ -16,7 +16,29 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["drac_mps2", "overlapping", "rms_jerk_mps3", "scene_safety", "tet_s", "tit_s2", "ttc_s"]
+__all__ = [
+    "HARD_BRAKING_MIN_S",
+    "HARD_BRAKING_MPS2",
+    "WARRANT_LOOKAHEAD_S",
+    "WARRANT_TIME_GAP_S",
+    "drac_mps2",
+    "hard_braking",
+    "overlapping",
+    "rms_jerk_mps3",
+    "scene_safety",
+    "tet_s",
+    "tit_s2",
+    "ttc_s",
+]
+
+HARD_BRAKING_MPS2 = 3.0
+"""A hard-braking episode: the ADS decelerates at least this much [m/s^2] ..."""
+HARD_BRAKING_MIN_S = 0.3
+"""... for at least this long [s] (:func:`hard_braking`)."""
+WARRANT_LOOKAHEAD_S = 4.0
+"""How far the ground truth is read after an episode starts for its warrant [s]."""
+WARRANT_TIME_GAP_S = 1.5
+"""A vehicle in the ADS's lane ahead within this time gap warrants the braking [s]."""
 
 
 def overlapping(gap_m: ArrayLike, in_lane: ArrayLike, overlap_m: ArrayLike) -> np.ndarray:
@@ -210,4 +232,47 @@ def _runs(contact: np.ndarray, starts: np.ndarray, kind_start: np.ndarray) -> np
     out[:, 0] = kind_start[:, 0]
     for k in range(1, contact.shape[1]):  # a contact keeps the kind of its first step
         out[:, k] = contact[:, k] & (kind_start[:, k] | (out[:, k - 1] & ~starts[:, k]))
+    return out
+
+
+def hard_braking(
+    t_s: ArrayLike,
+    accel_mps2: ArrayLike,
+    v_ego_mps: ArrayLike,
+    s_ego_m: ArrayLike,
+    lead_gap_m: ArrayLike,
+    trigger_id: ArrayLike,
+    dt_s: float,
+) -> list[tuple[float, int, bool]]:
+    """The ADS's hard-braking episodes and whether each was warranted: ``(start, vehicle, warranted)``.
+
+    An episode: the acceleration at or below ``−HARD_BRAKING_MPS2`` for at least
+    :data:`HARD_BRAKING_MIN_S` without a break. It is **warranted** when, in the ground truth of
+    the :data:`WARRANT_LOOKAHEAD_S` from its start, a vehicle's body is in the ADS's lane ahead of
+    it within a :data:`WARRANT_TIME_GAP_S` time gap (``lead_gap ≤ 1.5 s · v``, the series'
+    nearest vehicle ahead in the lane), or a collision would have followed without the braking:
+    the ADS kept at its speed from the episode's start (``s_start + v_start (t − t_start)``) reaches
+    that vehicle (``lead_gap − (s_kept − s) ≤ 0``). Every other episode is unwarranted. The
+    vehicle is ``trigger_id`` at the start (the planner's critical vehicle; −1: none).
+    """
+    t = np.asarray(t_s, dtype=float)
+    a = np.asarray(accel_mps2, dtype=float)
+    v = np.asarray(v_ego_mps, dtype=float)
+    s = np.asarray(s_ego_m, dtype=float)
+    gap = np.asarray(lead_gap_m, dtype=float)
+    ids = np.asarray(trigger_id)
+    hard = a <= -HARD_BRAKING_MPS2
+    edges = np.diff(np.r_[0, hard.astype(np.int8), 0])
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    out = []
+    for k0, k1 in zip(starts.tolist(), ends.tolist(), strict=True):
+        if (k1 - k0) * dt_s < HARD_BRAKING_MIN_S - 1e-9:
+            continue
+        window = (t >= t[k0]) & (t <= t[k0] + WARRANT_LOOKAHEAD_S + 1e-9)
+        g = gap[window]
+        ahead = np.isfinite(g)
+        close = bool(np.any(g[ahead] <= WARRANT_TIME_GAP_S * v[window][ahead]))
+        kept = s[k0] + v[k0] * (t[window] - t[k0])
+        collides = bool(np.any(g[ahead] - (kept - s[window])[ahead] <= 0.0))
+        out.append((float(t[k0]), int(ids[k0]) if len(ids) else -1, close or collides))
     return out

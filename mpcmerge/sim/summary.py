@@ -96,6 +96,29 @@ def _count(g: pd.DataFrame, column: str) -> int:
     return int(g[column].sum()) if column in g else 0
 
 
+def unwarranted_braking(g: pd.DataFrame) -> dict[str, Any]:
+    """The unwarranted hard-braking episodes of a run's encounters.
+
+    (:func:`~mpcmerge.sim.metrics.hard_braking`): their count, per 100 encounters, and each one's
+    encounter (``event_id``), start time and triggering vehicle (−1: none).
+    """
+    if "unwarranted_hard_braking" not in g:
+        return {"count": 0, "per_100_encounters": 0.0, "hard_braking": 0, "episodes": []}
+    count = int(g["unwarranted_hard_braking"].sum())
+    episodes = []
+    ids = g["event_id"] if "event_id" in g else pd.Series(range(len(g)), index=g.index)
+    for enc, text in zip(ids.tolist(), g["unwarranted_hard_braking_at"].fillna("").astype(str), strict=True):
+        for item in filter(None, text.split(";")):
+            t, _, vid = item.partition("@")
+            episodes.append({"encounter": int(enc), "t_s": float(t), "vehicle_id": int(vid)})
+    return {
+        "count": count,
+        "per_100_encounters": round(100.0 * count / max(len(g), 1), 3),
+        "hard_braking": int(g["hard_braking"].sum()) if "hard_braking" in g else count,
+        "episodes": episodes,
+    }
+
+
 def _run_entry(g: pd.DataFrame) -> dict[str, Any]:
     ttc = g["min_ttc_s"].to_numpy(dtype=float)
     rear = g["min_rear_ttc_s"].to_numpy(dtype=float) if "min_rear_ttc_s" in g else np.full(len(g), np.inf)
@@ -123,6 +146,7 @@ def _run_entry(g: pd.DataFrame) -> dict[str, Any]:
         "tet_s": {"mean": round(float(g["tet_s"].mean()), 4)},
         "max_decel_mps2": {"p95": round(float(np.percentile(g["max_decel_mps2"], 95)), 4)},
         "rms_jerk_mps3": {"mean": round(float(g["rms_jerk_mps3"].mean()), 4)},
+        "unwarranted_hard_braking": unwarranted_braking(g),
         "solve_ms": {
             "median": round(float(g["solve_ms_median"].median()), 4),
             "p99": round(float(np.percentile(g["solve_ms_p99"], 99)), 4),

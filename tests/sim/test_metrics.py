@@ -53,3 +53,33 @@ def test_hdv_wholly_behind_is_no_conflict():
     np.testing.assert_allclose(ttc, [np.inf, 0.0, 0.0])
     np.testing.assert_array_equal(overlapping(gap, lane, 9.1), [False, True, True])
     assert drac_mps2(gap, np.array([15.0] * 3), np.array([10.0] * 3), lane, overlap_m=9.1)[0] == 0.0
+
+
+def test_hard_braking_is_warranted_by_a_close_leader_or_a_collision_without_it():
+    from mpcmerge.sim.metrics import hard_braking
+
+    dt = 0.1
+    t = dt * np.arange(150)
+    v = np.full(150, 20.0)
+    s = 20.0 * t
+    a = np.zeros(150)
+    a[10:15] = -4.0  # 0.5 s at 4 m/s^2: an episode
+    a[50:52] = -5.0  # 0.2 s: too short to be one
+    a[70:80] = -3.5
+    ids = np.full(150, -1)
+    ids[10], ids[70] = 7, 9
+    nothing = np.full(150, np.inf)
+    eps = hard_braking(t, a, v, s, nothing, ids, dt)
+    assert [(round(x, 2), vid, ok) for x, vid, ok in eps] == [(1.0, 7, False), (7.0, 9, False)]
+    # a leader 25 m ahead at 20 m/s in the window: within 1.5 s (30 m): warranted
+    close = nothing.copy()
+    close[12:20] = 25.0
+    assert [ok for *_, ok in hard_braking(t, a, v, s, close, ids, dt)] == [True, False]
+    # a leader 31 m ahead (just beyond 1.5 s) all along, because the ADS brakes at 5 m/s^2: had it
+    # kept its speed it would have reached the leader within 4 s (31 - 2.5 tau^2 <= 0 at 3.5 s)
+    tau = np.clip(t - t[70], 0.0, None)
+    s_braking = s - 2.5 * tau**2
+    far = nothing.copy()
+    far[70:] = 31.0
+    assert [ok for *_, ok in hard_braking(t, a, v, s_braking, far, ids, dt)] == [False, True]
+    assert [ok for *_, ok in hard_braking(t, a, v, s, far, ids, dt)] == [False, False]  # no braking gain
