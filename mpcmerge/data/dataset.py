@@ -52,6 +52,7 @@ __all__ = [
     "Dataset",
     "build_from_tracks",
     "load_dataset",
+    "load_road",
     "read_to_folder",
     "simulate_dataset",
 ]
@@ -296,6 +297,7 @@ def build_from_tracks(
     source_key: str,
     event_cfg: EventConfig | None = None,
     force: bool = False,
+    road: Road | None = None,
 ) -> dict[str, Any]:
     """Write a data folder from a track table read by one of the readers (or reuse it).
 
@@ -313,18 +315,21 @@ def build_from_tracks(
         Event thresholds (default :class:`EventConfig`, boundary estimated per event).
     force
         Rebuild even when the folder is complete for these inputs.
+    road
+        The site's road, stored as ``road.json`` (``None``: the source has no map).
     """
     t_start = time.perf_counter()
     folder = Path(out)
     event_cfg = event_cfg or EventConfig()
-    tracks_key = cache_key("reader", source_key, str(DATA_FORMAT_VERSION))
+    road_part = [] if road is None else [json.dumps(road.to_dict(), sort_keys=True)]
+    tracks_key = cache_key("reader", source_key, *road_part, str(DATA_FORMAT_VERSION))
     state, summary = ("", None) if force else _reuse(folder, tracks_key, event_cfg)
     if state == "full" and summary is not None:
         return {**summary, "cached": True}
     invalidate(folder)
     tracks = validate_tracks(tracks, source=source)
     write_parquet(tracks, folder / "tracks.parquet")
-    summary = _write_events(folder, tracks, tracks_key, event_cfg, {"sim_source": source}, t_start)
+    summary = _write_events(folder, tracks, tracks_key, event_cfg, {"sim_source": source}, t_start, road)
     return {**summary, "cached": False}
 
 
@@ -455,10 +460,10 @@ def load_dataset(folder: str | Path) -> Dataset:
         pd.read_parquet(folder / "tracks.parquet"), source=str(folder / "tracks.parquet")
     )
     events = pd.read_parquet(folder / "events.parquet")
-    return Dataset(folder=folder, tracks=tracks, events=events, summary=summary, road=_load_road(folder))
+    return Dataset(folder=folder, tracks=tracks, events=events, summary=summary, road=load_road(folder))
 
 
-def _load_road(folder: Path) -> Road | None:
+def load_road(folder: str | Path) -> Road | None:
     """A data folder's road (``None`` without ``road.json``).
 
     Raises
@@ -467,7 +472,7 @@ def _load_road(folder: Path) -> Road | None:
         Naming the file: unreadable, not JSON, or a road that :meth:`Road.from_dict` refuses (the
         lane and the field named).
     """
-    path = folder / ROAD_FILE
+    path = Path(folder) / ROAD_FILE
     if not path.is_file():
         return None
     try:

@@ -14,11 +14,13 @@ import pandas as pd
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import Predictor
+from mpcmerge.road import Road
 
 __all__ = ["PREDICTORS", "cached_model", "find_checkpoint", "make_predictor"]
 
-PREDICTORS = ("none", "oracle", "cv", "transformer")
-"""Predictor names (``"none"``: the planner gets no prediction)."""
+PREDICTORS = ("none", "oracle", "cv", "lane_cv", "transformer")
+"""Predictor names (``"none"``: the planner gets no prediction; ``"lane_cv"``: constant velocity
+along the vehicle's lane, which needs the site's road)."""
 
 
 def find_checkpoint(model: str | Path) -> Path:
@@ -50,6 +52,7 @@ def make_predictor(
     model_path: str | Path | None = None,
     *,
     series: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+    road: Road | None = None,
 ) -> Predictor | None:
     """A fresh predictor by name (``None`` for ``"none"``).
 
@@ -66,16 +69,20 @@ def make_predictor(
         (:func:`mpcmerge.prediction.models.neural.load_predictor`).
     series
         The oracle's records already split by vehicle (id → ``(t, states)``).
+    road
+        The site's road, for ``"lane_cv"``.
 
     Notes
     -----
     ``"oracle"`` replays the recorded future (an upper bound); ``"cv"`` extrapolates at constant
-    velocity.
+    velocity; ``"lane_cv"`` moves at constant speed along the vehicle's own lane
+    (:class:`~mpcmerge.prediction.models.lane.LaneConstantVelocityPredictor`).
 
     Raises
     ------
     ConfigError
-        For an unknown name, an oracle without records, or a transformer without a model.
+        For an unknown name, an oracle without records, a transformer without a model, or
+        ``lane_cv`` without a road.
     """
     if name == "none":
         return None
@@ -87,10 +94,8 @@ def make_predictor(
         if tracks is None:
             raise ConfigError("the oracle predictor needs the recorded tracks it replays")
         return OraclePredictor(tracks)
-    if name == "cv":
-        from mpcmerge.prediction.models.kinematic import ConstantVelocityPredictor
-
-        return ConstantVelocityPredictor()
+    if name in ("cv", "lane_cv"):
+        return _constant_velocity(name, road)
     if name == "transformer":
         if model_path is None:
             raise ConfigError("the transformer predictor needs a trained model: pass --model DIR")
@@ -107,6 +112,22 @@ def make_predictor(
         predictor = load_predictor(find_checkpoint(model_path))
         return predictor
     raise ConfigError(f"unknown predictor {name!r}; expected one of {PREDICTORS}")
+
+
+def _constant_velocity(name: str, road: Road | None) -> Predictor:
+    """``cv`` or ``lane_cv`` (which needs the road)."""
+    if name == "cv":
+        from mpcmerge.prediction.models.kinematic import ConstantVelocityPredictor
+
+        return ConstantVelocityPredictor()
+    from mpcmerge.prediction.models.lane import LaneConstantVelocityPredictor
+
+    if road is None:
+        raise ConfigError(
+            "the lane_cv predictor needs the site's road (a data folder's road.json; this source has "
+            "no map): use cv"
+        )
+    return LaneConstantVelocityPredictor(road)
 
 
 @functools.lru_cache(maxsize=4)

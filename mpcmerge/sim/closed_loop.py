@@ -23,6 +23,7 @@ from mpcmerge.planning.base import (
 from mpcmerge.planning.model import actuator_lag_model
 from mpcmerge.prediction.base import Prediction, Predictor
 from mpcmerge.prediction.context import SceneContext, SiteGeometry
+from mpcmerge.road import Road
 from mpcmerge.sim.metrics import hard_braking, rms_jerk_mps3, scene_safety, tet_s, tit_s2
 from mpcmerge.sim.traffic import Traffic, hdv_traffic
 from mpcmerge.style.classifier import StyleClassifier
@@ -278,6 +279,16 @@ def _safety_columns(
     return {k: v for k, v in out.items() if v.ndim == 1}
 
 
+def _lane_of(road: Road | None, s: float, d: float) -> dict[str, Any]:
+    """A perceived vehicle's lane and offset from its centre on the road (none without a road)."""
+    if road is None:
+        return {}
+    lane_id = road.lane_at(s, d)
+    if lane_id is None:
+        return {}
+    return {"lane_id": lane_id, "lane_offset_m": d - road.centre_d(lane_id, s)}
+
+
 def _prediction_horizon_s(planner: Planner, dt_s: float) -> float:
     """How far ahead the planner looks: its t_p, and the MPC's horizon if longer [s]."""
     params = getattr(planner, "params", None)
@@ -465,6 +476,7 @@ def run_episode(
         widths = np.where(np.isfinite(traffic.width_m), traffic.width_m, DEFAULT_WIDTH_M)
     half_ego = 0.5 * cfg.ego_length_m
     left = traffic.left_d_m
+    road = traffic.road if traffic.ego_lane_id is not None else None
     rows: list[dict[str, Any]] = []
     ego_s = np.empty(n)
     ego_v = np.empty(n)
@@ -475,7 +487,7 @@ def run_episode(
         with np.errstate(invalid="ignore"):
             perceived = np.abs(s_col - x[0]) <= traffic.sensor_range_m  # NaN (not on the road): no
         idx = np.flatnonzero(perceived)
-        lane = traffic.in_lane(d_col)
+        lane = traffic.occupancy(s_col, d_col, DEFAULT_WIDTH_M)
         others = tuple(
             SurroundingVehicle(
                 vehicle_id=int(traffic.ids[i]),
@@ -484,6 +496,7 @@ def run_episode(
                 length_m=float(lengths[i]),
                 in_ego_lane=bool(lane[i]),
                 width_m=float(widths[i]),
+                **_lane_of(road, float(s_col[i]), float(d_col[i])),
             )
             for i in idx
         )
@@ -495,6 +508,8 @@ def run_episode(
             ego_length_m=cfg.ego_length_m,
             lane_boundary_d_m=traffic.right_d_m,
             lane_left_boundary_d_m=left,
+            road=road,
+            ego_lane_id=traffic.ego_lane_id if road is not None else None,
         )
         predictions: dict[int, Prediction] = {}
         if predictor is not None and len(idx):
@@ -557,7 +572,11 @@ def run_episode(
     series = pd.DataFrame(rows)
     gaps = traffic.s_m - ego_s[None, :] - 0.5 * (lengths[:, None] + cfg.ego_length_m)
     safety = scene_safety(
-        gaps, traffic.in_lane(traffic.d_m), ego_v, traffic.v_mps, lengths + cfg.ego_length_m
+        gaps,
+        traffic.occupancy(traffic.s_m, traffic.d_m, DEFAULT_WIDTH_M),
+        ego_v,
+        traffic.v_mps,
+        lengths + cfg.ego_length_m,
     )
     for name, values in safety.items():
         if values.ndim == 1:

@@ -269,7 +269,7 @@ def cmd_cosim(args: argparse.Namespace) -> int:
     from mpcmerge.sim.cosim import CosimConfig
     from mpcmerge.sim.cosim_outputs import cosim_to_folder
 
-    cfg = CosimConfig(seed=args.seed, minutes=args.minutes, ads_every_s=args.ads_every)
+    cfg = CosimConfig(seed=args.seed, minutes=args.minutes, ads_every_s=args.ads_every, network=args.network)
     check_style_model(args.style_model)
     update, close = _progress("co-simulation (simulated seconds, all cells)", unit="s")
     try:
@@ -306,11 +306,19 @@ def cmd_cosim(args: argparse.Namespace) -> int:
 
 def add_cosim_command(groups: Any) -> None:
     """Add ``cosim`` to the CLI's sub-parsers ``groups``."""
+    from mpcmerge.data.sumo.scenario import NETWORKS
     from mpcmerge.sim.cosim import COSIM_DEFAULT_PLANNERS, COSIM_PLANNERS, CosimConfig
 
     p = groups.add_parser("cosim", help="the ADS drives inside SUMO among reactive drivers")
     p.add_argument("--out", required=True, type=output_folder, help="output folder")
     p.add_argument("--seed", type=random_seed, default=42, help="scenario seed (default 42, the data's)")
+    p.add_argument(
+        "--network",
+        choices=NETWORKS,
+        default="default",
+        help="the SUMO network: default (22 m/s, a long parallel ramp) or taper (33 m/s, a ramp at an "
+        "angle, a short acceleration lane and a taper)",
+    )
     p.add_argument(
         "--minutes",
         type=positive_float,
@@ -334,8 +342,9 @@ def add_cosim_command(groups: Any) -> None:
         "--predictors",
         nargs="+",
         default=["none", "cv", "transformer"],
-        choices=["none", "cv", "transformer"],
-        help="predictors of rule, mpc and cmpc (default all; the transformer needs --model)",
+        choices=["none", "cv", "lane_cv", "transformer"],
+        help="predictors of rule, mpc, cmpc and idm (default none cv transformer; the transformer "
+        "needs --model; lane_cv: constant speed along each vehicle's lane of the network's road)",
     )
     p.add_argument("--model", default=None, help="model folder of `mpcmerge predict train`")
     p.add_argument(

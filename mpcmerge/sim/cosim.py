@@ -38,25 +38,37 @@ from typing import Any
 
 import numpy as np
 
+from mpcmerge.data.sumo.road import road_from_net
 from mpcmerge.data.sumo.runner import lane_table, sumo_command
-from mpcmerge.data.sumo.scenario import ScenarioConfig, build_network, write_routes
+from mpcmerge.data.sumo.scenario import NETWORKS, ScenarioConfig, build_network, write_routes
 from mpcmerge.exceptions import ConfigError, MpcMergeError, SimulationError
 from mpcmerge.planning.base import Observation, Planner, SurroundingVehicle, VehicleState
 from mpcmerge.planning.model import actuator_lag_model
 from mpcmerge.prediction.base import Prediction, Predictor
 from mpcmerge.prediction.context import SEARCH_RANGE_M, SceneContext
+from mpcmerge.road import Road
 from mpcmerge.sim.closed_loop import _prediction_horizon_s, uses_context
 from mpcmerge.style.classifier import StyleClassifier
 from mpcmerge.style.online import OnlineStyleEstimator
 from mpcmerge.types import LaneRole
 
-__all__ = ["COSIM_DEFAULT_PLANNERS", "COSIM_PLANNERS", "CosimConfig", "Encounter", "choose_ads", "run_cosim"]
+__all__ = [
+    "COSIM_DEFAULT_PLANNERS",
+    "COSIM_PLANNERS",
+    "CosimConfig",
+    "Encounter",
+    "choose_ads",
+    "network_road",
+    "run_cosim",
+]
 
 COSIM_PLANNERS = ("sumo", "rule", "mpc", "cmpc", "idm")
 COSIM_DEFAULT_PLANNERS = ("sumo", "rule", "mpc")
 """The co-simulation's planners when none are named (``cmpc`` is asked for by name)."""
 """``sumo``: SUMO's own driver in the ADS's seat (the paired baseline); ``rule``, ``mpc``: ours."""
 
+ADS_LANE = 1
+"""The ADS's lane in the network's road: the rightmost main lane, the merge target."""
 _SPEED_MODE_OFF = 32  # every check off (SUMO's TraCI docs: speed mode 32)
 _SPEED_MODE_DEFAULT = 31
 _LANE_CHANGE_OFF = 0
@@ -71,6 +83,9 @@ class CosimConfig:
 
     seed: int = 42
     """Seed of the scenario (demand, populations, SUMO's own ``--seed``)."""
+    network: str = "default"
+    """The scenario's network (:data:`~mpcmerge.data.sumo.scenario.NETWORKS`,
+    :meth:`~mpcmerge.data.sumo.scenario.ScenarioConfig.preset`)."""
     minutes: float = 30.0
     """Simulated time [min], warm-up included."""
     warmup_s: float = 120.0
@@ -115,10 +130,13 @@ class CosimConfig:
             )
         if round(self.step_s * 1000) != self.step_s * 1000:
             raise ConfigError(f"CosimConfig.step_s={self.step_s!r}: SUMO time is integer milliseconds")
+        if self.network not in NETWORKS:
+            raise ConfigError(f"CosimConfig.network must be one of {NETWORKS}, got {self.network!r}")
 
     def scenario(self) -> ScenarioConfig:
-        """The data set's scenario with this seed, length, step and teleport time."""
-        return ScenarioConfig(
+        """The data set's scenario of this network, with this seed, length, step and teleport time."""
+        return ScenarioConfig.preset(
+            self.network,
             seed=self.seed,
             minutes=self.minutes,
             step_length_s=self.step_s,
@@ -133,8 +151,8 @@ class Encounter:
     ads_id: str
     t_start_s: float
     rows: list[dict[str, Any]] = field(default_factory=list)
-    seen: dict[int, list[tuple[int, float, float, float, float]]] = field(default_factory=dict)
-    """vehicle id -> (step, s, d, v, length) while perceived."""
+    seen: dict[int, list[tuple[int, float, float, float, float, float, bool]]] = field(default_factory=dict)
+    """vehicle id -> (step, s, d, v, length, width, in the ADS's lane) while perceived."""
     collisions: list[dict[str, Any]] = field(default_factory=list)
     end_reason: str = ""
     merges: dict[int, str] = field(default_factory=dict)
@@ -184,6 +202,12 @@ def _centre(pos: tuple[float, float], angle_deg: float, length: float) -> tuple[
     return pos[0] - 0.5 * length * math.cos(h), pos[1] - 0.5 * length * math.sin(h)
 
 
+def network_road(cfg: CosimConfig, workdir: Path) -> Road:
+    """The road of the co-simulation's network (built into ``workdir``), in the tracks' frame."""
+    scen = cfg.scenario()
+    return road_from_net(build_network(scen, workdir), lane_table(scen), origin_y_m=scen.boundary_y_m)
+
+
 def run_cosim(
     cfg: CosimConfig,
     planner_name: str,
@@ -217,9 +241,10 @@ def run_cosim(
     ads_ids = set(choose_ads(routes, cfg))
     lanes = lane_table(scen)
     boundary_y = scen.boundary_y_m
+    road = road_from_net(net, lanes, origin_y_m=boundary_y)  # the planners' Observation.road
     width = scen.lane_width_m
     takeover_x = scen.merge_x_m - cfg.takeover_before_m
-    handback_x = scen.accel_end_x_m + cfg.handback_margin_m
+    handback_x = scen.merge_end_x_m + cfg.handback_margin_m
     horizon = cfg.minutes * 60.0
     dt = cfg.step_s
     ad, bd = actuator_lag_model(dt, cfg.actuator_lag_s)
@@ -341,7 +366,7 @@ def run_cosim(
                         reason = _encounter_step(
                             libsumo, vid, st, results, hist, lengths, widths, lane_role, from_ramp,
                             estimators, predictor, t, k, cfg, width, handback_x, ad, bd, step_ms,
-                            forecasts, scene,
+                            forecasts, scene, road,
                         )  # fmt: skip
                     except libsumo.TraCIException as exc:
                         reason = f"libsumo: {exc}"
@@ -480,6 +505,7 @@ def _encounter_step(
     step_ms: list[float],
     forecasts: dict[tuple[int, float], tuple[Prediction, float]],
     scene: _StepScene | None = None,
+    road: Road | None = None,
 ) -> str:
     """One control step of one ADS; returns the reason it ends ("" while it goes on).
 
@@ -487,6 +513,9 @@ def _encounter_step(
     time [ms]: a vehicle several ADSs perceive is forecast once (the same history, style estimate,
     scene and horizon give the same forecast), and each ADS's step time counts it at that cost.
     ``scene`` gives an interaction-aware predictor each target's scene (``None``: no scene).
+    ``road``: the network's road; the ADS's lane is its lane 1 (the merge target lane), and a
+    vehicle is in it when its body reaches into it from either side (``None``: its centre in
+    ``[0, width)``).
     """
     enc: Encounter = st["enc"]
     me = int(vid)
@@ -504,7 +533,8 @@ def _encounter_step(
         i = int(oid)
         h = hist[i][-1]
         s, d, v = h[1], h[2], h[4]
-        in_lane = 0.0 <= d < width
+        lane_id = None if road is None else road.lane_at(s, d)
+        in_lane = 0.0 <= d < width if road is None else road.overlaps(ADS_LANE, s, d, lengths[i], widths[i])
         others.append(
             SurroundingVehicle(
                 vehicle_id=i,
@@ -513,9 +543,11 @@ def _encounter_step(
                 length_m=lengths[i],
                 in_ego_lane=in_lane,
                 width_m=widths[i],
+                lane_id=lane_id,
+                lane_offset_m=None if lane_id is None or road is None else d - road.centre_d(lane_id, s),
             )
         )
-        enc.seen.setdefault(i, []).append((st["k"], s, d, v, lengths[i]))
+        enc.seen.setdefault(i, []).append((st["k"], s, d, v, lengths[i], widths[i], in_lane))
         # a ramp vehicle entering the target lane near the ADS: a merge, ahead of or behind it
         if i not in enc.merges and lane_role.get(i) is LaneRole.MAINLINE and len(hist[i]) > 1:
             prev_d = hist[i][-2][2]
@@ -525,6 +557,7 @@ def _encounter_step(
     x[0], x[1] = s_me, v_me  # SUMO moved it; the lag state a is the model's own
     a_cmd = float("nan")
     state = ""
+    critical = -1
     branches = 1
     reused_ms = 0.0  # forecasts another ADS computed this step: counted at their cost
     t0 = time.perf_counter()
@@ -536,6 +569,8 @@ def _encounter_step(
             ego_length_m=ego_len,
             lane_boundary_d_m=0.0,
             lane_left_boundary_d_m=width,
+            road=road,
+            ego_lane_id=None if road is None else ADS_LANE,
         )
         predictions: dict[int, Prediction] | None = None
         if predictor is not None:
@@ -578,6 +613,7 @@ def _encounter_step(
         res = planner.plan(obs, predictions)
         a_cmd = res.accel_mps2
         state = res.state.value
+        critical = -1 if res.critical_vehicle_id is None else int(res.critical_vehicle_id)
         branches = res.branches
         x_next = ad @ x + bd[:, 0] * a_cmd
         x_next[1] = max(x_next[1], 0.0)
@@ -593,6 +629,7 @@ def _encounter_step(
             "state": state,
             "branches": branches,
             "length_m": ego_len,
+            "critical_id": critical,
         }
     )
     st["k"] += 1

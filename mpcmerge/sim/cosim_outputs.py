@@ -21,8 +21,16 @@ import pandas as pd
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import Planner
 from mpcmerge.prediction.base import Predictor
-from mpcmerge.sim.cosim import COSIM_DEFAULT_PLANNERS, COSIM_PLANNERS, CosimConfig, Encounter, run_cosim
-from mpcmerge.sim.metrics import rms_jerk_mps3, scene_safety, tet_s, tit_s2
+from mpcmerge.sim.cosim import (
+    COSIM_DEFAULT_PLANNERS,
+    COSIM_PLANNERS,
+    CosimConfig,
+    Encounter,
+    network_road,
+    run_cosim,
+)
+from mpcmerge.sim.metrics import hard_braking, rms_jerk_mps3, scene_safety, tet_s, tit_s2
+from mpcmerge.sim.summary import unwarranted_braking
 from mpcmerge.style.classifier import StyleClassifier
 
 __all__ = [
@@ -55,13 +63,12 @@ def encounter_row(enc: Encounter, cfg: CosimConfig, planner: str, predictor: str
     v_o = np.full((len(ids), n_t), np.nan)
     lane = np.zeros((len(ids), n_t), dtype=bool)
     lengths = np.zeros(len(ids))
-    width = cfg.scenario().lane_width_m
     for j, i in enumerate(ids):
-        for k, s, d, v, length in enc.seen[i]:
+        for k, s, _, v, length, _, in_lane in enc.seen[i]:
             if k < n_t:
                 gap[j, k] = s - s_ego[k] - 0.5 * (length + ego_len)
                 v_o[j, k] = v
-                lane[j, k] = 0.0 <= d < width
+                lane[j, k] = in_lane  # as the planner saw it (with the road: the body in the lane)
         lengths[j] = enc.seen[i][-1][4]
     safety = scene_safety(gap, lane, v_ego, v_o, lengths + ego_len) if n_t else {"ttc_s": np.zeros(0)}
     ttc = safety["ttc_s"]
@@ -70,6 +77,14 @@ def encounter_row(enc: Encounter, cfg: CosimConfig, planner: str, predictor: str
     state_s = {st: dt * states.count(st) for st in sorted(set(states))}
     at_fault = [c for c in enc.collisions if c["ads_collider"]]
     merges = list(enc.merges.values())
+    braking = []
+    if n_t > 1:
+        t_rows = np.array([r["t_s"] for r in enc.rows], dtype=float)
+        trigger = np.array([r.get("critical_id", -1) for r in enc.rows])
+        braking = hard_braking(
+            t_rows[1:], accel, v_ego[1:], s_ego[1:], safety["lead_gap_m"][1:], trigger[1:], dt
+        )
+    unwarranted = [(t, vid) for t, vid, ok in braking if not ok]
     return {
         "planner": planner,
         "predictor": predictor,
@@ -86,6 +101,9 @@ def encounter_row(enc: Encounter, cfg: CosimConfig, planner: str, predictor: str
         "tit_s2": tit_s2(ttc, dt),
         "max_decel_mps2": float(max(0.0, -accel.min())) if len(accel) else 0.0,
         "rms_jerk_mps3": rms_jerk_mps3(accel, dt),
+        "hard_braking": len(braking),
+        "unwarranted_hard_braking": len(unwarranted),
+        "unwarranted_hard_braking_at": ";".join(f"{t:.2f}@{vid}" for t, vid in unwarranted),
         "mean_speed_mps": float(v_ego.mean()) if n_t else float("nan"),
         "n_merges": len(merges),
         "merges_ahead": merges.count("ahead"),
@@ -116,6 +134,7 @@ def run_entry(rows: pd.DataFrame, step_ms: list[float]) -> dict[str, Any]:
         "tet_s": {"mean": round(float(rows["tet_s"].mean()), 4)},
         "max_decel_mps2": {"p95": round(float(np.percentile(rows["max_decel_mps2"], 95)), 4)},
         "rms_jerk_mps3": {"mean": round(float(rows["rms_jerk_mps3"].mean()), 4)},
+        "unwarranted_hard_braking": unwarranted_braking(rows.rename(columns={"ads_id": "event_id"})),
         "mean_speed_mps": round(float(rows["mean_speed_mps"].mean()), 4),
         "merges_ahead_share": (
             round(float(rows["merges_ahead"].sum() / n_merge.sum()), 4) if n_merge.sum() else None
@@ -159,6 +178,8 @@ def run_cell(
         torch.set_num_threads(1)
         assert cell.model is not None
         predictor = cached_model(cell.model)
+    elif cell.predictor == "lane_cv":
+        predictor = make_predictor("lane_cv", road=network_road(cell.config, Path(cell.workdir) / "road"))
     elif cell.predictor != "none":
         predictor = make_predictor(cell.predictor)
     style = (

@@ -33,6 +33,7 @@ from mpcmerge.planning.mpc import SolverFallbackWarning
 from mpcmerge.planning.registry import DEFAULT_HORIZON_S, DEFAULT_PLANNERS, PLANNERS, make_planner
 from mpcmerge.prediction.base import Predictor
 from mpcmerge.prediction.registry import PREDICTORS, cached_model, make_predictor
+from mpcmerge.road import Road
 from mpcmerge.sim.closed_loop import Episode, ScenarioConfig, make_scenario, run_episode, uses_context
 from mpcmerge.sim.summary import PAPER_TABLE3, TABLE3_HORIZONS_S, bootstrap_ci, summarise, table3_markdown
 from mpcmerge.sim.traffic import (
@@ -160,7 +161,15 @@ def _cached_traffic_index(folder: str) -> TrafficIndex:
     from mpcmerge.data.dataset import load_dataset
 
     ds = load_dataset(folder)
-    return TrafficIndex.from_tracks(ds.tracks, ds.events)
+    return TrafficIndex.from_tracks(ds.tracks, ds.events, ds.road)
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_road(folder: str) -> Road | None:
+    """A data folder's road, once per process (``None``: its source has no map)."""
+    from mpcmerge.data.dataset import load_road
+
+    return load_road(folder)
 
 
 @functools.lru_cache(maxsize=4)
@@ -197,7 +206,8 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
         predictor = cached_model(str(task.model_path))
     else:  # the oracle knows every replayed vehicle's future in recorded traffic
         series = traffic.series if traffic is not None else None
-        predictor = make_predictor(task.predictor, task.hdv_track, task.model_path, series=series)
+        road = _cached_road(str(task.data_folder)) if task.data_folder is not None else None
+        predictor = make_predictor(task.predictor, task.hdv_track, task.model_path, series=series, road=road)
     if traffic is None and task.data_folder is not None and uses_context(predictor):
         # the two-body replay: the HDV's recorded neighbours for the predictor's scene only
         scene = context_traffic(

@@ -19,10 +19,14 @@ resamples those (the same ones removed as in :func:`recorded_traffic`) into a
 what the planner perceives nor what the safety metrics score.
 
 Positions are resampled onto the control grid once per episode (linear interpolation, ``NaN``
-outside a vehicle's record); a vehicle's centre is in the ADS's lane when its ``d`` lies in
-``[right, left)``, the target lane's boundaries (the right one is the event's merge boundary; the
-left one, for recorded traffic, ``right + 2 (c − right)`` with ``c`` the median ``d`` of the
-target lane's rows of the data set).
+outside a vehicle's record). **With the data set's road** (``road.json``; recorded traffic) a
+vehicle is in the ADS's lane when its body reaches more than
+:data:`~mpcmerge.road.ENCROACHMENT_M` into the target lane's strip of the road, from either side
+(:meth:`Traffic.occupancy`), and the planner gets the road in ``Observation.road``. **Without a
+road** (the two-body replay, the paper's protocol, and data sets whose source has no map) a
+vehicle's centre is in the ADS's lane when its ``d`` lies in ``[right, left)``, the target lane's
+boundaries (the right one is the event's merge boundary; the left one, for recorded traffic,
+``right + 2 (c − right)`` with ``c`` the median ``d`` of the target lane's rows of the data set).
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import HISTORY_COLUMNS
 from mpcmerge.prediction.context import SEARCH_RANGE_M
 from mpcmerge.prediction.windows import STATE_COLUMNS, vehicle_series
+from mpcmerge.road import ENCROACHMENT_M, Road
 from mpcmerge.types import LaneRole
 
 __all__ = [
@@ -132,6 +137,37 @@ class Traffic:
     context: ContextTraffic | None = field(default=None, repr=False)
     """More vehicles for the predictor's scene context only (:func:`context_traffic`; the two-body
     replay), on top of :attr:`ids`'."""
+    road: Road | None = field(default=None, repr=False)
+    """The site's road (``None``: the ADS's lane is the band ``[right_d_m, left_d_m)``)."""
+    ego_lane_id: int | None = None
+    """The ADS's lane in :attr:`road`."""
+
+    def occupancy(self, s_m: np.ndarray, d_m: np.ndarray, default_width_m: float) -> np.ndarray:
+        """Whether the vehicles are in the ADS's lane at stations ``s_m`` and offsets ``d_m``.
+
+        Shapes ``(n,)`` (one step) or ``(n, T)``. With a road: the body (its length and width,
+        ``default_width_m`` where unknown) reaches into the ADS's lane from either side; without:
+        :meth:`in_lane` (the centre in the band). ``NaN``: no.
+        """
+        if self.road is None or self.ego_lane_id is None:
+            return self.in_lane(d_m)
+        widths = np.full(len(self.length_m), default_width_m)
+        if self.width_m is not None:
+            widths = np.where(np.isfinite(self.width_m), self.width_m, default_width_m)
+        shape = (-1,) + (1,) * (np.ndim(s_m) - 1)
+        length, width = self.length_m.reshape(shape), widths.reshape(shape)
+        lane = self.road.lane(self.ego_lane_id)
+        s = np.nan_to_num(np.asarray(s_m, dtype=float), nan=-np.inf)
+        d = np.asarray(d_m, dtype=float)
+        lo, hi = d - 0.5 * width, d + 0.5 * width
+        best = np.full(np.broadcast(s, d).shape, -np.inf)
+        for x in (s - 0.5 * length, s, s + 0.5 * length):
+            inside = (x >= lane.start_s) & (x <= lane.end_s)
+            xs = np.clip(np.where(np.isfinite(x), x, lane.start_s), lane.start_s, lane.end_s)
+            reach = np.minimum(hi, lane.left(xs)) - np.maximum(lo, lane.right(xs))
+            best = np.maximum(best, np.where(inside, reach, -np.inf))
+        with np.errstate(invalid="ignore"):
+            return best > ENCROACHMENT_M
 
     @property
     def lane_width_m(self) -> float:
@@ -243,10 +279,14 @@ class TrafficIndex:
     """The track table (for history tables of predictors without an array path)."""
     width_m: dict[int, float] = field(default_factory=dict, repr=False)
     """Each vehicle's width [m] (from the tracks' ``width_m``; a vehicle without one is unknown)."""
+    road: Road | None = field(default=None, repr=False)
+    """The data set's road (``None``: the source has no map)."""
 
     @classmethod
-    def from_tracks(cls, tracks: pd.DataFrame, events: pd.DataFrame | None = None) -> TrafficIndex:
-        """Index a canonical track table (and its events table, for the merge points)."""
+    def from_tracks(
+        cls, tracks: pd.DataFrame, events: pd.DataFrame | None = None, road: Road | None = None
+    ) -> TrafficIndex:
+        """Index a canonical track table (and its events table, for the merge points; its road)."""
         series = vehicle_series(tracks)
         g = tracks.groupby("vehicle_id", sort=True)
         span = pd.DataFrame(
@@ -284,6 +324,7 @@ class TrafficIndex:
             lane_centre_d_m=centres,
             merge_points=points,
             tracks=tracks,
+            road=road,
         )
 
     def left_boundary_d_m(self, lane: int, right_d_m: float) -> float:
@@ -398,6 +439,8 @@ def recorded_traffic(
         merge_points=points,
         source=index.tracks,
         width_m=np.array([index.width_m.get(v, math.nan) for v in kept]),
+        road=index.road if index.road is not None and lane in index.road.lane_ids else None,
+        ego_lane_id=lane if index.road is not None and lane in index.road.lane_ids else None,
     )
 
 

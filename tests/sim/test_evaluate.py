@@ -34,6 +34,7 @@ RUN_KEYS = {
     "tet_s",
     "max_decel_mps2",
     "rms_jerk_mps3",
+    "unwarranted_hard_braking",
     "solve_ms",
 }
 
