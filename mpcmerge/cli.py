@@ -87,7 +87,15 @@ def _cmd_data_simulate(args: argparse.Namespace) -> int:
     from mpcmerge.data.dataset import simulate_dataset
     from mpcmerge.data.sumo.scenario import ScenarioConfig
 
-    cfg = load_json_config(args.config, ScenarioConfig) if args.config else ScenarioConfig()
+    if args.config:
+        cfg = load_json_config(args.config, ScenarioConfig)
+        if args.network is not None and args.network != cfg.network:
+            raise ConfigError(
+                f"data simulate: --network {args.network} and the --config file's network "
+                f"{cfg.network!r} disagree; give one of them"
+            )
+    else:
+        cfg = ScenarioConfig.preset(args.network or "default")
     overrides = {k: v for k, v in (("seed", args.seed), ("minutes", args.minutes)) if v is not None}
     if overrides:
         cfg = dataclasses.replace(cfg, **overrides)
@@ -286,6 +294,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--seed", type=random_seed, default=None, help="random seed (default 42)")
     sim.add_argument("--minutes", type=positive_float, default=None, help="simulated minutes (default 22)")
+    sim.add_argument(
+        "--network",
+        choices=("default", "taper"),
+        default=None,
+        help="the SUMO network: default (22 m/s, a long parallel ramp) or taper (33 m/s, a ramp at an "
+        "angle, a short acceleration lane and a taper); default: default",
+    )
     sim.add_argument("--config", type=existing_file, default=None, help="JSON file of ScenarioConfig fields")
     sim.add_argument("--force", action="store_true", help="rebuild even if the folder is up to date")
     sim.set_defaults(func=_cmd_data_simulate)

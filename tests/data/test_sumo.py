@@ -193,3 +193,37 @@ def test_a_simulated_folder_holds_its_road(short_dataset):
     rows = ds.tracks[(ds.tracks["lane_role"] == "mainline")].sample(200, random_state=0)
     got = [ds.road.lane_at(s, d) for s, d in zip(rows["s_m"], rows["d_m"], strict=True)]
     assert (np.array(got) == rows["lane"].to_numpy()).mean() > 0.95
+
+
+def test_the_taper_network_and_its_road(tmp_path):
+    """The taper network: 33 m/s, a straight ramp that joins at an angle, a 100 m parallel
+    acceleration lane and a taper in which lane 0 converges onto the main road before it ends;
+    the lane table names every lane netconvert made, internal ones too."""
+    from mpcmerge.data.sumo.road import road_from_net
+    from mpcmerge.data.sumo.runner import lane_table
+    from mpcmerge.types import LaneRole
+
+    cfg = ScenarioConfig.preset("taper")
+    assert cfg.mainline_speed_mps == 33.0 and cfg.network == "taper"
+    assert ScenarioConfig.preset("default").to_dict() == ScenarioConfig().to_dict()
+    assert "network" not in ScenarioConfig().to_dict()  # the default's cache key as before
+    net_path = build_network(cfg, tmp_path)
+    net = sumolib.net.readNet(str(net_path), withInternal=True)
+    table = lane_table(cfg)
+    ids = {ln.getID() for e in net.getEdges(withInternal=True) for ln in e.getLanes()}
+    assert ids <= set(table), sorted(ids - set(table))
+    assert net.getEdge("taper").getLane(0).getOutgoing() == []
+    road = road_from_net(net_path, table, origin_y_m=cfg.boundary_y_m)
+    w = cfg.lane_width_m
+    acc = road.lane(0)
+    assert acc.role is LaneRole.ACCELERATION and acc.merges_into == 1
+    assert acc.end_s == pytest.approx(cfg.merge_end_x_m, abs=10.0)
+    parallel = road.centre_d(0, cfg.merge_x_m + 50.0)
+    assert parallel == pytest.approx(-w / 2, abs=1e-6)
+    assert road.centre_d(0, acc.end_s) > parallel + 0.4 * w  # it converged almost half a lane
+    # the ramp before the acceleration lane joins at an angle: its centre moves all along
+    x_ramp = np.linspace(cfg.merge_x_m - cfg.ramp_length_m + 20.0, cfg.merge_x_m - 20.0, 5)
+    assert np.all(np.diff([road.centre_d(0, x) for x in x_ramp]) > 1.0)
+    assert road.lane(1).speed_limit_mps == pytest.approx(33.0)
+    with pytest.raises(Exception, match="unknown network 'ring'"):
+        ScenarioConfig.preset("ring")

@@ -44,13 +44,26 @@ class SimulationResult:
 def lane_table(cfg: ScenarioConfig) -> dict[str, tuple[int, LaneRole]]:
     """Map SUMO lane ids of the scenario network to the site's (lane number, lane role).
 
-    Lane numbers of the SUMO site: 0 = the ramp and the acceleration lane, 1 = rightmost mainline
-    lane (the merge target lane), 2 = middle, 3 = leftmost.
+    Lane numbers of the SUMO site: 0 = the ramp and the acceleration lane (and the taper of the
+    ``"taper"`` network), 1 = rightmost mainline lane (the merge target lane), 2 = middle,
+    3 = leftmost. Internal junction lanes as netconvert names them for each network.
     """
     table: dict[str, tuple[int, LaneRole]] = {
         "ramp_0": (0, LaneRole.RAMP),
         "accel_0": (0, LaneRole.ACCELERATION),
     }
+    if cfg.network == "taper":
+        table["taper_0"] = (0, LaneRole.ACCELERATION)
+        table[":merge_start_0_0"] = (0, LaneRole.ACCELERATION)  # the ramp's link comes first here
+        table[":merge_end_0_0"] = (0, LaneRole.ACCELERATION)
+        for k in range(3):
+            main = (k + 1, LaneRole.MAINLINE)
+            for lane in (f"main_in_{k}", f"main_out_{k}", f"accel_{k + 1}", f"taper_{k + 1}"):
+                table[lane] = main
+            table[f":merge_start_1_{k}"] = main
+            table[f":merge_end_0_{k + 1}"] = main
+            table[f":taper_end_0_{k}"] = main
+        return table
     for k in range(3):
         table[f"main_in_{k}"] = (k + 1, LaneRole.MAINLINE)
         table[f"main_out_{k}"] = (k + 1, LaneRole.MAINLINE)

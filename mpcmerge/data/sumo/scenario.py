@@ -32,6 +32,7 @@ from mpcmerge.types import Population
 
 __all__ = [
     "DEFAULT_POPULATIONS",
+    "NETWORKS",
     "ParamDist",
     "PopulationSpec",
     "ScenarioConfig",
@@ -124,10 +125,21 @@ DEFAULT_POPULATIONS: dict[Population, PopulationSpec] = {
 }
 
 
+NETWORKS = ("default", "taper")
+"""The scenario's road networks (:attr:`ScenarioConfig.network`; ``ScenarioConfig.preset``)."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class ScenarioConfig:
     """Everything that defines one simulated data set; its hash keys the cache."""
 
+    network: str = "default"
+    """``"default"``: the three-lane road with a long ramp whose last 100 m run parallel, a 250 m
+    acceleration lane, 22 m/s. ``"taper"`` (:meth:`preset`): a highway (33 m/s) whose ramp joins at
+    an angle through a short parallel acceleration lane and a taper in which the acceleration lane
+    converges half a lane width onto the main road before it ends (docs/data.md)."""
+    taper_length_m: float = 120.0
+    """Length of the taper after the parallel acceleration lane [m] (``"taper"`` only)."""
     seed: int = 42
     """Seed of the demand generator and of SUMO (``--seed``)."""
     minutes: float = 22.0
@@ -209,6 +221,12 @@ class ScenarioConfig:
                 f"ScenarioConfig.step_length_s={self.step_length_s!r}: SUMO time is integer milliseconds; "
                 "use a multiple of 0.001 s (0.033 for the paper's 30 Hz)"
             )
+        if self.network not in NETWORKS:
+            raise ConfigError(f"ScenarioConfig.network must be one of {NETWORKS}, got {self.network!r}")
+        if not (np.isfinite(self.taper_length_m) and self.taper_length_m > 0):
+            raise ConfigError(
+                f"ScenarioConfig.taper_length_m must be a positive finite number, got {self.taper_length_m!r}"
+            )
         if set(self.populations) != set(Population):
             raise ConfigError(
                 f"ScenarioConfig.populations must define {[p.value for p in Population]}, "
@@ -244,7 +262,48 @@ class ScenarioConfig:
             return obj
 
         out: dict[str, Any] = conv(self)
+        if self.network == "default":  # the default network's key as before its field existed
+            del out["network"], out["taper_length_m"]
         return out
+
+    @classmethod
+    def preset(cls, network: str, **overrides: Any) -> ScenarioConfig:
+        """The scenario of a network by name (:data:`NETWORKS`) with its own geometry and speeds.
+
+        ``"taper"``: main-road limit 33 m/s (speed factors put the traffic at 25–33 m/s), ramp
+        limit 25 m/s, a 600 m ramp that joins at an angle (40 m offset, straight), a 100 m parallel
+        acceleration lane and a 120 m taper; 3000 + 700 veh/h.
+        """
+        if network not in NETWORKS:
+            raise ConfigError(f"unknown network {network!r}; expected one of {NETWORKS}")
+        if network == "default":
+            return cls(**overrides)
+        base: dict[str, Any] = {
+            "network": "taper",
+            "mainline_speed_mps": 33.0,
+            "ramp_speed_mps": 25.0,
+            "ramp_length_m": 600.0,
+            "ramp_offset_m": 40.0,
+            "accel_lane_length_m": 100.0,
+            "taper_length_m": 120.0,
+            "upstream_length_m": 800.0,
+            "downstream_length_m": 500.0,
+            "mainline_vph": 3000.0,
+            "ramp_vph": 700.0,
+        }
+        return cls(**{**base, **overrides})
+
+    @property
+    def route_edges(self) -> tuple[str, str]:
+        """The edges of a main-road route and of a ramp route."""
+        if self.network == "taper":
+            return "main_in accel taper main_out", "ramp accel taper main_out"
+        return "main_in accel main_out", "ramp accel main_out"
+
+    @property
+    def merge_end_x_m(self) -> float:
+        """Global x where the acceleration lane (with its taper) ends [m]."""
+        return self.accel_end_x_m + (self.taper_length_m if self.network == "taper" else 0.0)
 
 
 def sumo_binary(name: str) -> str:
@@ -281,6 +340,8 @@ def build_network(cfg: ScenarioConfig, workdir: Path) -> Path:
         If netconvert fails (its stderr is quoted).
     """
     workdir.mkdir(parents=True, exist_ok=True)
+    if cfg.network == "taper":
+        return _build_taper_network(cfg, workdir)
     w = cfg.lane_width_m
     x0, x1, x2 = 0.0, cfg.merge_x_m, cfg.accel_end_x_m
     x3 = x2 + cfg.downstream_length_m
@@ -318,6 +379,68 @@ def build_network(cfg: ScenarioConfig, workdir: Path) -> Path:
     <connection from="accel" to="main_out" fromLane="3" toLane="2"/>
 </connections>
 """
+    return _netconvert(workdir, nodes, edges, connections)
+
+
+def _build_taper_network(cfg: ScenarioConfig, workdir: Path) -> Path:
+    """The ``"taper"`` network: a ramp at an angle, a short parallel acceleration lane, a taper.
+
+    The taper edge has four lanes like the acceleration edge; its lane 0 has a shape of its own that
+    moves half a lane width to the left over the taper (SUMO lanes keep their width, so the taper
+    is a lane that converges onto the main road) and no outgoing connection.
+    """
+    w = cfg.lane_width_m
+    x0, x1, x2 = 0.0, cfg.merge_x_m, cfg.accel_end_x_m
+    x3 = x2 + cfg.taper_length_m
+    x4 = x3 + cfg.downstream_length_m
+    yb = cfg.boundary_y_m
+    rx0 = x1 - cfg.ramp_length_m
+    nodes = f"""<nodes>
+    <node id="main_start" x="{x0}" y="0" type="priority"/>
+    <node id="merge_start" x="{x1}" y="0" type="priority"/>
+    <node id="merge_end" x="{x2}" y="0" type="priority"/>
+    <node id="taper_end" x="{x3}" y="0" type="priority"/>
+    <node id="main_end" x="{x4}" y="0" type="priority"/>
+    <node id="ramp_start" x="{rx0}" y="{yb - cfg.ramp_offset_m}" type="priority"/>
+</nodes>
+"""
+    v_main, v_ramp = cfg.mainline_speed_mps, cfg.ramp_speed_mps
+    ramp_shape = f"{rx0},{yb - cfg.ramp_offset_m} {x1},{yb}"  # straight: it joins at an angle
+    c0 = yb - 0.5 * w  # lane 0's centre beside the main road
+    edges = f"""<edges>
+    <edge id="main_in" from="main_start" to="merge_start" numLanes="3" speed="{v_main}" width="{w}"
+          spreadType="right" shape="{x0},0 {x1},0"/>
+    <edge id="accel" from="merge_start" to="merge_end" numLanes="4" speed="{v_main}" width="{w}"
+          spreadType="right" shape="{x1},0 {x2},0"/>
+    <edge id="taper" from="merge_end" to="taper_end" numLanes="4" speed="{v_main}" width="{w}"
+          spreadType="right" shape="{x2},0 {x3},0">
+        <lane index="0" shape="{x2},{c0} {x3},{c0 + 0.5 * w}"/>
+    </edge>
+    <edge id="main_out" from="taper_end" to="main_end" numLanes="3" speed="{v_main}" width="{w}"
+          spreadType="right" shape="{x3},0 {x4},0"/>
+    <edge id="ramp" from="ramp_start" to="merge_start" numLanes="1" speed="{v_ramp}" width="{w}"
+          spreadType="right" shape="{ramp_shape}"/>
+</edges>
+"""
+    connections = """<connections>
+    <connection from="main_in" to="accel" fromLane="0" toLane="1"/>
+    <connection from="main_in" to="accel" fromLane="1" toLane="2"/>
+    <connection from="main_in" to="accel" fromLane="2" toLane="3"/>
+    <connection from="ramp" to="accel" fromLane="0" toLane="0"/>
+    <connection from="accel" to="taper" fromLane="0" toLane="0"/>
+    <connection from="accel" to="taper" fromLane="1" toLane="1"/>
+    <connection from="accel" to="taper" fromLane="2" toLane="2"/>
+    <connection from="accel" to="taper" fromLane="3" toLane="3"/>
+    <connection from="taper" to="main_out" fromLane="1" toLane="0"/>
+    <connection from="taper" to="main_out" fromLane="2" toLane="1"/>
+    <connection from="taper" to="main_out" fromLane="3" toLane="2"/>
+</connections>
+"""
+    return _netconvert(workdir, nodes, edges, connections)
+
+
+def _netconvert(workdir: Path, nodes: str, edges: str, connections: str) -> Path:
+    """Write the plain-XML files and compile them into ``merge.net.xml``."""
     (workdir / "merge.nod.xml").write_text(nodes)
     (workdir / "merge.edg.xml").write_text(edges)
     (workdir / "merge.con.xml").write_text(connections)
@@ -364,9 +487,10 @@ def write_routes(cfg: ScenarioConfig, path: Path) -> dict[str, Population]:
     """
     rng = np.random.default_rng(cfg.seed)
     horizon = cfg.minutes * 60.0
-    streams = [
-        ("main", t, "main_in accel main_out", "random") for t in _arrivals(cfg.mainline_vph, horizon, rng)
-    ] + [("ramp", t, "ramp accel main_out", "0") for t in _arrivals(cfg.ramp_vph, horizon, rng)]
+    main_route, ramp_route = cfg.route_edges
+    streams = [("main", t, main_route, "random") for t in _arrivals(cfg.mainline_vph, horizon, rng)] + [
+        ("ramp", t, ramp_route, "0") for t in _arrivals(cfg.ramp_vph, horizon, rng)
+    ]
     streams.sort(key=lambda x: (x[1], x[0]))
     lines = ["<routes>"]
     populations: dict[str, Population] = {}
