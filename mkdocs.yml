@@ -42,6 +42,7 @@ nav:
       - Driving style: style.md
       - Prediction: prediction.md
       - Planning: planning.md
+      - The road: road.md
       - Co-simulation: cosim.md
       - Sweep: sweep.md
   - Reliability: reliability.md
