@@ -197,8 +197,8 @@ def test_a_simulated_folder_holds_its_road(short_dataset):
 
 def test_the_taper_network_and_its_road(tmp_path):
     """The taper network: 33 m/s, a straight ramp that joins at an angle, a 100 m parallel
-    acceleration lane and a taper in which lane 0 converges onto the main road before it ends;
-    the lane table names every lane netconvert made, internal ones too."""
+    acceleration lane and a taper in which lane 0 narrows from 3.5 to 2 m before it ends (its
+    centre moves 0.75 m left); the lane table names every lane netconvert made, internal ones too."""
     from mpcmerge.data.sumo.road import road_from_net
     from mpcmerge.data.sumo.runner import lane_table
     from mpcmerge.types import LaneRole
@@ -212,7 +212,8 @@ def test_the_taper_network_and_its_road(tmp_path):
     table = lane_table(cfg)
     ids = {ln.getID() for e in net.getEdges(withInternal=True) for ln in e.getLanes()}
     assert ids <= set(table), sorted(ids - set(table))
-    assert net.getEdge("taper").getLane(0).getOutgoing() == []
+    assert net.getEdge("taper4").getLane(0).getOutgoing() == []
+    assert net.getEdge("taper4").getLane(0).getWidth() == pytest.approx(2.0)
     road = road_from_net(net_path, table, origin_y_m=cfg.boundary_y_m)
     w = cfg.lane_width_m
     acc = road.lane(0)
@@ -220,7 +221,8 @@ def test_the_taper_network_and_its_road(tmp_path):
     assert acc.end_s == pytest.approx(cfg.merge_end_x_m, abs=10.0)
     parallel = road.centre_d(0, cfg.merge_x_m + 50.0)
     assert parallel == pytest.approx(-w / 2, abs=1e-6)
-    assert road.centre_d(0, acc.end_s) > parallel + 0.4 * w  # it converged almost half a lane
+    assert road.centre_d(0, acc.end_s - 1.0) == pytest.approx(parallel + 0.75, abs=0.05)  # it narrowed
+    assert road.lane(0).left(acc.end_s - 1.0) == pytest.approx(0.0, abs=1e-6)  # on the main road's edge
     # the ramp before the acceleration lane joins at an angle: its centre moves all along
     x_ramp = np.linspace(cfg.merge_x_m - cfg.ramp_length_m + 20.0, cfg.merge_x_m - 20.0, 5)
     assert np.all(np.diff([road.centre_d(0, x) for x in x_ramp]) > 1.0)

@@ -53,16 +53,21 @@ def lane_table(cfg: ScenarioConfig) -> dict[str, tuple[int, LaneRole]]:
         "accel_0": (0, LaneRole.ACCELERATION),
     }
     if cfg.network == "taper":
-        table["taper_0"] = (0, LaneRole.ACCELERATION)
-        table[":merge_start_0_0"] = (0, LaneRole.ACCELERATION)  # the ramp's link comes first here
-        table[":merge_end_0_0"] = (0, LaneRole.ACCELERATION)
+        from mpcmerge.data.sumo.scenario import TAPER_SEGMENTS
+
+        acc = (0, LaneRole.ACCELERATION)
+        table[":merge_start_0_0"] = acc  # the ramp's link comes first at this junction
+        for j in range(TAPER_SEGMENTS):
+            table[f"taper{j}_0"] = acc
+            table[f":taper_{j}_0_0"] = acc
         for k in range(3):
             main = (k + 1, LaneRole.MAINLINE)
-            for lane in (f"main_in_{k}", f"main_out_{k}", f"accel_{k + 1}", f"taper_{k + 1}"):
+            for lane in (f"main_in_{k}", f"main_out_{k}", f"accel_{k + 1}", f":merge_start_1_{k}"):
                 table[lane] = main
-            table[f":merge_start_1_{k}"] = main
-            table[f":merge_end_0_{k + 1}"] = main
-            table[f":taper_end_0_{k}"] = main
+            for j in range(TAPER_SEGMENTS):
+                table[f"taper{j}_{k + 1}"] = main
+                table[f":taper_{j}_0_{k + 1}"] = main
+            table[f":taper_{TAPER_SEGMENTS}_0_{k}"] = main
         return table
     for k in range(3):
         table[f"main_in_{k}"] = (k + 1, LaneRole.MAINLINE)

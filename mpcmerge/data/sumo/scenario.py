@@ -19,6 +19,7 @@ overlap); each vehicle gets its own ``vType`` so that parameters vary continuous
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -137,7 +138,7 @@ class ScenarioConfig:
     """``"default"``: the three-lane road with a long ramp whose last 100 m run parallel, a 250 m
     acceleration lane, 22 m/s. ``"taper"`` (:meth:`preset`): a highway (33 m/s) whose ramp joins at
     an angle through a short parallel acceleration lane and a taper in which the acceleration lane
-    converges half a lane width onto the main road before it ends (docs/data.md)."""
+    narrows before it ends (docs/road.md)."""
     taper_length_m: float = 120.0
     """Length of the taper after the parallel acceleration lane [m] (``"taper"`` only)."""
     seed: int = 42
@@ -297,7 +298,8 @@ class ScenarioConfig:
     def route_edges(self) -> tuple[str, str]:
         """The edges of a main-road route and of a ramp route."""
         if self.network == "taper":
-            return "main_in accel taper main_out", "ramp accel taper main_out"
+            taper = " ".join(f"taper{j}" for j in range(TAPER_SEGMENTS))
+            return f"main_in accel {taper} main_out", f"ramp accel {taper} main_out"
         return "main_in accel main_out", "ramp accel main_out"
 
     @property
@@ -382,60 +384,84 @@ def build_network(cfg: ScenarioConfig, workdir: Path) -> Path:
     return _netconvert(workdir, nodes, edges, connections)
 
 
+TAPER_SEGMENTS = 5
+"""Edges of the taper: lane 0 narrows from edge to edge (SUMO keeps a lane's width along an edge)."""
+TAPER_END_WIDTH_M = 2.0
+"""Width of lane 0 on the taper's last edge [m] (it narrows from the lane width in equal steps)."""
+
+
+def taper_widths(cfg: ScenarioConfig) -> list[float]:
+    """Lane 0's width on each taper edge [m]: equal steps from the lane width down to TAPER_END_WIDTH_M.
+
+    Its left boundary stays on the main road's edge line, so its centre moves left by half of each
+    step (0.15 m at the defaults: less than the tracks' glitch filter, 0.3 m per frame).
+    """
+    w = cfg.lane_width_m
+    step = (w - TAPER_END_WIDTH_M) / TAPER_SEGMENTS
+    return [w - step * (j + 1) for j in range(TAPER_SEGMENTS)]
+
+
 def _build_taper_network(cfg: ScenarioConfig, workdir: Path) -> Path:
     """The ``"taper"`` network: a ramp at an angle, a short parallel acceleration lane, a taper.
 
-    The taper edge has four lanes like the acceleration edge; its lane 0 has a shape of its own that
-    moves half a lane width to the left over the taper (SUMO lanes keep their width, so the taper
-    is a lane that converges onto the main road) and no outgoing connection.
+    The taper is :data:`TAPER_SEGMENTS` short four-lane edges on which lane 0 narrows
+    (:func:`taper_widths`); its right boundary moves left while its left one stays on the main
+    road's edge, so a vehicle that keeps to its centre moves left with it. Lane 0 of the last one
+    has no outgoing connection.
     """
     w = cfg.lane_width_m
     x0, x1, x2 = 0.0, cfg.merge_x_m, cfg.accel_end_x_m
-    x3 = x2 + cfg.taper_length_m
-    x4 = x3 + cfg.downstream_length_m
+    seg = cfg.taper_length_m / TAPER_SEGMENTS
+    xs = [x2 + seg * j for j in range(TAPER_SEGMENTS + 1)]
+    x4 = xs[-1] + cfg.downstream_length_m
     yb = cfg.boundary_y_m
     rx0 = x1 - cfg.ramp_length_m
+    taper_nodes = "".join(
+        f'    <node id="taper_{j}" x="{xs[j]}" y="0" type="priority"/>\n'
+        for j in range(1, TAPER_SEGMENTS + 1)
+    )
     nodes = f"""<nodes>
     <node id="main_start" x="{x0}" y="0" type="priority"/>
     <node id="merge_start" x="{x1}" y="0" type="priority"/>
-    <node id="merge_end" x="{x2}" y="0" type="priority"/>
-    <node id="taper_end" x="{x3}" y="0" type="priority"/>
-    <node id="main_end" x="{x4}" y="0" type="priority"/>
+    <node id="taper_0" x="{x2}" y="0" type="priority"/>
+{taper_nodes}    <node id="main_end" x="{x4}" y="0" type="priority"/>
     <node id="ramp_start" x="{rx0}" y="{yb - cfg.ramp_offset_m}" type="priority"/>
 </nodes>
 """
     v_main, v_ramp = cfg.mainline_speed_mps, cfg.ramp_speed_mps
     ramp_shape = f"{rx0},{yb - cfg.ramp_offset_m} {x1},{yb}"  # straight: it joins at an angle
-    c0 = yb - 0.5 * w  # lane 0's centre beside the main road
+    taper_edges = "".join(
+        f'    <edge id="taper{j}" from="taper_{j}" to="taper_{j + 1}" numLanes="4" speed="{v_main}" '
+        f'width="{w}" spreadType="right" shape="{xs[j]},0 {xs[j + 1]},0">\n'
+        f'        <lane index="0" width="{width:.3f}"/>\n    </edge>\n'
+        for j, width in enumerate(taper_widths(cfg))
+    )
+    last = TAPER_SEGMENTS - 1
     edges = f"""<edges>
     <edge id="main_in" from="main_start" to="merge_start" numLanes="3" speed="{v_main}" width="{w}"
           spreadType="right" shape="{x0},0 {x1},0"/>
-    <edge id="accel" from="merge_start" to="merge_end" numLanes="4" speed="{v_main}" width="{w}"
+    <edge id="accel" from="merge_start" to="taper_0" numLanes="4" speed="{v_main}" width="{w}"
           spreadType="right" shape="{x1},0 {x2},0"/>
-    <edge id="taper" from="merge_end" to="taper_end" numLanes="4" speed="{v_main}" width="{w}"
-          spreadType="right" shape="{x2},0 {x3},0">
-        <lane index="0" shape="{x2},{c0} {x3},{c0 + 0.5 * w}"/>
-    </edge>
-    <edge id="main_out" from="taper_end" to="main_end" numLanes="3" speed="{v_main}" width="{w}"
-          spreadType="right" shape="{x3},0 {x4},0"/>
+{taper_edges}    <edge id="main_out" from="taper_{TAPER_SEGMENTS}" to="main_end" numLanes="3" speed="{v_main}"
+          width="{w}" spreadType="right" shape="{xs[-1]},0 {x4},0"/>
     <edge id="ramp" from="ramp_start" to="merge_start" numLanes="1" speed="{v_ramp}" width="{w}"
           spreadType="right" shape="{ramp_shape}"/>
 </edges>
 """
-    connections = """<connections>
-    <connection from="main_in" to="accel" fromLane="0" toLane="1"/>
-    <connection from="main_in" to="accel" fromLane="1" toLane="2"/>
-    <connection from="main_in" to="accel" fromLane="2" toLane="3"/>
-    <connection from="ramp" to="accel" fromLane="0" toLane="0"/>
-    <connection from="accel" to="taper" fromLane="0" toLane="0"/>
-    <connection from="accel" to="taper" fromLane="1" toLane="1"/>
-    <connection from="accel" to="taper" fromLane="2" toLane="2"/>
-    <connection from="accel" to="taper" fromLane="3" toLane="3"/>
-    <connection from="taper" to="main_out" fromLane="1" toLane="0"/>
-    <connection from="taper" to="main_out" fromLane="2" toLane="1"/>
-    <connection from="taper" to="main_out" fromLane="3" toLane="2"/>
-</connections>
-"""
+    chain = ["accel", *(f"taper{j}" for j in range(TAPER_SEGMENTS))]
+    links = [
+        '    <connection from="main_in" to="accel" fromLane="0" toLane="1"/>',
+        '    <connection from="main_in" to="accel" fromLane="1" toLane="2"/>',
+        '    <connection from="main_in" to="accel" fromLane="2" toLane="3"/>',
+        '    <connection from="ramp" to="accel" fromLane="0" toLane="0"/>',
+    ]
+    for a, b in itertools.pairwise(chain):
+        links += [f'    <connection from="{a}" to="{b}" fromLane="{k}" toLane="{k}"/>' for k in range(4)]
+    links += [
+        f'    <connection from="taper{last}" to="main_out" fromLane="{k + 1}" toLane="{k}"/>'
+        for k in range(3)
+    ]
+    connections = "<connections>\n" + "\n".join(links) + "\n</connections>\n"
     return _netconvert(workdir, nodes, edges, connections)
 
 
