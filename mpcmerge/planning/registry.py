@@ -6,6 +6,8 @@ planners here, so a planner added here is available to every one of them.
 
 from __future__ import annotations
 
+import dataclasses
+
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import Planner
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner
@@ -31,6 +33,7 @@ def make_planner(
     *,
     rear_guard: bool = True,
     wall_clock_guard: bool = False,
+    v_cruise_mps: float | None = None,
 ) -> Planner:
     """A fresh planner with ``StrategyParams(prediction_horizon_s=horizon_s)``.
 
@@ -52,6 +55,8 @@ def make_planner(
         :attr:`MPCConfig.wall_clock_guard`. Off here: the closed loops decide by the MPC's
         iteration budgets alone, so that their runs repeat exactly whatever the machine's load
         (the step times are measured all the same).
+    v_cruise_mps
+        The cruise speed ``v_C`` (``None``: :class:`StrategyParams`' default, the paper's 13.72 m/s).
 
     Raises
     ------
@@ -59,6 +64,8 @@ def make_planner(
         For an unknown name (the message lists the known ones).
     """
     params = StrategyParams(prediction_horizon_s=float(horizon_s))
+    if v_cruise_mps is not None:
+        params = dataclasses.replace(params, v_cruise_mps=float(v_cruise_mps))
     if name == "rule":
         return RuleBasedPlanner(params, dt_s=dt_s)
     if name == "mpc":

@@ -67,6 +67,11 @@ COSIM_DEFAULT_PLANNERS = ("sumo", "rule", "mpc")
 """The co-simulation's planners when none are named (``cmpc`` is asked for by name)."""
 """``sumo``: SUMO's own driver in the ADS's seat (the paired baseline); ``rule``, ``mpc``: ours."""
 
+NETWORK_CRUISE_MPS: dict[str, float | None] = {"default": None, "taper": 30.0}
+"""The planners' cruise speed per network [m/s]: the paper's 13.72 m/s (``StrategyParams``) on the
+default network (22 m/s limit), 30 m/s on the taper network (33 m/s limit; its main-road traffic's
+median speed is 30.9 m/s). At 13.72 m/s in 30 m/s traffic every planner braked at its limit on
+take-over (IDM's free-road term alone asks for −43 m/s²)."""
 ADS_LANE = 1
 """The ADS's lane in the network's road: the rightmost main lane, the merge target."""
 _SPEED_MODE_OFF = 32  # every check off (SUMO's TraCI docs: speed mode 32)
@@ -86,6 +91,8 @@ class CosimConfig:
     network: str = "default"
     """The scenario's network (:data:`~mpcmerge.data.sumo.scenario.NETWORKS`,
     :meth:`~mpcmerge.data.sumo.scenario.ScenarioConfig.preset`)."""
+    v_cruise_mps: float | None = None
+    """The planners' cruise speed ``v_C`` (``None``: the network's, :data:`NETWORK_CRUISE_MPS`)."""
     minutes: float = 30.0
     """Simulated time [min], warm-up included."""
     warmup_s: float = 120.0
@@ -132,6 +139,14 @@ class CosimConfig:
             raise ConfigError(f"CosimConfig.step_s={self.step_s!r}: SUMO time is integer milliseconds")
         if self.network not in NETWORKS:
             raise ConfigError(f"CosimConfig.network must be one of {NETWORKS}, got {self.network!r}")
+        v = self.v_cruise_mps
+        if v is not None and not (isinstance(v, int | float) and math.isfinite(v) and 0 < v <= 90):
+            raise ConfigError(f"CosimConfig.v_cruise_mps must be in (0, 90] m/s or None, got {v!r}")
+
+    @property
+    def cruise_mps(self) -> float | None:
+        """The planners' cruise speed (``None``: ``StrategyParams``' default)."""
+        return self.v_cruise_mps if self.v_cruise_mps is not None else NETWORK_CRUISE_MPS[self.network]
 
     def scenario(self) -> ScenarioConfig:
         """The data set's scenario of this network, with this seed, length, step and teleport time."""

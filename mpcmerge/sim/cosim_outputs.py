@@ -189,7 +189,7 @@ def run_cell(
     if cell.planner != "sumo":
 
         def factory() -> Planner:
-            return make_planner(cell.planner, dt_s=cell.config.step_s)
+            return make_planner(cell.planner, dt_s=cell.config.step_s, v_cruise_mps=cell.config.cruise_mps)
 
     report = None
     if progress is not None:

@@ -268,3 +268,28 @@ def test_the_command_line_has_the_library_defaults():
     default = CosimConfig()
     assert (args.seed, args.minutes, args.ads_every) == (default.seed, default.minutes, default.ads_every_s)
     assert args.workers == 2 and args.planners == ["sumo", "rule", "mpc"]
+
+
+def test_idm_and_lane_cv_drive_on_the_taper_network_with_the_road(tmp_path):
+    """The taper network in the co-simulation: IDM and the MPC with lane_cv, the network's road in
+    every observation, the unwarranted-braking metric in the runs, the cruise speed of the network."""
+    from mpcmerge.sim.cosim import NETWORK_CRUISE_MPS
+    from mpcmerge.sim.cosim_outputs import cosim_to_folder
+
+    cfg = CosimConfig(**TINY, network="taper")
+    assert cfg.cruise_mps == NETWORK_CRUISE_MPS["taper"] == 30.0 and CosimConfig().cruise_mps is None
+    assert cfg.scenario().mainline_speed_mps == 33.0
+    metrics, _ = cosim_to_folder(tmp_path / "t", cfg, ["idm", "mpc"], ["none", "lane_cv"])
+    runs = {(r["planner"], r["predictor"]): r for r in metrics["runs"]}
+    assert set(runs) == {("idm", "none"), ("idm", "lane_cv"), ("mpc", "none"), ("mpc", "lane_cv")}
+    for r in runs.values():
+        assert r["n_encounters"] >= 5 and r["collisions_at_fault"] == 0
+        entry = r["unwarranted_hard_braking"]
+        assert set(entry) == {"count", "per_100_encounters", "hard_braking", "episodes"}
+        assert entry["per_100_encounters"] == pytest.approx(100.0 * entry["count"] / r["n_encounters"])
+    rows = pd.read_parquet(tmp_path / "t" / "encounters.parquet")
+    assert {"hard_braking", "unwarranted_hard_braking"} <= set(rows.columns)
+    with pytest.raises(ConfigError, match="v_cruise_mps"):
+        CosimConfig(v_cruise_mps=-1.0)
+    with pytest.raises(ConfigError, match="network must be one of"):
+        CosimConfig(network="ring")
