@@ -29,12 +29,10 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from dataclasses import dataclass
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import (
-    ClampedInputWarning,
     DrivingState,
     Observation,
     PlanResult,
@@ -43,7 +41,7 @@ from mpcmerge.planning.base import (
     SurroundingVehicle,
 )
 from mpcmerge.planning.params import StrategyParams
-from mpcmerge.planning.scene import Role, assess_scene, check_observation, occupies_lane, predictions_by_id
+from mpcmerge.planning.scene import Role, assess_scene, checked_once, occupies_lane, predictions_by_id
 from mpcmerge.planning.situation import gap_m
 
 __all__ = ["INTERACTION_MPS2", "IDMParams", "IDMPlanner", "idm_accel"]
@@ -151,17 +149,9 @@ class IDMPlanner:
         """One step of IDM (module docstring)."""
         t0 = time.perf_counter()
         p = self.params
-        measured = observation.ego.a_mps2
-        observation, clamped = check_observation(observation, p)
-        if clamped and not self._clamp_warned:
-            warnings.warn(
-                f"IDMPlanner: the ego acceleration {measured!r} m/s^2 at t={observation.t_s:.2f} s lay "
-                f"outside the actuator limits [-{p.a_d_mps2:g}, {p.a_max_mps2:g}] and was clamped "
-                "(counted in PlanResult.ego_accel_clamped; further clamps are not warned)",
-                ClampedInputWarning,
-                stacklevel=2,
-            )
-            self._clamp_warned = True
+        observation, clamped, self._clamp_warned = checked_once(
+            observation, p, "IDMPlanner", self._clamp_warned
+        )
         v = observation.ego.v_mps
 
         def law(v_lead: float, gap: float) -> float:

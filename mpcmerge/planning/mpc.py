@@ -13,7 +13,6 @@ import numpy as np
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import (
-    ClampedInputWarning,
     DrivingState,
     Observation,
     PlanResult,
@@ -30,6 +29,7 @@ from mpcmerge.planning.scene import (
     SceneVehicle,
     assess_scene,
     check_observation,
+    checked_once,
     future_on,
     predictions_by_id,
 )
@@ -1252,18 +1252,9 @@ class MPCPlanner:
 
     def _checked(self, observation: Observation) -> tuple[Observation, bool]:
         """:func:`~mpcmerge.planning.scene.check_observation` with this planner's limits; warns once."""
-        p = self.config.strategy
-        obs, clamped = check_observation(observation, p)
-        if clamped and not self._clamp_warned:
-            warnings.warn(
-                f"{type(self).__name__}: the ego acceleration {observation.ego.a_mps2!r} m/s^2 at "
-                f"t={observation.t_s:.2f} s lay outside the actuator limits [-{p.a_d_mps2:g}, "
-                f"{p.a_max_mps2:g}] and was clamped (counted in PlanResult.ego_accel_clamped; further "
-                "clamps are not warned)",
-                ClampedInputWarning,
-                stacklevel=3,
-            )
-            self._clamp_warned = True
+        obs, clamped, self._clamp_warned = checked_once(
+            observation, self.config.strategy, type(self).__name__, self._clamp_warned, stacklevel=4
+        )
         return obs, clamped
 
     def _plan_with(

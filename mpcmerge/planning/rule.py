@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import time
-import warnings
 
 import numpy as np
 
 from mpcmerge.planning.base import (
-    ClampedInputWarning,
     DrivingState,
     Observation,
     PlanResult,
@@ -17,7 +15,7 @@ from mpcmerge.planning.base import (
     SurroundingVehicle,
 )
 from mpcmerge.planning.params import StrategyParams
-from mpcmerge.planning.scene import Scene, assess_scene, check_observation, future_on, predictions_by_id
+from mpcmerge.planning.scene import Scene, assess_scene, checked_once, future_on, predictions_by_id
 from mpcmerge.planning.situation import Situation
 from mpcmerge.prediction.base import Prediction
 
@@ -146,17 +144,9 @@ class RuleBasedPlanner:
         """
         t0 = time.perf_counter()
         p = self.params
-        measured = observation.ego.a_mps2
-        observation, clamped = check_observation(observation, p)
-        if clamped and not self._clamp_warned:
-            warnings.warn(
-                f"RuleBasedPlanner: the ego acceleration {measured!r} m/s^2 at t={observation.t_s:.2f} s "
-                f"lay outside the actuator limits [-{p.a_d_mps2:g}, {p.a_max_mps2:g}] and was clamped "
-                "(counted in PlanResult.ego_accel_clamped; further clamps are not warned)",
-                ClampedInputWarning,
-                stacklevel=2,
-            )
-            self._clamp_warned = True
+        observation, clamped, self._clamp_warned = checked_once(
+            observation, p, "RuleBasedPlanner", self._clamp_warned
+        )
         scene = assess_scene(observation, predictions_by_id(observation, prediction), p, self._vehicle_states)
         sit = scene.situation
         if sit.state is not DrivingState.RTA:

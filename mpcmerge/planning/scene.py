@@ -35,6 +35,7 @@ Both planners plan against a *scene* (docs/planning.md, "Scenes"):
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
@@ -45,6 +46,7 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import (
     MAX_ACCEL_MPS2,
     MAX_SPEED_MPS,
+    ClampedInputWarning,
     DrivingState,
     Observation,
     Predictions,
@@ -76,6 +78,7 @@ __all__ = [
     "SceneVehicle",
     "assess_scene",
     "check_observation",
+    "checked_once",
     "future_on",
     "occupies_lane",
     "predictions_by_id",
@@ -269,6 +272,28 @@ def check_observation(observation: Observation, params: StrategyParams) -> tuple
     flagged = abs(a - clamped) > ACCEL_TOLERANCE_MPS2
     ego = VehicleState(s_m=ego.s_m, v_mps=v, a_mps2=clamped)
     return replace(observation, ego=ego), flagged
+
+
+def checked_once(
+    observation: Observation, params: StrategyParams, owner: str, warned: bool, *, stacklevel: int = 3
+) -> tuple[Observation, bool, bool]:
+    """:func:`check_observation`, and a :class:`ClampedInputWarning` the first time a planner clamps.
+
+    ``owner`` names the planner in the message, ``warned`` says whether it has warned already.
+    Returns the observation to plan from, whether it was clamped, and whether the planner has
+    warned now. Every planner runs its observation through this.
+    """
+    obs, clamped = check_observation(observation, params)
+    if clamped and not warned:
+        warnings.warn(
+            f"{owner}: the ego acceleration {observation.ego.a_mps2!r} m/s^2 at t={observation.t_s:.2f} s "
+            f"lay outside the actuator limits [-{params.a_d_mps2:g}, {params.a_max_mps2:g}] and was "
+            "clamped (counted in PlanResult.ego_accel_clamped; further clamps are not warned)",
+            ClampedInputWarning,
+            stacklevel=stacklevel,
+        )
+        warned = True
+    return obs, clamped, warned
 
 
 def predictions_by_id(observation: Observation, predictions: Predictions) -> dict[int, Prediction]:
