@@ -250,13 +250,10 @@ def hard_braking(
     :data:`HARD_BRAKING_MIN_S` without a break. It is **warranted** when, in the ground truth of
     the :data:`WARRANT_LOOKAHEAD_S` from its start, a vehicle's body is in the ADS's lane ahead of
     it within a :data:`WARRANT_TIME_GAP_S` time gap (``lead_gap ≤ 1.5 s · v``, the series'
-    nearest vehicle ahead in the lane) as the ADS drove, or would have been had the ADS not braked:
-    kept at its speed from the episode's start (``s_kept = s_start + v_start (t − t_start)``), the
-    gap ``lead_gap − (s_kept − s)`` falls to ``1.5 s · v_start`` or below (a collision included).
-    Every other episode is unwarranted. (The gap as driven alone would call braking that opened the
-    gap in time unwarranted: under that reading the MPC with the oracle had 15 unwarranted episodes
-    in 30 two-body replays, its avoidance in advance at the 3 m/s² comfort limit.) The vehicle is
-    ``trigger_id`` at the start (the planner's critical vehicle; −1: none).
+    nearest vehicle ahead in the lane), or a collision would have followed without the braking:
+    the ADS kept at its speed from the episode's start (``s_start + v_start (t − t_start)``) reaches
+    that vehicle (``lead_gap − (s_kept − s) ≤ 0``). Every other episode is unwarranted. The
+    vehicle is ``trigger_id`` at the start (the planner's critical vehicle; −1: none).
     """
     t = np.asarray(t_s, dtype=float)
     a = np.asarray(accel_mps2, dtype=float)
@@ -276,7 +273,6 @@ def hard_braking(
         ahead = np.isfinite(g)
         close = bool(np.any(g[ahead] <= WARRANT_TIME_GAP_S * v[window][ahead]))
         kept = s[k0] + v[k0] * (t[window] - t[k0])
-        gap_kept = g[ahead] - (kept - s[window])[ahead]
-        close_kept = bool(np.any(gap_kept <= WARRANT_TIME_GAP_S * v[k0]))
-        out.append((float(t[k0]), int(ids[k0]) if len(ids) else -1, close or close_kept))
+        collides = bool(np.any(g[ahead] - (kept - s[window])[ahead] <= 0.0))
+        out.append((float(t[k0]), int(ids[k0]) if len(ids) else -1, close or collides))
     return out

@@ -76,14 +76,10 @@ def test_hard_braking_is_warranted_by_a_close_leader_or_a_collision_without_it()
     close[12:20] = 25.0
     assert [ok for *_, ok in hard_braking(t, a, v, s, close, ids, dt)] == [True, False]
     # a leader 31 m ahead (just beyond 1.5 s) all along, because the ADS brakes at 5 m/s^2: had it
-    # kept its speed the gap would have fallen below 1.5 s (30 m) at once, and to 0 at 3.5 s
+    # kept its speed it would have reached the leader within 4 s (31 - 2.5 tau^2 <= 0 at 3.5 s)
     tau = np.clip(t - t[70], 0.0, None)
     s_braking = s - 2.5 * tau**2
     far = nothing.copy()
     far[70:] = 31.0
     assert [ok for *_, ok in hard_braking(t, a, v, s_braking, far, ids, dt)] == [False, True]
     assert [ok for *_, ok in hard_braking(t, a, v, s, far, ids, dt)] == [False, False]  # no braking gain
-    # braking that kept the gap at 31 m (beyond 1.5 s) as driven: kept at its speed the ADS would
-    # have closed to 31 - 0.5 tau^2, 23 m after 4 s, within 1.5 s but no collision: warranted
-    s_gentle = s - 0.5 * tau**2
-    assert [ok for *_, ok in hard_braking(t, a, v, s_gentle, far, ids, dt)] == [False, True]
