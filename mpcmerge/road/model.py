@@ -260,13 +260,17 @@ class Road:
         lo, hi = d - 0.5 * width, d + 0.5 * width
         return float(np.max(np.minimum(hi, left) - np.maximum(lo, right)))
 
-    def overlap_array(self, lane_id: int, s: Any, d: Any, length: float, width: float) -> np.ndarray:
-        """:meth:`overlap_m` of a vehicle at many positions ``(s[k], d[k])`` at once (arrays)."""
+    def overlap_array(self, lane_id: int, s: Any, d: Any, length: Any, width: Any) -> np.ndarray:
+        """:meth:`overlap_m` at many positions ``(s[k], d[k])`` at once.
+
+        ``length`` and ``width`` are numbers or arrays that broadcast with ``s`` and ``d`` (one per
+        vehicle, say); a ``NaN`` position overlaps nothing (``-inf``).
+        """
         lane = self.lane(lane_id)
         s = np.asarray(s, dtype=float)
         d = np.asarray(d, dtype=float)
         lo, hi = d - 0.5 * width, d + 0.5 * width
-        best = np.full(s.shape, -np.inf)
+        best = np.full(np.broadcast(s, d, lo).shape, -np.inf)
         for x in (s - 0.5 * length, s, s + 0.5 * length):
             inside = (x >= lane.start_s) & (x <= lane.end_s)
             reach = np.minimum(hi, lane.left(x)) - np.maximum(lo, lane.right(x))

@@ -155,19 +155,11 @@ class Traffic:
         if self.width_m is not None:
             widths = np.where(np.isfinite(self.width_m), self.width_m, default_width_m)
         shape = (-1,) + (1,) * (np.ndim(s_m) - 1)
-        length, width = self.length_m.reshape(shape), widths.reshape(shape)
-        lane = self.road.lane(self.ego_lane_id)
-        s = np.nan_to_num(np.asarray(s_m, dtype=float), nan=-np.inf)
-        d = np.asarray(d_m, dtype=float)
-        lo, hi = d - 0.5 * width, d + 0.5 * width
-        best = np.full(np.broadcast(s, d).shape, -np.inf)
-        for x in (s - 0.5 * length, s, s + 0.5 * length):
-            inside = (x >= lane.start_s) & (x <= lane.end_s)
-            xs = np.clip(np.where(np.isfinite(x), x, lane.start_s), lane.start_s, lane.end_s)
-            reach = np.minimum(hi, lane.left(xs)) - np.maximum(lo, lane.right(xs))
-            best = np.maximum(best, np.where(inside, reach, -np.inf))
+        reach = self.road.overlap_array(
+            self.ego_lane_id, s_m, d_m, self.length_m.reshape(shape), widths.reshape(shape)
+        )
         with np.errstate(invalid="ignore"):
-            return best > ENCROACHMENT_M
+            return reach > ENCROACHMENT_M
 
     @property
     def lane_width_m(self) -> float:

@@ -23,7 +23,7 @@ from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import Prediction
 from mpcmerge.prediction.margins import MarginTable
 from mpcmerge.prediction.models.kinematic import ConstantVelocityPredictor
-from mpcmerge.road import Road
+from mpcmerge.road import Lane, Road
 
 __all__ = ["LaneConstantVelocityPredictor"]
 
@@ -82,24 +82,35 @@ class LaneConstantVelocityPredictor(ConstantVelocityPredictor):
         self.road = road
         self.lane_change_s = float(lane_change_s)
 
-    def _lane_path(
-        self, s0: float, d0: float, v0: float, s: np.ndarray, tau: np.ndarray
-    ) -> tuple[np.ndarray, float]:
-        """Offsets at the stations ``s`` (times ``tau`` after now), and the latest entry [s after now]."""
-        road = self.road
-        lane_id = road.lane_at(s0, d0)
-        if lane_id is None:
-            return np.full_like(s, d0), float("inf")
-        lane = road.lane(lane_id)
+    def _lane(self, s0: float, d0: float) -> Lane | None:
+        """The lane a vehicle's centre is in (``None``: off the road)."""
+        lane_id = self.road.lane_at(s0, d0)
+        return None if lane_id is None else self.road.lane(lane_id)
+
+    @staticmethod
+    def _latest_entry_s(lane: Lane | None, s0: float, v0: float) -> float:
+        """Time until a vehicle at ``s0`` moving at ``v0`` reaches the end of its lane [s].
+
+        ``inf`` off the road, in a lane that does not merge into another, or standing.
+        """
+        if lane is None or lane.merges_into is None or v0 <= 0.0:
+            return float("inf")
+        return max(lane.end_s - s0, 0.0) / v0
+
+    def _lane_path(self, s0: float, d0: float, v0: float, s: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """Offsets at the stations ``s`` (times ``tau`` after now)."""
+        lane = self._lane(s0, d0)
+        if lane is None:
+            return np.full_like(s, d0)
         own = lane.centre(s) + (d0 - float(lane.centre(s0)))
-        if lane.merges_into is None or v0 <= 0.0:
-            return own, float("inf")
-        t_end = max(lane.end_s - s0, 0.0) / v0
+        t_end = self._latest_entry_s(lane, s0, v0)
+        if not np.isfinite(t_end):
+            return own
+        assert lane.merges_into is not None
         t_start = max(t_end - self.lane_change_s, 0.0)
-        span = max(t_end - t_start, 1e-6)
-        w = _blend((tau - t_start) / span)
-        target = road.lane(lane.merges_into).centre(s)
-        return (1.0 - w) * own + w * target, t_end
+        w = _blend((tau - t_start) / max(t_end - t_start, 1e-6))
+        target = self.road.lane(lane.merges_into).centre(s)
+        return (1.0 - w) * own + w * target
 
     def predict_states(self, states: np.ndarray, p_aggressive: np.ndarray | None, n_steps: int) -> np.ndarray:
         """Constant speed along each vehicle's lane, shape ``(N, n_steps, 4)``."""
@@ -107,7 +118,7 @@ class LaneConstantVelocityPredictor(ConstantVelocityPredictor):
         tau = self.step_s * np.arange(1, n_steps + 1)
         last = states[:, -1, :]
         for i in range(len(last)):
-            out[i, :, 1], _ = self._lane_path(
+            out[i, :, 1] = self._lane_path(
                 float(last[i, 0]), float(last[i, 1]), float(last[i, 2]), out[i, :, 0], tau
             )
         return out
@@ -121,7 +132,7 @@ class LaneConstantVelocityPredictor(ConstantVelocityPredictor):
     ) -> list[Prediction]:
         preds = super()._predict_arrays(arrays, horizon_s, dt_s, p_aggressive)
         for (t, x), pred in zip(arrays, preds, strict=True):
-            s0, d0, v0 = float(x[-1, 0]), float(x[-1, 1]), float(x[-1, 2])
-            _, t_end = self._lane_path(s0, d0, v0, np.array([s0]), np.zeros(1))
+            s0, v0 = float(x[-1, 0]), float(x[-1, 2])
+            t_end = self._latest_entry_s(self._lane(s0, float(x[-1, 1])), s0, v0)
             pred.extra["latest_entry_t_s"] = np.array([float(t[-1]) + t_end])
         return preds
