@@ -11,6 +11,7 @@ last. A lane whose traffic must leave it before its end names the lane it merges
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -116,6 +117,26 @@ class Lane:
         for name, arr in (("s_knots", s), ("right_d", right), ("left_d", left)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+        # plain floats for the scalar queries of the planners (np.interp costs microseconds a call)
+        object.__setattr__(self, "_s", s.tolist())
+        object.__setattr__(self, "_r", right.tolist())
+        object.__setattr__(self, "_l", left.tolist())
+
+    def bounds_at(self, s: float) -> tuple[float, float]:
+        """``(right, left)`` boundary offsets at one station ``s`` (held beyond the ends) [m].
+
+        The same numbers as :meth:`right` and :meth:`left` for a scalar, without numpy's call cost.
+        """
+        ks: list[float] = self._s  # type: ignore[attr-defined]
+        rs: list[float] = self._r  # type: ignore[attr-defined]
+        ls: list[float] = self._l  # type: ignore[attr-defined]
+        if s <= ks[0]:
+            return rs[0], ls[0]
+        if s >= ks[-1]:
+            return rs[-1], ls[-1]
+        i = bisect.bisect_right(ks, s) - 1
+        step, x = ks[i + 1] - ks[i], s - ks[i]  # numpy.interp's arithmetic, so the same bits
+        return (rs[i + 1] - rs[i]) / step * x + rs[i], (ls[i + 1] - ls[i]) / step * x + ls[i]
 
     @property
     def start_s(self) -> float:
@@ -218,14 +239,18 @@ class Road:
 
         A point on a boundary belongs to the lane on its left (``right ≤ d < left``).
         """
+        s, d = float(s), float(d)
         for lane in self.lanes:
-            if lane.contains_s(s) and lane.right(s) <= d < lane.left(s):
-                return lane.lane_id
+            if lane.start_s <= s <= lane.end_s:
+                right, left = lane.bounds_at(s)
+                if right <= d < left:
+                    return lane.lane_id
         return None
 
     def centre_d(self, lane_id: int, s: float) -> float:
         """The lane centre's offset at ``s`` [m]."""
-        return float(self.lane(lane_id).centre(s))
+        right, left = self.lane(lane_id).bounds_at(float(s))
+        return 0.5 * (right + left)
 
     def end_s(self, lane_id: int) -> float:
         """Where a lane ends [m]."""
@@ -252,13 +277,15 @@ class Road:
         strip overlaps by the strip's width.
         """
         lane = self.lane(lane_id)
-        stations = [x for x in (s - 0.5 * length, s, s + 0.5 * length) if lane.contains_s(x)]
-        if not stations:
-            return -math.inf
-        st = np.asarray(stations)
-        right, left = lane.right(st), lane.left(st)
+        s, d = float(s), float(d)
         lo, hi = d - 0.5 * width, d + 0.5 * width
-        return float(np.max(np.minimum(hi, left) - np.maximum(lo, right)))
+        start, end = lane.start_s, lane.end_s
+        best = -math.inf
+        for x in (s - 0.5 * length, s, s + 0.5 * length):
+            if start <= x <= end:
+                right, left = lane.bounds_at(x)
+                best = max(best, min(hi, left) - max(lo, right))
+        return float(best)
 
     def overlap_array(self, lane_id: int, s: Any, d: Any, length: Any, width: Any) -> np.ndarray:
         """:meth:`overlap_m` at many positions ``(s[k], d[k])`` at once.
@@ -269,6 +296,11 @@ class Road:
         lane = self.lane(lane_id)
         s = np.asarray(s, dtype=float)
         d = np.asarray(d, dtype=float)
+        if s.size == 1 and d.size == 1 and np.ndim(length) == 0 and np.ndim(width) == 0:
+            one, dd = s.item(), d.item()
+            finite = math.isfinite(one) and math.isfinite(dd)
+            reach = self.overlap_m(lane_id, one, dd, float(length), float(width)) if finite else -np.inf
+            return np.full(np.broadcast(s, d).shape, reach)
         lo, hi = d - 0.5 * width, d + 0.5 * width
         best = np.full(np.broadcast(s, d, lo).shape, -np.inf)
         for x in (s - 0.5 * length, s, s + 0.5 * length):

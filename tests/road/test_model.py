@@ -114,3 +114,16 @@ def test_a_bad_road_is_named():
                 "lanes": [{"lane_id": 1, "role": "mainline", "s_knots": [0, 1], "right_d": [0, 0]}],
             }
         )
+
+
+def test_scalar_queries_give_numpys_bits():
+    """Lane.bounds_at (the planners' scalar path) equals numpy.interp bit for bit, ends included."""
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        knots = np.cumsum(rng.uniform(0.1, 50.0, 6))
+        right = rng.uniform(-10.0, -3.0, 6)
+        left = right + rng.uniform(1.0, 4.0, 6)
+        lane = Lane(1, LaneRole.MAINLINE, knots, right, left)
+        for s in np.r_[rng.uniform(knots[0] - 5.0, knots[-1] + 5.0, 40), knots]:
+            expected = (float(np.interp(s, knots, right)), float(np.interp(s, knots, left)))
+            assert lane.bounds_at(float(s)) == expected
