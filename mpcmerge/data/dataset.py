@@ -376,29 +376,43 @@ def read_to_folder(
     """
     path = Path(path)
     found: list[str] = []
+    road: Road | None = None
     if fmt == "ngsim":
-        from mpcmerge.data.readers import read_ngsim
+        from mpcmerge.data.readers.ngsim import ngsim_road, read_ngsim
 
         tracks = read_ngsim(path, site=site)
+        road = ngsim_road(tracks, source=str(path))
     elif fmt == "highd":
-        from mpcmerge.data.readers import read_highd
+        from mpcmerge.data.readers.highd import read_highd_with_road
 
         accel = None if accel_lane_ids is None else tuple(accel_lane_ids)
-        tracks = read_highd(path, accel_lane_ids=accel, ramp_lane_ids=tuple(ramp_lane_ids))
+        tracks, road = read_highd_with_road(path, accel_lane_ids=accel, ramp_lane_ids=tuple(ramp_lane_ids))
     elif fmt == "commonroad":
-        from mpcmerge.data.readers.commonroad import read_commonroad_with_layout
+        from mpcmerge.data.readers.commonroad import read_commonroad_with_road
 
-        tracks, layouts = read_commonroad_with_layout(
+        read = read_commonroad_with_road(
             path, lanelet_roles=lanelet_roles, reference_lanelets=reference_lanelets
         )
-        for file, layout in layouts.items():
+        tracks, road = read.tracks, read.road
+        for file, layout in read.layouts.items():
             found.append(f"{file}: lanelet roles and reference line\n{layout.describe()}")
+        found.extend(read.found)
     elif fmt == "sumo-fcd":
         from mpcmerge.data.sumo.fcd import read_sumo_fcd
 
         tracks = read_sumo_fcd(path)
+        found.append("no road: floating-car data carries no network (the planners use the lane band)")
     else:
         raise ConfigError(f"unknown data format {fmt!r}; expected one of {READ_FORMATS}")
+    if road is not None:
+        found.append(
+            "road: "
+            + "; ".join(
+                f"lane {ln.lane_id} {ln.role.value} {ln.start_s:.0f}-{ln.end_s:.0f} m"
+                + (f" -> {ln.merges_into}" if ln.merges_into is not None else "")
+                for ln in road.lanes
+            )
+        )
     roles = tracks.groupby("lane")["lane_role"].agg(lambda r: ", ".join(sorted(set(r))))
     found.append("lanes of the tracks and their roles: " + "; ".join(f"{k}: {v}" for k, v in roles.items()))
     digest = hashlib.sha256()
@@ -410,7 +424,7 @@ def read_to_folder(
     key = f"{fmt}:{digest.hexdigest()}:" + ":".join(map(str, options))
     event_cfg = EventConfig(boundary_d_m=0.0) if fmt == "sumo-fcd" else EventConfig()
     summary = build_from_tracks(
-        tracks, out, source=f"{fmt}:{path}", source_key=key, event_cfg=event_cfg, force=force
+        tracks, out, source=f"{fmt}:{path}", source_key=key, event_cfg=event_cfg, force=force, road=road
     )
     return {**summary, "found": found}
 

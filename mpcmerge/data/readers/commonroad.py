@@ -6,10 +6,12 @@
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import xml.etree.ElementTree as ET
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,15 +28,21 @@ from mpcmerge.data.readers._common import (
 )
 from mpcmerge.data.readers.lanelets import LaneletInfo, LaneletLayout, infer_layout
 from mpcmerge.data.schema import validate_tracks
-from mpcmerge.exceptions import DataFormatError
+from mpcmerge.exceptions import ConfigError, DataFormatError
+from mpcmerge.road import Lane, Road
 from mpcmerge.types import LaneRole
 
 __all__ = [
     "FOLDER_GAP_S",
     "FOLDER_ID_STRIDE",
     "MAX_ORIENTATION_RAD",
+    "OFF_NETWORK_LANE",
+    "CommonRoadRead",
+    "commonroad_road",
+    "off_network_lane",
     "read_commonroad",
     "read_commonroad_with_layout",
+    "read_commonroad_with_road",
 ]
 
 _INSTALL_HINT = "pip install 'mpcmerge[commonroad]'"
@@ -212,6 +220,146 @@ def _project(points: np.ndarray, line: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return s, d, phi
 
 
+def _lane_chains(infos: Mapping[int, LaneletInfo], roles: Mapping[int, LaneRole]) -> list[list[int]]:
+    """The lanelets joined into lanes: each chain in driving order (:func:`commonroad_road`)."""
+
+    def joins(a: int, b: int) -> bool:
+        if b not in infos or infos[a].successors != (b,) or infos[b].predecessors != (a,):
+            return False
+        ra, rb = roles.get(a, LaneRole.MAINLINE), roles.get(b, LaneRole.MAINLINE)
+        return ra is rb or (ra is LaneRole.RAMP and rb is LaneRole.ACCELERATION)
+
+    nxt = {
+        a: infos[a].successors[0] for a in infos if infos[a].successors and joins(a, infos[a].successors[0])
+    }
+    has_prev = set(nxt.values())
+    chains, seen = [], set()
+    for head in sorted(infos):
+        if head in has_prev or head in seen:
+            continue
+        chain = [head]
+        seen.add(head)
+        while chain[-1] in nxt and nxt[chain[-1]] not in seen:
+            chain.append(nxt[chain[-1]])
+            seen.add(chain[-1])
+        chains.append(chain)
+    for k in sorted(set(infos) - seen):  # a circle of lanelets: one lane from its smallest id
+        if k not in seen:
+            chain = [k]
+            seen.add(k)
+            while chain[-1] in nxt and nxt[chain[-1]] not in seen:
+                chain.append(nxt[chain[-1]])
+                seen.add(chain[-1])
+            chains.append(chain)
+    return chains
+
+
+def _increasing(s: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The points of a projected bound along which ``s`` strictly increases (the others dropped)."""
+    keep = []
+    last = -math.inf
+    for i, x in enumerate(s):
+        if x > last + 1e-6:
+            keep.append(i)
+            last = x
+    return s[keep], d[keep]
+
+
+OFF_NETWORK_LANE = -1
+"""The ``lane`` of a sample off the lanelet network, unless a lane has that id (then
+:func:`off_network_lane`). ``lanelet_roles`` gives such samples a role under the key ``-1``."""
+
+
+def off_network_lane(lane_ids: Iterable[int]) -> int:
+    """:data:`OFF_NETWORK_LANE`, or one less than the smallest lane id when a lane is numbered ``-1``."""
+    ids = set(lane_ids)
+    return OFF_NETWORK_LANE if OFF_NETWORK_LANE not in ids else min(ids) - 1
+
+
+MIN_LANE_WIDTH_M = 0.01
+"""Knots of a lane narrower than this (the point of a taper) are left out of the road's lane."""
+
+
+def commonroad_road(
+    network: Any, layout: LaneletLayout, infos: Mapping[int, LaneletInfo], source: str
+) -> tuple[Road | None, dict[int, int], list[str]]:
+    """The road of a lanelet network: the road, the lane of every lanelet, and what was left out.
+
+    ``infos`` are the lanelets (:func:`_lanelet_infos`), ``layout`` their roles and reference chain.
+
+    **Lanes.** Lanelets are joined along successors into lanes: a lanelet and its successor are one
+    lane when each is the other's only successor and predecessor and they have the same role (an
+    on-ramp joins the acceleration lane it feeds). A lane's id is the id of its first lanelet; its
+    role is its last lanelet's. **Geometry.** The left and right bounds of its lanelets, joined, are
+    projected onto the reference line (as the vehicles are); the knots are the stations of both
+    bounds' points where both exist, each bound interpolated at the other's; points along which the
+    station does not increase (a lanelet driven the other way, a bound that turns back) are
+    dropped, and so are knots narrower than :data:`MIN_LANE_WIDTH_M` (the point of a taper). A lane
+    with fewer than two knots left is not in the road (named in the returned notes). **Merges.** An
+    acceleration lane, and a lane whose last lanelet has no successor, merge into the lane of its
+    last lanelet's left neighbour (none without one). **Speed limit:** the road's default
+    (CommonRoad keeps limits as traffic signs, which are not read).
+    """
+    chains = _lane_chains(infos, layout.roles)
+    lane_of = {k: chain[0] for chain in chains for k in chain}
+    line = _reference_polyline(network, layout.reference, source) if layout.reference else None
+    lanes: list[Lane] = []
+    notes: list[str] = []
+    for chain in chains:
+        bounds = []
+        for side in ("right", "left"):
+            pts = np.vstack(
+                [np.asarray(getattr(network.find_lanelet_by_id(k), f"{side}_vertices")) for k in chain]
+            )
+            if line is None:
+                sb, db = pts[:, 0].astype(float), pts[:, 1].astype(float)
+            else:
+                sb, db, _ = _project(pts.astype(float), line)
+            bounds.append(_increasing(sb, db))
+        (sr, dr), (sl, dl) = bounds
+        lo, hi = max(sr[0], sl[0]), min(sr[-1], sl[-1])
+        knots = np.unique(np.r_[sr, sl])
+        knots = knots[(knots >= lo) & (knots <= hi)]
+        right, left = np.interp(knots, sr, dr), np.interp(knots, sl, dl)
+        ok = left - right >= MIN_LANE_WIDTH_M
+        knots, right, left = knots[ok], right[ok], left[ok]
+        if len(knots) < 2:
+            notes.append(
+                f"lanelets {' -> '.join(map(str, chain))}: no stretch along the reference line with "
+                "both bounds (driven the other way, or across the road); not in the road"
+            )
+            continue
+        last = infos[chain[-1]]
+        role = layout.roles.get(chain[-1], LaneRole.MAINLINE)
+        merges = None
+        if (role is LaneRole.ACCELERATION or not last.successors) and last.left is not None:
+            merges = lane_of.get(last.left)
+        lanes.append(
+            Lane(
+                lane_id=chain[0],
+                role=role,
+                s_knots=knots,
+                right_d=right,
+                left_d=left,
+                merges_into=merges,
+            )
+        )
+    if not lanes:
+        return (
+            None,
+            lane_of,
+            [*notes, "no lane of the lanelet network lies along the reference line: no road"],
+        )
+    ids = {ln.lane_id for ln in lanes}
+    lanes = [
+        ln
+        if ln.merges_into is None or ln.merges_into in ids
+        else Lane(ln.lane_id, ln.role, ln.s_knots, ln.right_d, ln.left_d, ln.speed_limit_mps, None)
+        for ln in lanes
+    ]
+    return Road(tuple(lanes), source=source), lane_of, notes
+
+
 def _shape_size(shape: Any, oid: int, source: str) -> tuple[float, float, float]:
     """(length, width, origin shift along the heading) of an obstacle shape."""
     if hasattr(shape, "length") and hasattr(shape, "width"):
@@ -325,6 +473,54 @@ def read_commonroad_with_layout(
     ImportError, FileNotFoundError, DataFormatError
         As :func:`read_commonroad`; a folder without ``*.xml`` files is a ``FileNotFoundError``.
     """
+    read = read_commonroad_with_road(path, lanelet_roles=lanelet_roles, reference_lanelets=reference_lanelets)
+    return read.tracks, read.layouts
+
+
+@dataclass(frozen=True)
+class CommonRoadRead:
+    """What :func:`read_commonroad_with_road` read: tracks, layouts, the road and what it found."""
+
+    tracks: pd.DataFrame
+    """The canonical track table (as :func:`read_commonroad`)."""
+    layouts: dict[str, LaneletLayout]
+    """The lanelet roles and reference chain of every file."""
+    road: Road | None
+    """The road of the lanelet network (``None``: the files' networks differ, or none gives a lane
+    along its reference line)."""
+    found: list[str]
+    """Lines for the user: recordings read from several files, lanelets left out of the road."""
+
+
+def read_commonroad_with_road(
+    path: str | os.PathLike[str],
+    *,
+    lanelet_roles: Mapping[int, LaneRole] | None = None,
+    reference_lanelets: Sequence[int] | None = None,
+) -> CommonRoadRead:
+    """:func:`read_commonroad`, with each file's layout, the road of the lanelet network and notes.
+
+    **Files of one recording.** CommonRoad publishes several scenario files (planning-problem
+    variants, configurations) cut from one recording: the same lanelet network and the same
+    obstacles, under the same ids, possibly over other time windows. Two files are of one recording
+    when their roads are equal, their time steps are equal, and an obstacle id of both has a state of
+    the later file at a position of the earlier file's obstacle of that id (to 1 µm) at one time
+    shift that every obstacle of both files agrees with. Such files are read as one recording: their
+    time steps are aligned by that shift, their obstacles keep their ids, and a vehicle's state read
+    from both is kept once. Recordings (not files) get :data:`FOLDER_ID_STRIDE` apart ids and are laid
+    end to end in time, :data:`FOLDER_GAP_S` apart.
+
+    **The road** (:func:`commonroad_road`): built from every file's lanelet network; a folder whose
+    files' roads differ (several maps) has none, and ``found`` says so. **Lanes.** The ``lane``
+    column is the road's lane id (the id of the lane's first lanelet), so a vehicle keeps its lane
+    across lanelet sections; :data:`OFF_NETWORK_LANE` off the network (one less than the smallest
+    lane id when that is not negative... see its docstring).
+
+    Raises
+    ------
+    ImportError, FileNotFoundError, DataFormatError
+        As :func:`read_commonroad`.
+    """
     reader_cls = _import_reader()
     root = Path(path)
     if root.is_dir():
@@ -340,21 +536,126 @@ def read_commonroad_with_layout(
         lanelet_roles = {int(k): LaneRole(v) for k, v in lanelet_roles.items()}
     if reference_lanelets is not None:
         reference_lanelets = [int(k) for k in reference_lanelets]
-    tables, layouts = [], {}
-    t_offset = 0.0
-    for i, file in enumerate(files):
+    scenes: list[_Scene] = []
+    layouts: dict[str, LaneletLayout] = {}
+    found: list[str] = []
+    for file in files:
         with _guard(str(file)):
-            table, layout = _read_scenario(reader_cls, file, lanelet_roles, reference_lanelets)
-        if len(files) > 1:
-            table = table.assign(
-                vehicle_id=table["vehicle_id"] + i * FOLDER_ID_STRIDE, t_s=table["t_s"] + t_offset
-            )
-            t_offset = float(table["t_s"].max()) + FOLDER_GAP_S
-        tables.append(table)
-        layouts[str(file)] = layout
+            scene = _read_scenario(reader_cls, file, lanelet_roles, reference_lanelets)
+        scenes.append(scene)
+        layouts[str(file)] = scene.layout
+        found.extend(f"{file}: {note}" for note in scene.notes)
     with _guard(str(root)):
+        roads = {_lanes_key(sc.road) for sc in scenes}
+        first = scenes[0].road
+        road = Road(first.lanes, source=str(root)) if len(roads) == 1 and first is not None else None
+        if len(roads) > 1:
+            found.append(
+                f"{root}: the files' lanelet networks give {len(roads)} different roads (several maps): "
+                "no road is stored; read the files of one map into a folder of their own for its road"
+            )
+        groups = _recordings(scenes)
+        tables = []
+        t_offset = 0.0
+        for g, members in enumerate(groups):
+            table = _join_recording([scenes[i] for i in members])
+            if len(members) > 1:
+                names = ", ".join(scenes[i].path.name for i in members)
+                found.append(f"{root}: {names} are one recording (the same obstacles): read once")
+            if len(groups) > 1:
+                table = table.assign(
+                    vehicle_id=table["vehicle_id"] + g * FOLDER_ID_STRIDE, t_s=table["t_s"] + t_offset
+                )
+                t_offset = float(table["t_s"].max()) + FOLDER_GAP_S
+            tables.append(table)
         tracks = tables[0] if len(tables) == 1 else pd.concat(tables, ignore_index=True)
-        return validate_tracks(tracks, source=str(root)), layouts
+        tracks = validate_tracks(tracks, source=str(root))
+    return CommonRoadRead(tracks=tracks, layouts=layouts, road=road, found=found)
+
+
+@dataclass(frozen=True)
+class _Scene:
+    """One scenario file read: its table, layout, road, time step and notes."""
+
+    path: Path
+    table: pd.DataFrame
+    layout: LaneletLayout
+    road: Road | None
+    dt: float
+    notes: list[str]
+
+
+_SAME_POSITION_M = 1e-6
+
+
+def _lanes_key(road: Road | None) -> str:
+    """The lanes of a road as text ("" for none): equal for the roads of one lanelet network."""
+    return "" if road is None else json.dumps(road.to_dict()["lanes"], sort_keys=True)
+
+
+def _shift(a: _Scene, b: _Scene) -> int | None:
+    """The time shift (in steps) that makes ``b`` part of ``a``'s recording, or ``None``."""
+    if a.dt != b.dt or (a.road is None) != (b.road is None):
+        return None
+    if _lanes_key(a.road) != _lanes_key(b.road):
+        return None
+    ta, tb = a.table, b.table
+    common = np.intersect1d(ta["vehicle_id"].unique(), tb["vehicle_id"].unique())
+    if not len(common):
+        return None
+    ga, gb = ta.groupby("vehicle_id"), tb.groupby("vehicle_id")
+    shift = None
+    for vid in common:
+        ra, first = ga.get_group(vid), gb.get_group(vid).iloc[0]
+        hit = np.flatnonzero(
+            (np.abs(ra["s_m"].to_numpy() - first["s_m"]) <= _SAME_POSITION_M)
+            & (np.abs(ra["d_m"].to_numpy() - first["d_m"]) <= _SAME_POSITION_M)
+        )
+        if len(hit):
+            shift = round((float(ra["t_s"].iloc[hit[0]]) - float(first["t_s"])) / a.dt)
+            break
+    if shift is None:
+        return None
+    # every obstacle of both files must agree at the aligned times
+    steps_a = np.round(ta["t_s"].to_numpy() / a.dt).astype("int64")
+    steps_b = np.round(tb["t_s"].to_numpy() / b.dt).astype("int64") + shift
+    ka = pd.DataFrame({"vehicle_id": ta["vehicle_id"], "k": steps_a, "s": ta["s_m"], "d": ta["d_m"]})
+    kb = pd.DataFrame({"vehicle_id": tb["vehicle_id"], "k": steps_b, "s": tb["s_m"], "d": tb["d_m"]})
+    both = ka.merge(kb, on=["vehicle_id", "k"])
+    if both.empty:
+        return None
+    far = np.maximum(np.abs(both["s_x"] - both["s_y"]), np.abs(both["d_x"] - both["d_y"]))
+    return shift if float(far.max()) <= _SAME_POSITION_M else None
+
+
+def _recordings(scenes: Sequence[_Scene]) -> list[list[int]]:
+    """Indices of the files of each recording, in file order (a file joins the first group it fits)."""
+    groups: list[list[int]] = []
+    for i, scene in enumerate(scenes):
+        for members in groups:
+            if _shift(scenes[members[0]], scene) is not None:
+                members.append(i)
+                break
+        else:
+            groups.append([i])
+    return groups
+
+
+def _join_recording(scenes: Sequence[_Scene]) -> pd.DataFrame:
+    """The files of one recording as one table, on the first file's time steps, each state once."""
+    first = scenes[0]
+    dt = first.dt
+    parts = []
+    for sc in scenes:
+        shift = 0 if sc is first else _shift(first, sc)
+        steps = np.round(sc.table["t_s"].to_numpy() / dt).astype("int64") + int(shift or 0)
+        parts.append(sc.table.assign(t_s=steps * dt, _k=steps))
+    joined = pd.concat(parts, ignore_index=True) if len(parts) > 1 else parts[0]
+    joined = joined.drop_duplicates(["vehicle_id", "_k"], keep="first")
+    k0 = int(joined["_k"].min())
+    if k0 < 0:  # a later file began before the first one
+        joined = joined.assign(t_s=(joined["_k"] - k0) * dt)
+    return joined.drop(columns="_k").sort_values(["vehicle_id", "t_s"], kind="stable", ignore_index=True)
 
 
 @np.errstate(all="ignore")  # numbers too large overflow to inf: refused before the table is built
@@ -363,8 +664,8 @@ def _read_scenario(
     path: Path,
     lanelet_roles: Mapping[int, LaneRole] | None,
     reference_lanelets: Sequence[int] | None,
-) -> tuple[pd.DataFrame, LaneletLayout]:
-    """One scenario file: its table (not yet validated as a whole) and its layout."""
+) -> _Scene:
+    """One scenario file: its table, layout and road."""
     source = str(path)
     _check_text(path, source, xml=True)
     _precheck(path, source)
@@ -383,7 +684,8 @@ def _read_scenario(
             f"{source}: the scenario's timeStepSize {scenario.dt!r} is not a positive number of seconds"
         )
     network = scenario.lanelet_network
-    layout = infer_layout(_lanelet_infos(network, source)) if network.lanelets else LaneletLayout({}, ())
+    infos = _lanelet_infos(network, source) if network.lanelets else {}
+    layout = infer_layout(infos) if infos else LaneletLayout({}, ())
     reference = layout.reference if reference_lanelets is None else tuple(int(k) for k in reference_lanelets)
     overrides = {int(k): LaneRole(v) for k, v in (lanelet_roles or {}).items()}
     layout = LaneletLayout(
@@ -474,16 +776,29 @@ def _read_scenario(
                 "are too large for a road scenario"
             )
 
+    road: Road | None = None
+    lane_of: dict[int, int] = {}
+    notes: list[str] = []
+    if infos:
+        try:
+            road, lane_of, notes = commonroad_road(network, layout, infos, source)
+        except ConfigError as exc:
+            raise DataFormatError(f"{source}: the lanelet network does not form a road: {exc}") from exc
+    off = off_network_lane(lane_of.values())
     candidates = network.find_lanelet_by_position([np.asarray(p) for p in xy_all])
-    lanes = np.full(len(t), -1, dtype="int64")
+    lanelets = np.full(len(t), -1, dtype="int64")
     previous = -1
     for i, ids in enumerate(candidates):
         if starts[i]:
             previous = -1
         if ids:
-            lanes[i] = previous if previous in ids else min(int(k) for k in ids)
-        previous = int(lanes[i])
+            lanelets[i] = previous if previous in ids else min(int(k) for k in ids)
+        previous = int(lanelets[i])
+    on = lanelets != -1
+    lanes = np.full(len(t), off, dtype="int64")
+    lanes[on] = [lane_of.get(int(k), int(k)) for k in lanelets[on]]
     roles = {k: r.value for k, r in layout.roles.items()}
+    role_values = _map_roles(lanelets, roles, LaneRole.MAINLINE.value)
     out = pd.DataFrame(
         {
             "vehicle_id": vid,
@@ -495,9 +810,9 @@ def _read_scenario(
             "vd_mps": vd,
             "a_mps2": a_all,
             "lane": lanes,
-            "lane_role": _map_roles(lanes, roles, LaneRole.MAINLINE.value),
+            "lane_role": role_values,
             "length_m": size[:, 0],
             "width_m": size[:, 1],
         }
     )
-    return validate_tracks(out, source=source), layout
+    return _Scene(path, validate_tracks(out, source=source), layout, road, dt, notes)

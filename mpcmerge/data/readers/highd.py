@@ -26,8 +26,10 @@ from mpcmerge.data.readers._common import (
     _time_derivative,
     infer_merge_lanes,
 )
+from mpcmerge.data.readers.roads import lane_extents, lane_medians, lane_roles, merge_targets, strip_road
 from mpcmerge.data.schema import validate_tracks
 from mpcmerge.exceptions import ConfigError, DataFormatError
+from mpcmerge.road import Lane, Road
 from mpcmerge.types import LaneRole
 
 __all__ = [
@@ -39,6 +41,7 @@ __all__ = [
     "HIGHD_TRACKS_META_COLUMNS",
     "read_exid",
     "read_highd",
+    "read_highd_with_road",
 ]
 
 HIGHD_TRACKS_COLUMNS: tuple[str, ...] = (
@@ -399,6 +402,40 @@ def read_highd(
     * **Not handled:** both directions in one table (call twice), the image and lane geometry beyond
       the lane markings.
     """
+    tracks, _ = read_highd_with_road(
+        recording_dir_or_prefix,
+        recording_id=recording_id,
+        accel_lane_ids=accel_lane_ids,
+        ramp_lane_ids=ramp_lane_ids,
+        driving_direction=driving_direction,
+    )
+    return tracks
+
+
+def read_highd_with_road(
+    recording_dir_or_prefix: str | os.PathLike[str],
+    *,
+    recording_id: int | None = None,
+    accel_lane_ids: Collection[int] | None = None,
+    ramp_lane_ids: Collection[int] = (),
+    driving_direction: int = 2,
+) -> tuple[pd.DataFrame, Road]:
+    """:func:`read_highd`, and the recording's road from its lane markings.
+
+    The road (:mod:`mpcmerge.data.readers.roads`): each lane is the strip between two neighbouring
+    markings of the chosen carriageway (``d`` of a marking as of a vehicle centre, so the first
+    marking is ``d = 0``); a ``laneId`` is the strip that holds the median ``d_m`` of its samples
+    (strips nobody drove in are left out). Mainline lanes span the recording's stations; an
+    acceleration or ramp lane spans the stations of its own samples (highD records no lane ends);
+    such a lane merges into the lane its vehicles change into most. Speed limit: the recording's
+    ``speedLimit`` where it is positive (highD writes −1 for none), else the road's default.
+
+    Raises
+    ------
+    FileNotFoundError, DataFormatError, ConfigError
+        As :func:`read_highd`; a ``DataFormatError`` naming the recording meta file when no lane's
+        vehicles drive between two of its markings.
+    """
     if driving_direction not in (1, 2):
         raise ConfigError(f"read_highd: driving_direction={driving_direction!r}; expected 1 or 2")
     files = _recording_files(recording_dir_or_prefix, recording_id)
@@ -409,14 +446,42 @@ def read_highd(
         return _read_highd(files, accel_lane_ids, ramp_lane_ids, driving_direction)
 
 
+def _highd_road(
+    tracks: pd.DataFrame, markings: np.ndarray, driving_direction: int, speed_limit: float, source: str
+) -> Road:
+    """The strips between the markings of one carriageway, named by the lane ids driven in them."""
+    bounds = np.sort(markings[0] - markings if driving_direction == 2 else markings - markings[-1])[::-1]
+    roles = lane_roles(tracks)
+    strips: dict[int, tuple[float, float]] = {}
+    for lane, d in lane_medians(tracks).items():
+        inside = np.flatnonzero((bounds[1:] <= d) & (d < bounds[:-1]))
+        if len(inside):
+            i = int(inside[0])
+            strips[lane] = (float(bounds[i + 1]), float(bounds[i]))
+    if not strips:
+        raise DataFormatError(
+            f"{source}: no lane's vehicles drive between two of the carriageway's lane markings "
+            f"({markings.tolist()}); cannot build a road"
+        )
+    others = [k for k in strips if roles.get(k) is not LaneRole.MAINLINE]
+    return strip_road(
+        strips,
+        lane_extents(tracks, {k: roles.get(k, LaneRole.MAINLINE) for k in strips}),
+        roles,
+        merge_targets(tracks, others, {k: list(strips) for k in others}),
+        speed_limit_mps=speed_limit if speed_limit > 0 else Lane.speed_limit_mps,
+        source=source,
+    )
+
+
 @np.errstate(all="ignore")  # values so large that they overflow give inf, refused by validate_tracks
 def _read_highd(
     files: tuple[Path, Path, Path],
     accel_lane_ids: Collection[int] | None,
     ramp_lane_ids: Collection[int],
     driving_direction: int,
-) -> pd.DataFrame:
-    """:func:`read_highd` of the resolved files, without its last-resort guard."""
+) -> tuple[pd.DataFrame, Road]:
+    """:func:`read_highd_with_road` of the resolved files, without its last-resort guard."""
     tracks_path, tmeta_path, rmeta_path = files
     src_t, src_tm, src_rm = str(tracks_path), str(tmeta_path), str(rmeta_path)
 
@@ -502,7 +567,17 @@ def _read_highd(
     )
     # highD files are ordered by (id, frame); sort anyway, so that a reordered copy still reads
     out = out.sort_values(["vehicle_id", "t_s"], kind="stable", ignore_index=True)
-    return validate_tracks(out, source=src_t)
+    tracks = validate_tracks(out, source=src_t)
+    column = "lowerLaneMarkings" if driving_direction == 2 else "upperLaneMarkings"
+    limit = float(_numeric(rmeta, "speedLimit", src_rm)[0]) if "speedLimit" in rmeta.columns else -1.0
+    road = _highd_road(
+        tracks,
+        _lane_markings(rmeta, column, src_rm),
+        driving_direction,
+        limit if np.isfinite(limit) else -1.0,
+        src_rm,
+    )
+    return tracks, road
 
 
 def _first_of_list(df: pd.DataFrame, column: str, source: str, *, integer: bool = False) -> np.ndarray:

@@ -32,8 +32,10 @@ from mpcmerge.data.readers._common import (
     _run_starts,
     _time_derivative,
 )
+from mpcmerge.data.readers.roads import lane_extents, lane_medians, lane_roles, merge_targets, strip_road
 from mpcmerge.data.schema import validate_tracks
 from mpcmerge.exceptions import ConfigError, DataFormatError
+from mpcmerge.road import Road
 from mpcmerge.types import LaneRole
 
 __all__ = [
@@ -41,8 +43,11 @@ __all__ = [
     "I80_LANE_ROLES",
     "NGSIM_CSV_COLUMNS",
     "NGSIM_FRAME_INTERVAL_S",
+    "NGSIM_LANE_WIDTH_M",
+    "NGSIM_SPEED_LIMIT_MPS",
     "NGSIM_TEXT_COLUMNS",
     "US101_LANE_ROLES",
+    "ngsim_road",
     "read_ngsim",
 ]
 
@@ -129,6 +134,14 @@ I80_LANE_ROLES: Mapping[int, LaneRole] = {
 The I-80 documentation also names lane 9, the right shoulder; it has no role here (pass
 ``lane_roles`` to :func:`read_ngsim` to give it one).
 """
+
+NGSIM_LANE_WIDTH_M = 12.0 * FT_TO_M
+"""Lane width of a road with a single lane that is not a ramp (12 ft; with two or more, the median
+spacing of their centres in the data is used)."""
+
+NGSIM_SPEED_LIMIT_MPS = 65.0 * 0.44704
+"""Speed limit stored with an NGSIM road: 65 mph, California's freeway maximum (the data set does not
+record the posted limit)."""
 
 _SITES: dict[str, Mapping[int, LaneRole]] = {"us101": US101_LANE_ROLES, "i80": I80_LANE_ROLES}
 _ARTERIALS = frozenset({"lankershim", "peachtree"})
@@ -398,3 +411,63 @@ def _read_ngsim(
     out["vs_mps"] = vs
     out["vd_mps"] = vd
     return validate_tracks(out, source=source)
+
+
+def ngsim_road(tracks: pd.DataFrame, *, source: str = "ngsim") -> Road:
+    """The road of an NGSIM site, from the lane ids and positions of its tracks (:func:`read_ngsim`).
+
+    NGSIM records lane ids but no lane markings, so the lanes are straight strips found from the data
+    (:mod:`mpcmerge.data.readers.roads`). NGSIM numbers the lanes that are not ramps 1, 2, … from
+    the left, side by side, so lane ``k`` spans ``[e - k w, e - (k - 1) w]``: the lane width ``w`` is
+    the median, over pairs of such lanes in the data, of the step of their median ``d_m`` per lane
+    number, and the left edge ``e`` the median of ``c_k + (k - 1/2) w`` over their median centres
+    ``c_k``. Every lane number up to the largest is a lane (a lane nobody drove in the file is still
+    one, mainline unless the tracks say otherwise). Ramp lanes (US-101 lanes 7 and 8, I-80 lane 7)
+    lie right of the rightmost lane, one lane width wide. Mainline lanes span the section; the
+    auxiliary lane (US-101 lane 6) and the ramps span the stations of their own samples, so the
+    auxiliary lane's extent is where vehicles drive in it. A lane that is not mainline merges into
+    the lane its vehicles change into most (the on-ramp into the auxiliary lane; the auxiliary lane
+    into the road lane its vehicles change into most, lane 5, however many take the off-ramp); the
+    off-ramp, which its vehicles leave the section in, merges into none. A single lane that is not a
+    ramp is :data:`NGSIM_LANE_WIDTH_M` wide. Speed limit: :data:`NGSIM_SPEED_LIMIT_MPS`.
+
+    Raises
+    ------
+    DataFormatError
+        Naming ``source``: no lane that is not a ramp, lane numbers below 1, or lanes whose centres
+        do not step to the right with their numbers.
+    """
+    roles = lane_roles(tracks)
+    centre = lane_medians(tracks)
+    seen = sorted(k for k in roles if roles[k] is not LaneRole.RAMP)
+    if not seen:
+        raise DataFormatError(f"{source}: every lane is a ramp; cannot build a road")
+    if seen[0] < 1:
+        raise DataFormatError(f"{source}: lane {seen[0]} is not an NGSIM lane number (1 is the leftmost)")
+    c = np.array([centre[k] for k in seen])
+    k_arr = np.array(seen, dtype=float)
+    steps = [(c[i] - c[j]) / (k_arr[j] - k_arr[i]) for i in range(len(c)) for j in range(i + 1, len(c))]
+    width = float(np.median(steps)) if steps else NGSIM_LANE_WIDTH_M
+    if not width > 0:
+        raise DataFormatError(
+            f"{source}: the lanes' median centres do not step to the right with their numbers; cannot "
+            "build a road"
+        )
+    edge = float(np.median(c + (k_arr - 0.5) * width))
+    road_lanes = list(range(1, seen[-1] + 1))
+    strips = {k: (edge - k * width, edge - (k - 1) * width) for k in road_lanes}
+    for k, role in roles.items():
+        if role is LaneRole.RAMP:
+            strips[k] = (edge - (seen[-1] + 1) * width, edge - seen[-1] * width)
+    all_roles = {**dict.fromkeys(road_lanes, LaneRole.MAINLINE), **roles}
+    # the auxiliary lane merges into a lane of the road (its vehicles may also leave by the off-ramp)
+    into = {k: road_lanes for k in roles if roles[k] is LaneRole.ACCELERATION}
+    targets = merge_targets(tracks, [k for k in roles if roles[k] is not LaneRole.MAINLINE], into)
+    return strip_road(
+        strips,
+        lane_extents(tracks, all_roles),
+        all_roles,
+        targets,
+        speed_limit_mps=NGSIM_SPEED_LIMIT_MPS,
+        source=source,
+    )

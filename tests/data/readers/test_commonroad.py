@@ -175,6 +175,7 @@ def test_importing_the_readers_does_not_import_commonroad(monkeypatch: pytest.Mo
         assert spec is not None
         assert spec.loader is not None
         module = importlib.util.module_from_spec(spec)
+        monkeypatch.setitem(sys.modules, name, module)  # dataclasses look their module up
         spec.loader.exec_module(module)
         assert "read_commonroad" in dir(module)
 
@@ -184,12 +185,28 @@ def test_importing_the_readers_does_not_import_commonroad(monkeypatch: pytest.Mo
 SEG = 200.0  # length of each of the three road sections [m]
 
 
-def _write_us101_like(path: Path, dt: float = 0.1) -> Path:
+def _write_us101_like(
+    path: Path,
+    dt: float = 0.1,
+    *,
+    ids: dict[int, int] | None = None,
+    first_step: int = 0,
+    follower_x0: float = 10.0,
+    obstacle_offset: int = 0,
+    planning_problem: bool = False,
+    rotate: bool = False,
+) -> Path:
     """A five-lane mainline in three sections (lanelets 11-15, 21-25, 31-35; 11 rightmost), an
     on-ramp (41, no neighbour) feeding an auxiliary lane (26, right of 21) that leaves by an off-ramp
     (42). Every lanelet's type is `unknown`. Obstacle 110 comes down the ramp, settles in the
     auxiliary lane and changes left into lanelet 21; 111 drives in the middle lane; 112 follows in
-    the rightmost lane."""
+    the rightmost lane, starting at ``follower_x0``.
+
+    ``ids`` renumbers lanelets (another numbering of the same road); ``first_step`` writes the
+    obstacles from that time step on, renumbered from 0 (a later window of the same recording);
+    ``obstacle_offset`` is added to the obstacle ids (another recording); ``planning_problem`` adds
+    one (a planning-problem variant of the file); ``rotate`` turns the scene by 180 degrees (the road
+    runs to -x)."""
     from commonroad.common.file_writer import CommonRoadFileWriter, OverwriteExistingFile
     from commonroad.common.util import FileFormat
     from commonroad.planning.planning_problem import PlanningProblemSet
@@ -201,15 +218,23 @@ def _write_us101_like(path: Path, dt: float = 0.1) -> Path:
     from commonroad.scenario.trajectory import Trajectory
 
     w = LANE_W
+    ids = ids or {}
+    turn = -1.0 if rotate else 1.0
 
     def strip(lid: int, x0: float, y_right0: float, y_right1: float, **links: Any) -> Any:
         x = np.array([x0, x0 + SEG / 2, x0 + SEG])
         yr = np.linspace(y_right0, y_right1, 3)
+        for key in ("predecessor", "successor"):
+            if key in links:
+                links[key] = [ids.get(k, k) for k in links[key]]
+        for key in ("adjacent_left", "adjacent_right"):
+            if key in links:
+                links[key] = ids.get(links[key], links[key])
         return Lanelet(
-            np.column_stack([x, yr + w]),
-            np.column_stack([x, yr + w / 2]),
-            np.column_stack([x, yr]),
-            lid,
+            turn * np.column_stack([x, yr + w]),
+            turn * np.column_stack([x, yr + w / 2]),
+            turn * np.column_stack([x, yr]),
+            ids.get(lid, lid),
             lanelet_type={LaneletType.UNKNOWN},
             **links,
         )
@@ -258,35 +283,51 @@ def _write_us101_like(path: Path, dt: float = 0.1) -> Path:
             return x, y + w * (10 * u**3 - 15 * u**4 + 6 * u**5)
         if oid == 111:
             return 25.0 * t, np.full(n, 2.5 * w)
-        return 10.0 + 20.0 * t, np.full(n, 0.5 * w)
+        return follower_x0 + 20.0 * t, np.full(n, 0.5 * w)
 
     obstacles = []
     for oid in (110, 111, 112):
         x, y = path_of(oid)
+        x, y = turn * x, turn * y
         vx, vy = np.gradient(x, t), np.gradient(y, t)
         theta, v = np.arctan2(vy, vx), np.hypot(vx, vy)
+        k0 = first_step
         init = InitialState(
-            time_step=0, position=np.array([x[0], y[0]]), orientation=float(theta[0]), velocity=float(v[0]),
-            acceleration=0.0, yaw_rate=0.0, slip_angle=0.0,
+            time_step=0, position=np.array([x[k0], y[k0]]), orientation=float(theta[k0]),
+            velocity=float(v[k0]), acceleration=0.0, yaw_rate=0.0, slip_angle=0.0,
         )  # fmt: skip
         states = [
             KSState(
-                time_step=k,
+                time_step=k - k0,
                 position=np.array([x[k], y[k]]),
                 steering_angle=0.0,
                 velocity=float(v[k]),
                 orientation=float(theta[k]),
             )
-            for k in range(1, n)
+            for k in range(k0 + 1, n)
         ]
         obstacles.append(
             DynamicObstacle(
-                oid, ObstacleType.CAR, shape, init, TrajectoryPrediction(Trajectory(1, states), shape)
-            )
+                oid + obstacle_offset, ObstacleType.CAR, shape, init,
+                TrajectoryPrediction(Trajectory(1, states), shape),
+            )  # fmt: skip
         )
     scenario.add_objects(obstacles)
+    problems = PlanningProblemSet()
+    if planning_problem:
+        from commonroad.common.util import Interval
+        from commonroad.planning.goal import GoalRegion
+        from commonroad.planning.planning_problem import PlanningProblem
+        from commonroad.scenario.state import CustomState
+
+        start = InitialState(
+            time_step=0, position=turn * np.array([5.0, 1.5 * w]), orientation=0.0, velocity=20.0,
+            acceleration=0.0, yaw_rate=0.0, slip_angle=0.0,
+        )  # fmt: skip
+        goal = CustomState(time_step=Interval(50, 100 + first_step))
+        problems.add_planning_problem(PlanningProblem(900 + first_step, start, GoalRegion([goal])))
     CommonRoadFileWriter(
-        scenario, PlanningProblemSet(), author="mpcmerge tests", affiliation="mpcmerge", source="handcrafted",
+        scenario, problems, author="mpcmerge tests", affiliation="mpcmerge", source="handcrafted",
         tags={Tag.HIGHWAY}, file_format=FileFormat.XML,
     ).write_to_file(str(path), OverwriteExistingFile.ALWAYS)  # fmt: skip
     return path
@@ -312,7 +353,8 @@ def test_roles_and_reference_are_found_in_the_lanelet_network(tmp_path: Path) ->
     assert list(events["vehicle_id"]) == [110]
     (ev,) = events.to_dict(orient="records")
     # the boundary is estimated between the two samples of the lane change (0.1 s, ~0.2 m apart)
-    assert ev["target_lane"] == 21 and ev["boundary_d_m"] == pytest.approx(-LANE_W / 2, abs=0.15)
+    # lanelets 11 -> 21 -> 31 are one lane, named by its first lanelet
+    assert ev["target_lane"] == 11 and ev["boundary_d_m"] == pytest.approx(-LANE_W / 2, abs=0.15)
     assert ev["t_LCP_s"] == pytest.approx((290.0 - 50.0) / 20.0, abs=0.1)  # halfway through the change
 
 
@@ -323,13 +365,13 @@ def test_overrides_and_a_folder_of_scenarios(tmp_path: Path) -> None:
     folder = tmp_path / "scenarios"
     folder.mkdir()
     _write_us101_like(folder / "a.xml")
-    _write_us101_like(folder / "b.xml")
+    _write_us101_like(folder / "b.xml", obstacle_offset=1000)  # other obstacles: another recording
     tracks, layouts = read_commonroad_with_layout(folder, lanelet_roles={26: LaneRole.MAINLINE})
     assert len(layouts) == 2 and all(lay.roles[26] is LaneRole.MAINLINE for lay in layouts.values())
     ids = [110, 111, 112]
-    assert sorted(tracks["vehicle_id"].unique()) == ids + [FOLDER_ID_STRIDE + k for k in ids]
+    assert sorted(tracks["vehicle_id"].unique()) == ids + [FOLDER_ID_STRIDE + 1000 + k for k in ids]
     first = tracks.query("vehicle_id == 110")["t_s"]
-    second = tracks.query(f"vehicle_id == {FOLDER_ID_STRIDE + 110}")["t_s"]
+    second = tracks.query(f"vehicle_id == {FOLDER_ID_STRIDE + 1110}")["t_s"]
     assert second.min() > first.max() + 59.0  # end to end in time: no vehicle neighbours another file's
     x_axis, _ = read_commonroad_with_layout(folder / "a.xml", reference_lanelets=[])
     assert x_axis.query("vehicle_id == 111")["d_m"].iloc[0] == pytest.approx(2.5 * LANE_W)
