@@ -18,7 +18,10 @@ Readers: ``ngsim`` (the portal CSV and the original text layout, alternately), `
 (one of the three files of the recording, in turn), ``sumo_fcd``, ``commonroad`` (needs the
 ``commonroad`` extra; skipped without it). Warnings are errors during the reads, as in the test
 suite, and a read that takes longer than ``--timeout`` seconds is stopped and counted as ``other``
-(``ReadTimeout``, a hang). Progress goes to stderr; ``fuzz_readers.json`` and ``fuzz_readers.md``
+(``ReadTimeout``, a hang). The track readers build their site's road as they read (NGSIM, highD,
+CommonRoad), and ``sumo_net`` fuzzes the SUMO network's road builder (``road_from_net``) on the
+taper network; its reads end in a road or a DataFormatError. Progress goes to stderr;
+``fuzz_readers.json`` and ``fuzz_readers.md``
 are written into ``--out`` (default ``benchmarks/results``). (``exid``: ``read_exid`` does not read
 ``tracksMeta.csv``, so that file is not mutated.)
 """
@@ -51,6 +54,7 @@ from mpcmerge.data.io import atomic_open, write_json
 from mpcmerge.data.readers._common import UNEXPECTED
 from mpcmerge.data.schema import validate_tracks
 from mpcmerge.exceptions import DataFormatError
+from mpcmerge.road import Road
 
 CSV_KINDS: tuple[str, ...] = (
     "byte_flip",
@@ -350,11 +354,13 @@ class Target:
     name: str
     files: dict[str, bytes]
     """File name -> pristine bytes (all written into one folder)."""
-    read: Callable[[Path, str], pd.DataFrame]
-    """Read the folder, given the name of the mutated file."""
+    read: Callable[[Path, str], Any]
+    """Read the folder, given the name of the mutated file (a track table, or a road)."""
     xml: bool
     mutated: tuple[str, ...] = ()
     """Files that are mutated, in turn (default: every file)."""
+    returns: str = "tracks"
+    """What a read gives: ``"tracks"`` (a validated track table) or ``"road"`` (a :class:`Road`)."""
 
     def kinds(self) -> tuple[str, ...]:
         """Mutation kinds that apply to this reader's files."""
@@ -362,7 +368,7 @@ class Target:
 
 
 def _ngsim_target(tmp: Path) -> Target:
-    from mpcmerge.data.readers.ngsim import NGSIM_TEXT_COLUMNS, read_ngsim
+    from mpcmerge.data.readers.ngsim import NGSIM_TEXT_COLUMNS, ngsim_road, read_ngsim
     from tests.data.readers.test_ngsim import _us101_rows, _write_csv
 
     rows = _us101_rows()
@@ -372,25 +378,28 @@ def _ngsim_target(tmp: Path) -> Target:
     txt = ("\n".join(lines) + "\n").encode()
 
     def read(folder: Path, name: str) -> pd.DataFrame:
-        if name.endswith(".txt"):
-            return read_ngsim(folder / name, site="us101")
-        return read_ngsim(folder / name)
+        tracks = (
+            read_ngsim(folder / name, site="us101") if name.endswith(".txt") else read_ngsim(folder / name)
+        )
+        ngsim_road(tracks, source=str(folder / name))  # the road builder is fuzzed with the reader
+        return tracks
 
     return Target("ngsim", {"ngsim.csv": csv, "trajectories-0750am-0805am.txt": txt}, read, xml=False)
 
 
 def _recording_target(tmp: Path, name: str) -> Target:
-    from mpcmerge.data.readers.highd import read_exid, read_highd
+    from mpcmerge.data.readers.highd import read_exid, read_highd_with_road
     from tests.data.readers.test_highd import _write_exid, _write_highd
 
     folder = tmp / name
     folder.mkdir()
     (_write_highd if name == "highd" else _write_exid)(folder)
     files = {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
-    reader = read_highd if name == "highd" else read_exid
 
     def read(folder: Path, _name: str) -> pd.DataFrame:
-        return reader(folder)
+        if name == "highd":  # the tracks and the road of the lane markings
+            return read_highd_with_road(folder)[0]
+        return read_exid(folder)  # exiD: no road (per-vehicle frames, no map read)
 
     # read_exid needs only the tracks and the recording meta (tracksMeta must exist, unread)
     mutated = tuple(f for f in files if name == "highd" or not f.endswith("tracksMeta.csv"))
@@ -443,15 +452,30 @@ def _fcd_target(tmp: Path) -> Target:
 
 
 def _commonroad_target(tmp: Path) -> Target:
-    from mpcmerge.data.readers.commonroad import read_commonroad
+    from mpcmerge.data.readers.commonroad import read_commonroad_with_road
     from tests.data.readers.test_commonroad import _write_scenario
 
     data = _write_scenario(tmp / "ZAM_Merge-1_1_T-1.xml").read_bytes()
 
     def read(folder: Path, name: str) -> pd.DataFrame:
-        return read_commonroad(folder / name)
+        return read_commonroad_with_road(folder / name).tracks  # the road of the lanelets built too
 
     return Target("commonroad", {"ZAM_Merge-1_1_T-1.xml": data}, read, xml=True)
+
+
+def _sumo_net_target(tmp: Path) -> Target:
+    from mpcmerge.data.sumo.road import road_from_net
+    from mpcmerge.data.sumo.runner import lane_table
+    from mpcmerge.data.sumo.scenario import ScenarioConfig, build_network
+
+    cfg = ScenarioConfig.preset("taper")
+    data = build_network(cfg, tmp).read_bytes()
+    lanes = lane_table(cfg)
+
+    def read(folder: Path, name: str) -> Road:
+        return road_from_net(folder / name, lanes, origin_y_m=cfg.boundary_y_m)
+
+    return Target("sumo_net", {"merge.net.xml": data}, read, xml=True, returns="road")
 
 
 READERS: dict[str, Callable[[Path], Target]] = {
@@ -460,8 +484,13 @@ READERS: dict[str, Callable[[Path], Target]] = {
     "exid": lambda tmp: _recording_target(tmp, "exid"),
     "sumo_fcd": _fcd_target,
     "commonroad": _commonroad_target,
+    "sumo_net": _sumo_net_target,
 }
-"""Reader name -> builder of its :class:`Target` (fixture files written into a folder)."""
+"""Reader name -> builder of its :class:`Target` (fixture files written into a folder). The track
+readers (``returns="tracks"``) build their roads as they read; ``sumo_net`` is the SUMO network's road
+builder alone (``returns="road"``)."""
+TRACK_READERS = tuple(name for name in READERS if name != "sumo_net")
+"""The targets that return a track table."""
 
 
 def available(name: str) -> bool:
@@ -561,6 +590,12 @@ def read_mutated(
             kind, file, "other", str(exc), type(exc).__name__, traceback.format_exc(limit=-8), seconds=seconds
         )
     seconds = time.perf_counter() - t0
+    if target.returns == "road":
+        if not isinstance(table, Road):
+            return Outcome(
+                kind, file, "other", f"returned {type(table).__name__}", "NotARoad", seconds=seconds
+            )
+        return Outcome(kind, file, "table", seconds=seconds)
     if not isinstance(table, pd.DataFrame):
         return Outcome(kind, file, "other", f"returned {type(table).__name__}", "NotATable", seconds=seconds)
     try:

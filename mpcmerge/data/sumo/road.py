@@ -13,6 +13,7 @@ there and merges into the road lane of the SUMO lane on its left, if that one go
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -97,7 +98,11 @@ def road_from_net(
         raise DataFormatError(f"{path}: no such SUMO network file")
     _check_xml(path)
     try:
-        net = sumolib.net.readNet(str(path), withInternal=False)
+        with warnings.catch_warnings():
+            # readNet probes for gzip with gzip.open(path) and drops the probe unclosed when the file
+            # is plain XML; CPython closes it at once (a ResourceWarning, not a leak)
+            warnings.simplefilter("ignore", ResourceWarning)
+            net = sumolib.net.readNet(str(path), withInternal=False)
     except Exception as exc:
         raise DataFormatError(f"{path}: not a readable SUMO network ({type(exc).__name__}: {exc})") from exc
     groups: dict[int, list[Any]] = {}

@@ -308,9 +308,12 @@ def _write_us101_like(
         ]
         obstacles.append(
             DynamicObstacle(
-                oid + obstacle_offset, ObstacleType.CAR, shape, init,
+                oid + obstacle_offset,
+                ObstacleType.CAR,
+                shape,
+                init,
                 TrajectoryPrediction(Trajectory(1, states), shape),
-            )  # fmt: skip
+            )
         )
     scenario.add_objects(obstacles)
     problems = PlanningProblemSet()

@@ -29,6 +29,7 @@ from mpcmerge.exceptions import DataFormatError
 from mpcmerge.types import LaneRole
 
 READERS = [name for name in fz.READERS if fz.available(name)]
+TRACK_READERS = [name for name in fz.TRACK_READERS if fz.available(name)]
 CASES_PER_KIND = 12
 """Fast suite: 12 mutated files of every kind per reader (156 to 168 reads per reader)."""
 
@@ -115,7 +116,7 @@ def test_bytes_spliced_into_a_fixture(
 # ----------------------------------------------------------------- what valid variants produce
 
 
-@pytest.mark.parametrize("name", READERS)
+@pytest.mark.parametrize("name", TRACK_READERS)
 @pytest.mark.parametrize(
     "variant",
     [
@@ -527,7 +528,12 @@ def test_a_hanging_read_is_stopped_and_counted(tmp_path: Path) -> None:
 
 
 def test_pristine_fixtures_read_to_validated_tables(targets: dict[str, fz.Target], tmp_path: Path) -> None:
-    # every pristine fixture reads to a table that passes validation unchanged
+    # every pristine fixture reads to a table that passes validation unchanged (the road target: a road)
     for name, target in targets.items():
+        if target.returns == "road":
+            for file in target.files:
+                res = fz.read_mutated(target, tmp_path / name, file, target.files[file], "none")
+                assert res.outcome == "table", res.message
+            continue
         for _, table in _pristine(target, tmp_path / name):
             pd.testing.assert_frame_equal(validate_tracks(table), table)

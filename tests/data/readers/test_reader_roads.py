@@ -124,7 +124,9 @@ def test_commonroad_road_joins_lanelets_into_lanes(tmp_path: Path) -> None:
     assert main.right(300.0) == pytest.approx(-LANE_W / 2) and main.left(300.0) == pytest.approx(LANE_W / 2)
     ramp = road.lane(41)  # converges at an angle: from 3 lanes to the right to the road's edge
     assert ramp.right(0.0) == pytest.approx(-4.5 * LANE_W) and ramp.left(0.0) == pytest.approx(-3.5 * LANE_W)
-    assert ramp.left(SEG) == pytest.approx(-0.5 * LANE_W) and ramp.left(1.5 * SEG) == pytest.approx(-0.5 * LANE_W)
+    assert ramp.left(SEG) == pytest.approx(-0.5 * LANE_W) and ramp.left(1.5 * SEG) == pytest.approx(
+        -0.5 * LANE_W
+    )
     # the tracks' lane column is the road's lane: the merging obstacle ends in lane 11
     v110 = read.tracks.query("vehicle_id == 110")
     assert list(v110["lane"].iloc[[0, -1]]) == [41, 11]
