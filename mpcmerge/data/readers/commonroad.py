@@ -296,8 +296,9 @@ def commonroad_road(
     station does not increase (a lanelet driven the other way, a bound that turns back) are
     dropped, and so are knots narrower than :data:`MIN_LANE_WIDTH_M` (the point of a taper). A lane
     with fewer than two knots left is not in the road (named in the returned notes). **Merges.** An
-    acceleration lane, and a lane whose last lanelet has no successor, merge into the lane of its
-    last lanelet's left neighbour (none without one). **Speed limit:** the road's default
+    acceleration lane merges into the lane of its last lanelet's left neighbour, and so does a lane
+    whose last lanelet has no successor while that neighbour has one (a lane drop; at the network's
+    end no lane merges). **Speed limit:** the road's default
     (CommonRoad keeps limits as traffic signs, which are not read).
     """
     chains = _lane_chains(infos, layout.roles)
@@ -332,8 +333,13 @@ def commonroad_road(
         last = infos[chain[-1]]
         role = layout.roles.get(chain[-1], LaneRole.MAINLINE)
         merges = None
-        if (role is LaneRole.ACCELERATION or not last.successors) and last.left is not None:
-            merges = lane_of.get(last.left)
+        beside = infos.get(last.left) if last.left is not None else None
+        # an acceleration lane merges left; so does a lane that ends while the lane on its left goes
+        # on (a lane drop; at the network's end every lane ends and none merges)
+        if beside is not None and (
+            role is LaneRole.ACCELERATION or (not last.successors and beside.successors)
+        ):
+            merges = lane_of.get(beside.lanelet_id)
         lanes.append(
             Lane(
                 lane_id=chain[0],

@@ -391,6 +391,7 @@ def test_data_read_finds_the_merge_with_no_option(tmp_path: Path, capsys: pytest
     assert main(["data", "read", "--format", "commonroad", "--out", str(out), str(path)]) == 0
     printed = capsys.readouterr().out
     assert "acceleration lanelets 26" in printed and "11 -> 21 -> 31" in printed
+    assert "road: lane 11 mainline 0-600 m;" in printed and "lane 41 acceleration 0-400 m -> 11;" in printed
     assert "merge events       1" in printed
     bad = ["data", "read", "--format", "commonroad", "--out", str(out), "--lanelet-roles", "26=lane", "--"]
     bad.append(str(path))

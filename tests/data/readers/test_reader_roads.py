@@ -119,6 +119,7 @@ def test_commonroad_road_joins_lanelets_into_lanes(tmp_path: Path) -> None:
     assert road.lane(41).role is LaneRole.ACCELERATION and road.lane(42).role is LaneRole.RAMP
     assert road.merge_point(41) == (pytest.approx(2 * SEG), 11)  # the auxiliary lane ends at x = 400
     assert road.merge_point(42) is None
+    assert all(road.merge_point(k) is None for k in range(11, 16))  # the network's end is no lane drop
     main = road.lane(11)
     assert (main.start_s, main.end_s) == pytest.approx((0.0, 3 * SEG))
     assert main.right(300.0) == pytest.approx(-LANE_W / 2) and main.left(300.0) == pytest.approx(LANE_W / 2)
