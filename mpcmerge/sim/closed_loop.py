@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -16,7 +15,6 @@ from mpcmerge.planning.base import (
     DEFAULT_WIDTH_M,
     Observation,
     Planner,
-    PlanStatus,
     SurroundingVehicle,
     VehicleState,
 )
@@ -24,7 +22,8 @@ from mpcmerge.planning.model import actuator_lag_model
 from mpcmerge.prediction.base import Prediction, Predictor
 from mpcmerge.prediction.context import SceneContext, SiteGeometry
 from mpcmerge.road import Road
-from mpcmerge.sim.metrics import hard_braking, rms_jerk_mps3, scene_safety, tet_s, tit_s2
+from mpcmerge.sim.metrics import episode_metrics, scene_safety
+from mpcmerge.sim.seat import MIN_SEAT_S, Seat
 from mpcmerge.sim.traffic import Traffic, hdv_traffic
 from mpcmerge.style.classifier import StyleClassifier
 from mpcmerge.style.online import OnlineStyleEstimator
@@ -57,11 +56,13 @@ class ScenarioConfig:
     """Control interval [s]."""
     ego_length_m: float = 4.6
     """ADS length [m]."""
+    ego_width_m: float = DEFAULT_WIDTH_M
+    """ADS width [m] (recorded traffic's contacts are overlaps of the bodies)."""
     actuator_lag_s: float = 0.0
     """First-order actuator lag of the ADS [s] (0: the acceleration follows the command)."""
 
     def __post_init__(self) -> None:
-        for name in ("v0_mps", "lead_time_s", "tail_s", "dt_s", "ego_length_m"):
+        for name in ("v0_mps", "lead_time_s", "tail_s", "dt_s", "ego_length_m", "ego_width_m"):
             if not np.isfinite(getattr(self, name)) or getattr(self, name) <= 0:
                 raise ConfigError(f"ScenarioConfig.{name} must be positive, got {getattr(self, name)!r}")
 
@@ -97,6 +98,9 @@ class Scenario:
     """The left boundary of the ADS's lane (``inf``: everything left of the merge boundary is the
     ADS's lane, as before 2026-12-18; an HDV that went on into the next lane then counted as in
     the ADS's lane, and overtaking it there as a collision)."""
+    seat_id: int = -1
+    """The recorded vehicle whose seat the ADS takes (:mod:`mpcmerge.sim.seat`; −1: placed by the
+    paper's rule)."""
 
 
 def make_scenario(
@@ -105,8 +109,9 @@ def make_scenario(
     config: ScenarioConfig | None = None,
     *,
     lane_left_d_m: float = float("inf"),
+    seat: Seat | None = None,
 ) -> Scenario:
-    """Place an ADS behind a recorded merge (see :class:`ScenarioConfig`).
+    """Place an ADS behind a recorded merge (see :class:`ScenarioConfig`), or in a human's seat.
 
     Parameters
     ----------
@@ -119,6 +124,17 @@ def make_scenario(
     lane_left_d_m
         The left boundary of the ADS's lane, the event's target lane
         (:func:`~mpcmerge.sim.traffic.lane_left_boundary_d_m`; ``inf``: none).
+    seat
+        The recorded vehicle the ADS replaces (:func:`~mpcmerge.sim.seat.seat_of`): the episode is
+        cut to the times its record covers, the ADS starts from its recorded station, speed along
+        the road and acceleration, with its length; ``None``: the paper's placement (``v0_mps``,
+        ``merge_gap_m``).
+
+    Raises
+    ------
+    ConfigError
+        If the seat's record overlaps the episode by less than
+        :data:`~mpcmerge.sim.seat.MIN_SEAT_S` or misses the merger's lane-change point.
     """
     cfg = config or ScenarioConfig()
     f = event.features
@@ -128,7 +144,20 @@ def make_scenario(
     t1 = min(float(t[-1]), float(f["t_B_s"]) + cfg.tail_s)
     s_lcp = float(np.interp(t_lcp, t, hdv_track["s_m"].to_numpy()))
     length = float(f["length_m"])
-    s0 = s_lcp - 0.5 * (length + cfg.ego_length_m) - cfg.merge_gap_m - cfg.v0_mps * (t_lcp - t0)
+    if seat is not None:
+        t0, t1 = max(t0, seat.t_first_s), min(t1, seat.t_last_s)
+        if t1 - t0 < MIN_SEAT_S or not (t0 <= t_lcp <= t1):
+            raise ConfigError(
+                f"event {int(f['event_id'])}: the seat of vehicle {seat.vehicle_id} covers "
+                f"{max(t1 - t0, 0.0):.1f} s of the episode (at least {MIN_SEAT_S} s, with the "
+                "lane-change point, needed)"
+            )
+        cfg = replace(cfg, ego_length_m=seat.length_m, ego_width_m=seat.width_m)
+        s_seat, v_seat, a_seat = seat.states(np.array([t0]))[0]
+        ego0 = VehicleState(s_m=float(s_seat), v_mps=max(float(v_seat), 0.0), a_mps2=float(a_seat))
+    else:
+        s0 = s_lcp - 0.5 * (length + cfg.ego_length_m) - cfg.merge_gap_m - cfg.v0_mps * (t_lcp - t0)
+        ego0 = VehicleState(s_m=s0, v_mps=cfg.v0_mps, a_mps2=0.0)
     return Scenario(
         event_id=int(f["event_id"]),
         population=str(f["population"]),
@@ -138,10 +167,11 @@ def make_scenario(
         t0_s=t0,
         t1_s=t1,
         t_lcp_s=t_lcp,
-        ego0=VehicleState(s_m=s0, v_mps=cfg.v0_mps, a_mps2=0.0),
+        ego0=ego0,
         config=cfg,
         t_a_s=float(f.get("t_A_s", float("nan"))),
         lane_left_d_m=float(lane_left_d_m),
+        seat_id=-1 if seat is None else seat.vehicle_id,
     )
 
 
@@ -168,115 +198,6 @@ class Episode:
     With the HDV alone these are the HDV's."""
     metrics: dict[str, Any]
     """See :func:`episode_metrics`."""
-
-
-def episode_metrics(
-    series: pd.DataFrame, dt_s: float, overlap_m: float, ttc_star_s: float = 3.0
-) -> dict[str, Any]:
-    """Safety, comfort, efficiency and solver metrics of one episode's series.
-
-    The safety columns of :func:`run_episode` (``ttc_s``, ``drac_mps2``, ``lead_gap_m``, the
-    contacts, the rear gap and TTC, ``n_seen``) are read where the series has them; a series
-    without them (the HDV's columns only) is scored against the HDV alone, ``overlap_m`` being the
-    sum of the two lengths (a collision is an overlap in the lane).
-    """
-    if "contact_at_fault" not in series:  # HDV columns only: score against the HDV alone
-        series = series.assign(
-            **_safety_columns(
-                series["gap_m"].to_numpy(dtype=float)[None, :],
-                series["in_lane"].to_numpy(dtype=bool)[None, :],
-                series["v_ego_mps"].to_numpy(dtype=float),
-                series["v_hdv_mps"].to_numpy(dtype=float)[None, :],
-                np.array([overlap_m]),
-            )
-        )
-    ttc = series["ttc_s"].to_numpy()
-    lead_gap = series["lead_gap_m"].to_numpy(dtype=float)
-    ahead = np.isfinite(lead_gap)  # a vehicle ahead in the lane (not wholly behind the ADS)
-    finite = ttc[np.isfinite(ttc) & ahead]
-    drac = series["drac_mps2"].to_numpy(dtype=float)
-    at_fault = series["contact_at_fault"].to_numpy(dtype=bool)
-    not_at_fault = series["contact_not_at_fault"].to_numpy(dtype=bool)
-    rear_ttc = series["rear_ttc_s"].to_numpy(dtype=float)
-    rear_gap = series["rear_gap_m"].to_numpy(dtype=float)
-    a = series["a_ego_mps2"].to_numpy()
-    rear_braking = _rear_ends_while_braking(series, dt_s)
-    solve = series["solve_time_s"].to_numpy()
-    counts = Counter(series["state"])
-    seen = series["n_seen"].to_numpy() if "n_seen" in series else np.ones(len(series))
-    trigger = series["critical_id"].to_numpy() if "critical_id" in series else np.full(len(series), -1)
-    braking = hard_braking(
-        series["t_s"].to_numpy(),
-        a,
-        series["v_ego_mps"].to_numpy(dtype=float),
-        series["s_ego_m"].to_numpy(dtype=float),
-        lead_gap,
-        trigger,
-        dt_s,
-    )
-    unwarranted = [(t, vid) for t, vid, ok in braking if not ok]
-    return {
-        "collision": bool(np.any(at_fault | not_at_fault)),
-        "collision_at_fault": bool(np.any(at_fault)),
-        "collision_not_at_fault": bool(np.any(not_at_fault)),
-        "collision_rear_end": bool(series["contact_rear_end"].any())
-        if "contact_rear_end" in series
-        else False,
-        "collision_rear_end_braking": rear_braking > 0,
-        "rear_ends_while_braking": rear_braking,
-        "contacts_at_fault": int(series.attrs.get("contacts_at_fault", int(np.any(at_fault)))),
-        "contacts_not_at_fault": int(series.attrs.get("contacts_not_at_fault", int(np.any(not_at_fault)))),
-        "fallbacks": int(np.sum(series["status"].to_numpy() == PlanStatus.FALLBACK.value)),
-        "escalated_steps": int(series["escalated"].sum()) if "escalated" in series else 0,
-        "rear_limited_steps": int(series["rear_limited"].sum()) if "rear_limited" in series else 0,
-        "branched_steps": int((series["branches"] > 1).sum()) if "branches" in series else 0,
-        "binding_steps": int((series["binding_branch"] > 0).sum()) if "binding_branch" in series else 0,
-        "min_ttc_s": float(ttc.min()) if len(ttc) else float("inf"),
-        "mean_finite_ttc_s": float(finite.mean()) if len(finite) else float("inf"),
-        "tet_s": tet_s(ttc, dt_s, ttc_star_s),
-        "tit_s2": tit_s2(ttc, dt_s, ttc_star_s),
-        "max_drac_mps2": float(drac.max()) if len(drac) else 0.0,
-        "min_gap_in_lane_m": float(lead_gap[ahead].min()) if ahead.any() else float("inf"),
-        "min_rear_ttc_s": float(rear_ttc.min()) if len(rear_ttc) else float("inf"),
-        "min_rear_gap_m": float(rear_gap.min()) if len(rear_gap) else float("inf"),
-        "n_vehicles_seen": int(series.attrs.get("n_vehicles_seen", int(seen.max(initial=0)))),
-        "mean_vehicles_perceived": float(np.mean(seen)) if len(seen) else 0.0,
-        "max_decel_mps2": float(max(0.0, -a.min())),
-        "rms_jerk_mps3": rms_jerk_mps3(a, dt_s),
-        "hard_braking": len(braking),
-        "unwarranted_hard_braking": len(unwarranted),
-        "unwarranted_hard_braking_at": ";".join(f"{t:.2f}@{vid}" for t, vid in unwarranted),
-        "mean_speed_mps": float(series["v_ego_mps"].mean()),
-        "distance_m": float(series["s_ego_m"].iloc[-1] - series["s_ego_m"].iloc[0]),
-        "time_in_state_s": {k: round(v * dt_s, 3) for k, v in sorted(counts.items())},
-        "solve_ms_median": float(np.median(solve) * 1e3),
-        "solve_ms_p99": float(np.percentile(solve, 99) * 1e3),
-    }
-
-
-REAR_END_BRAKING_MPS2 = 1.0
-"""A rear-end collision counts as *while braking* when the ADS decelerated harder than this within
-the second before it [m/s²]: the ones its braking may have provoked (the others hit an ADS that
-kept or gained speed: a replayed follower that does not see it)."""
-
-
-def _rear_ends_while_braking(series: pd.DataFrame, dt_s: float) -> int:
-    """Rear-end contacts that began within a second of the ADS braking harder than 1 m/s²."""
-    if "contact_rear_end" not in series:
-        return 0
-    rear = series["contact_rear_end"].to_numpy(dtype=bool)
-    starts = np.flatnonzero(rear & ~np.r_[False, rear[:-1]])
-    a = series["a_ego_mps2"].to_numpy(dtype=float)
-    back = max(1, round(1.0 / dt_s))
-    return int(sum(a[max(0, k - back) : k + 1].min() < -REAR_END_BRAKING_MPS2 for k in starts))
-
-
-def _safety_columns(
-    gap: np.ndarray, in_lane: np.ndarray, v_ego: np.ndarray, v_other: np.ndarray, overlap: np.ndarray
-) -> dict[str, np.ndarray]:
-    """The per-step safety columns of the series (:func:`~mpcmerge.sim.metrics.scene_safety`)."""
-    out = scene_safety(gap, in_lane, v_ego, v_other, overlap)
-    return {k: v for k, v in out.items() if v.ndim == 1}
 
 
 def _lane_of(road: Road | None, s: float, d: float) -> dict[str, Any]:
@@ -455,6 +376,10 @@ def run_episode(
             "on the episode's control grid"
         )
     x = np.array([scenario.ego0.s_m, scenario.ego0.v_mps, scenario.ego0.a_mps2])
+    # a recorded driver (the human row) drives its record: its state is read, not integrated
+    recorded = getattr(planner, "recorded_states", None)
+    if recorded is not None and len(recorded) != n:
+        raise ConfigError(f"run_episode: the recorded drive has {len(recorded)} steps, the episode {n}")
     planner.reset()
     reset = getattr(predictor, "reset", None)
     if callable(reset):
@@ -566,17 +491,34 @@ def run_episode(
                 "step_time_s": res.step_time_s,
             }
         )
+        if recorded is not None:
+            x = np.array(recorded[min(k + 1, n - 1)], dtype=float)
+            continue
         x = ad @ x + bd[:, 0] * res.accel_mps2
         if x[1] < 0.0:  # the ADS stops; it does not reverse
             x[1], x[2] = 0.0, max(x[2], 0.0)
     series = pd.DataFrame(rows)
     gaps = traffic.s_m - ego_s[None, :] - 0.5 * (lengths[:, None] + cfg.ego_length_m)
+    touching = None
+    if traffic.recorded:  # a contact is an overlap of the bodies: where the ADS is laterally counts
+        ego_d = getattr(planner, "recorded_d_m", None)
+        if ego_d is None:
+            ego_d = (
+                np.array([road.centre_d(traffic.ego_lane_id, s) for s in ego_s])
+                if road is not None and traffic.ego_lane_id is not None
+                else np.full(n, ads_d)
+            )
+        with np.errstate(invalid="ignore"):
+            touching = np.abs(traffic.d_m - np.asarray(ego_d)[None, :]) < 0.5 * (
+                widths[:, None] + cfg.ego_width_m
+            )
     safety = scene_safety(
         gaps,
         traffic.occupancy(traffic.s_m, traffic.d_m, DEFAULT_WIDTH_M),
         ego_v,
         traffic.v_mps,
         lengths + cfg.ego_length_m,
+        touching,
     )
     for name, values in safety.items():
         if values.ndim == 1:

@@ -64,6 +64,7 @@ def _spec(args: argparse.Namespace, **kw: Any) -> Any:
         sensor_range_m=args.sensor_range,
         rear_guard=not args.no_rear_guard,
         bounded_lane=not args.unbounded_lane,
+        seat=args.seat,
         workers=args.workers,
         n_boot=args.n_boot,
         seed=args.seed,
@@ -128,6 +129,11 @@ def _run_line(run: dict[str, Any]) -> str:
         f"minTTC p10/median={_fmt_s(run['min_ttc_s']['p10'])}/{_fmt_s(run['min_ttc_s']['median'])} s  "
         f"rear TTC p10={_fmt_s(run['rear_ttc_s']['p10'])} s  TET mean={run['tet_s']['mean']:.2f} s  "
         f"max decel p95={run['max_decel_mps2']['p95']:.2f} m/s²"
+        + (
+            f"  progress vs human={run['progress_ratio']['total']:.3f}"
+            if run.get("progress_ratio", {}).get("total") is not None
+            else ""
+        )
     )
 
 
@@ -175,6 +181,7 @@ def add_commands(groups: Any) -> None:
     """Add the ``plan`` group to the CLI's sub-parsers ``groups``."""
     from mpcmerge.planning.registry import DEFAULT_HORIZON_S, DEFAULT_PLANNERS, PLANNERS
     from mpcmerge.prediction.registry import PREDICTORS
+    from mpcmerge.sim.seat import HUMAN, SEATS
     from mpcmerge.sim.traffic import TRAFFIC_MODES
 
     plan = groups.add_parser("plan", help="closed-loop planning: simulate and evaluate the planners")
@@ -204,6 +211,15 @@ def add_commands(groups: Any) -> None:
             help="recorded traffic: vehicles within M metres ahead and behind are perceived (default 150)",
         )
         p.add_argument(
+            "--seat",
+            choices=SEATS,
+            default="follower",
+            help="recorded traffic: whose seat the ADS takes, from that vehicle's recorded state: "
+            "'follower' = the target-lane vehicle the merger cut in front of (default), 'leader' = the "
+            "one it merged behind, 'paper' = the paper's two-body placement among the replayed traffic; "
+            "the planner 'human' replays the seat's own drive",
+        )
+        p.add_argument(
             "--no-rear-guard",
             action="store_true",
             help="MPC: brake as hard as RTA allows even with a follower close behind (default: comfort "
@@ -224,7 +240,7 @@ def add_commands(groups: Any) -> None:
 
     sim = cmds.add_parser("simulate", help="run one planner with one predictor over the events")
     common(sim)
-    sim.add_argument("--planner", choices=PLANNERS, required=True)
+    sim.add_argument("--planner", choices=(*PLANNERS, HUMAN), required=True)
     sim.add_argument("--predictor", choices=PREDICTORS, default="none")
     sim.add_argument(
         "--horizon",
@@ -241,9 +257,10 @@ def add_commands(groups: Any) -> None:
     ev.add_argument(
         "--planners",
         nargs="+",
-        choices=PLANNERS,
+        choices=(*PLANNERS, HUMAN),
         default=list(DEFAULT_PLANNERS),
-        help=f"default: {' '.join(DEFAULT_PLANNERS)} (cmpc: the contingency MPC)",
+        help=f"default: {' '.join(DEFAULT_PLANNERS)} (cmpc: the contingency MPC; human: the seat's "
+        "recorded drive, recorded traffic)",
     )
     ev.add_argument("--predictors", nargs="+", choices=PREDICTORS, default=["none", "oracle", "cv"])
     ev.add_argument(

@@ -35,6 +35,7 @@ from mpcmerge.prediction.base import Predictor
 from mpcmerge.prediction.registry import PREDICTORS, cached_model, make_predictor
 from mpcmerge.road import Road
 from mpcmerge.sim.closed_loop import Episode, ScenarioConfig, make_scenario, run_episode, uses_context
+from mpcmerge.sim.seat import HUMAN, SEATS, RecordedDriver, Seat, seat_of
 from mpcmerge.sim.summary import PAPER_TABLE3, TABLE3_HORIZONS_S, bootstrap_ci, summarise, table3_markdown
 from mpcmerge.sim.traffic import (
     TRAFFIC_MODES,
@@ -50,12 +51,16 @@ from mpcmerge.style.classifier import StyleClassifier
 
 __all__ = [
     "DEFAULT_HORIZON_S",
+    "EVAL_PLANNERS",
+    "HUMAN",
     "PAPER_TABLE3",
     "PLANNERS",
     "PREDICTORS",
+    "SEATS",
     "TABLE3_HORIZONS_S",
     "EpisodeTask",
     "bootstrap_ci",
+    "events_without_seat",
     "make_planner",
     "make_predictor",
     "run_grid",
@@ -64,6 +69,10 @@ __all__ = [
     "summarise",
     "table3_markdown",
 ]
+
+EVAL_PLANNERS = (*PLANNERS, HUMAN)
+"""The planner rows of a grid: the planners, and ``human`` (the seat's recorded drive, recorded
+traffic only; :mod:`mpcmerge.sim.seat`)."""
 
 METRIC_KEYS = (
     "collision",
@@ -144,6 +153,9 @@ class EpisodeTask:
     lane_left_d_m: float = math.inf
     """The two-body replay's left boundary of the ADS's lane, the event's target lane
     (:func:`build_tasks`; ``inf``: everything left of the merge boundary)."""
+    seat: Seat | None = None
+    """Recorded traffic: the vehicle whose seat the ADS takes (:mod:`mpcmerge.sim.seat`; ``None``:
+    the paper's placement)."""
 
     def __post_init__(self) -> None:
         dt = self.prediction_interval_s
@@ -153,6 +165,13 @@ class EpisodeTask:
             raise ConfigError(f"traffic must be one of {TRAFFIC_MODES}, got {self.traffic!r}")
         if self.traffic == "recorded" and self.data_folder is None:
             raise ConfigError("traffic='recorded' needs data_folder: the data folder whose tracks it replays")
+        if self.seat is not None and self.traffic != "recorded":
+            raise ConfigError("a seat is taken in recorded traffic only (traffic='recorded')")
+        if self.planner == HUMAN and self.seat is None:
+            raise ConfigError(
+                "the human row replays the drive of the seat the ADS takes: it needs recorded traffic "
+                "and a seat (follower or leader), not the paper's placement"
+            )
 
 
 @functools.lru_cache(maxsize=2)
@@ -180,16 +199,38 @@ def _cached_style(path: str) -> StyleClassifier:
     return load_model(path, StyleClassifier)
 
 
+def _seat_cruise_mps(task: EpisodeTask, human: np.ndarray | None) -> float | None:
+    """The cruise speed of an ADS in a human's seat.
+
+    Its lane's speed limit where the data folder has a road, else the seat's recorded speed at the
+    episode start (the paper's 13.72 m/s belongs to its two-body placement, not to a seat in
+    traffic that drives at another speed).
+    """
+    road = _cached_road(str(task.data_folder)) if task.data_folder is not None else None
+    lane = int(task.event.features["target_lane"])
+    if road is not None and lane in road.lane_ids:
+        return road.lane(lane).speed_limit_mps
+    return float(human[0, 1]) if human is not None and human[0, 1] > 0 else None
+
+
 def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     """Run one episode; return its tidy metrics row (and the episode if ``keep_series``)."""
     scenario = make_scenario(
-        task.event, task.hdv_track, task.scenario_config, lane_left_d_m=task.lane_left_d_m
+        task.event, task.hdv_track, task.scenario_config, lane_left_d_m=task.lane_left_d_m, seat=task.seat
     )
-    planner = make_planner(task.planner, task.horizon_s, scenario.config.dt_s, rear_guard=task.rear_guard)
     traffic = None
     cfg = scenario.config
     n = int(np.floor((scenario.t1_s - scenario.t0_s) / cfg.dt_s + 1e-9)) + 1
     times = scenario.t0_s + cfg.dt_s * np.arange(n)
+    human = task.seat.states(times) if task.seat is not None else None
+    v_cruise = None if task.seat is None else _seat_cruise_mps(task, human)
+    planner = (
+        RecordedDriver(human, task.seat.d_at(times))
+        if task.planner == HUMAN and human is not None and task.seat is not None
+        else make_planner(
+            task.planner, task.horizon_s, cfg.dt_s, rear_guard=task.rear_guard, v_cruise_mps=v_cruise
+        )
+    )
     if task.traffic == "recorded":
         assert task.data_folder is not None  # checked by EpisodeTask
         index = _cached_traffic_index(str(task.data_folder))
@@ -200,6 +241,7 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
             ego_s0_m=scenario.ego0.s_m,
             ego_length_m=cfg.ego_length_m,
             config=task.traffic_config,
+            seat_id=None if task.seat is None else task.seat.vehicle_id,
         )
     predictor: Predictor | None
     if task.predictor == "transformer" and task.model_path is not None:
@@ -244,6 +286,12 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
         "traffic": task.traffic,
     }
     row.update({k: episode.metrics[k] for k in METRIC_KEYS})
+    row["seat"] = "paper" if task.seat is None else task.seat.kind
+    row["seat_id"] = scenario.seat_id
+    # progress against the human: the distance the seat's own drive covered in the same episode
+    human_m = float(human[-1, 0] - human[0, 0]) if human is not None else math.nan
+    row["human_distance_m"] = human_m
+    row["progress_ratio"] = episode.metrics["distance_m"] / human_m if human_m > 0.1 else math.nan
     stats = getattr(predictor, "stats", None)
     if not task.rear_guard:
         row["rear_guard"] = False
@@ -273,8 +321,11 @@ def _settings(
     out: list[tuple[str, str, float]] = []
     hs = [float(h) for h in horizons_s]
     for planner in planners:
+        if planner == HUMAN:  # the recorded drive: no forecast, no horizon
+            out.append((HUMAN, "none", DEFAULT_HORIZON_S))
+            continue
         if planner not in PLANNERS:
-            raise ConfigError(f"unknown planner {planner!r}; expected one of {PLANNERS}")
+            raise ConfigError(f"unknown planner {planner!r}; expected one of {EVAL_PLANNERS}")
         for predictor in predictors:
             if predictor not in PREDICTORS:
                 raise ConfigError(f"unknown predictor {predictor!r}; expected one of {PREDICTORS}")
@@ -301,8 +352,13 @@ def build_tasks(
     traffic_config: TrafficConfig | None = None,
     rear_guard: bool = True,
     bounded_lane: bool = True,
+    seat: str = "follower",
 ) -> list[EpisodeTask]:
     """The tasks of a grid (see :func:`run_grid`).
+
+    In recorded traffic the ADS takes ``seat`` (:mod:`mpcmerge.sim.seat`); an event without that
+    seat (no such vehicle, or a record too short) has no task (:func:`events_without_seat` lists
+    them). The two-body replay ignores ``seat``: the paper's placement.
 
     With ``bounded_lane`` the two-body replay's ADS lane is the event's target lane, its left
     boundary mirrored about the lane's centre (the median offset of the mainline rows in it,
@@ -322,6 +378,16 @@ def build_tasks(
         int(str(v)): g.reset_index(drop=True) for v, g in dataset.tracks.groupby("vehicle_id", sort=True)
     }
     settings = _settings(planners, predictors, horizons_s)
+    seats: dict[int, Seat | None] = {int(e.features["event_id"]): None for e in events}
+    if traffic == "recorded" and seat != "paper":
+        seats, events = _seated(events, tracks, seat, scenario_config)
+    elif seat not in SEATS:
+        raise ConfigError(f"unknown seat {seat!r}; expected one of {SEATS}")
+    if any(p == HUMAN for p, _, _ in settings) and (traffic != "recorded" or seat == "paper"):
+        raise ConfigError(
+            "the human row replays the drive of the seat the ADS takes: use traffic 'recorded' with "
+            "the seat 'follower' or 'leader'"
+        )
     model = None if model_path is None else str(model_path)
     centres = mainline_lane_centres(dataset.tracks) if bounded_lane else {}
     left = {  # no centres (unbounded): inf
@@ -347,10 +413,52 @@ def build_tasks(
             traffic_config=traffic_config,
             rear_guard=rear_guard,
             lane_left_d_m=left[int(e.features["event_id"])],
+            seat=seats[int(e.features["event_id"])],
         )
         for (p, q, h) in settings
         for e in events
     ]
+
+
+def _seated(
+    events: Sequence[MergeEvent],
+    tracks: dict[int, pd.DataFrame],
+    seat: str,
+    scenario_config: ScenarioConfig | None,
+) -> tuple[dict[int, Seat | None], list[MergeEvent]]:
+    """Each event's seat, and the events that have one (in order)."""
+    seats: dict[int, Seat | None] = {}
+    kept = []
+    for e in events:
+        taken = seat_of(e, seat, tracks)
+        if taken is None:
+            continue
+        try:  # the record must cover enough of the episode
+            make_scenario(e, tracks[int(e.features["vehicle_id"])], scenario_config, seat=taken)
+        except ConfigError:
+            continue
+        seats[int(e.features["event_id"])] = taken
+        kept.append(e)
+    return seats, kept
+
+
+def events_without_seat(
+    dataset: Dataset,
+    seat: str = "follower",
+    *,
+    n_events: int | None = None,
+    scenario_config: ScenarioConfig | None = None,
+) -> list[int]:
+    """The ids of the selected events that have no episode in ``seat`` (recorded traffic)."""
+    events = select_events(dataset.merge_events(), n_events)
+    if seat == "paper":
+        return []
+    tracks = {
+        int(str(v)): g.reset_index(drop=True) for v, g in dataset.tracks.groupby("vehicle_id", sort=True)
+    }
+    _, kept = _seated(events, tracks, seat, scenario_config)
+    have = {int(e.features["event_id"]) for e in kept}
+    return sorted(int(e.features["event_id"]) for e in events if int(e.features["event_id"]) not in have)
 
 
 def _init_worker(neural: bool) -> None:
@@ -419,6 +527,7 @@ def run_grid(
     traffic_config: TrafficConfig | None = None,
     rear_guard: bool = True,
     bounded_lane: bool = True,
+    seat: str = "follower",
 ) -> pd.DataFrame:
     """Run every planner × predictor × horizon on every selected event; one row per episode.
 
@@ -458,6 +567,9 @@ def run_grid(
         The MPC's rear guard (:attr:`~mpcmerge.planning.mpc.MPCConfig.rear_guard`).
     bounded_lane
         The two-body replay's ADS lane has the target lane's left boundary (:func:`build_tasks`).
+    seat
+        Recorded traffic: the seat the ADS takes (:data:`~mpcmerge.sim.seat.SEATS`; default the
+        recorded follower). The planner ``human`` replays that seat's drive.
 
     Returns
     -------
@@ -481,6 +593,7 @@ def run_grid(
         traffic_config=traffic_config,
         rear_guard=rear_guard,
         bounded_lane=bounded_lane,
+        seat=seat,
     )
     rows, _ = run_tasks(tasks, workers=workers, progress=progress)
     return rows

@@ -13,15 +13,23 @@ collision, ``(V_ADS − V_HDV)² / (2 gap)`` while closing.
 
 from __future__ import annotations
 
+from collections import Counter
+from typing import Any
+
 import numpy as np
+import pandas as pd
 from numpy.typing import ArrayLike
+
+from mpcmerge.planning.base import PlanStatus
 
 __all__ = [
     "HARD_BRAKING_MIN_S",
     "HARD_BRAKING_MPS2",
+    "REAR_END_BRAKING_MPS2",
     "WARRANT_LOOKAHEAD_S",
     "WARRANT_TIME_GAP_S",
     "drac_mps2",
+    "episode_metrics",
     "hard_braking",
     "overlapping",
     "rms_jerk_mps3",
@@ -122,6 +130,7 @@ def scene_safety(
     v_ego_mps: np.ndarray,
     v_other_mps: np.ndarray,
     overlap_m: np.ndarray,
+    touching: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Per-step safety of the ADS among ``n`` vehicles over ``T`` steps.
 
@@ -138,6 +147,10 @@ def scene_safety(
         ``(n, T)`` the vehicles' speeds [m/s].
     overlap_m
         ``(n,)`` each vehicle's length plus the ADS's [m].
+    touching
+        ``(n, T)``: the vehicle's body overlaps the ADS's laterally (their centres closer than half
+        the sum of their widths). With it a contact is an overlap of the two bodies, whatever the
+        lanes; without it (``None``), an overlap along the road of a vehicle in the ADS's lane.
 
     Returns
     -------
@@ -185,7 +198,7 @@ def scene_safety(
             "contacts_at_fault": zero,
             "contacts_not_at_fault": zero.copy(),
         }
-    contact = overlapping(gap, lane, over)
+    contact = overlapping(gap, lane if touching is None else np.asarray(touching, dtype=bool) & present, over)
     before = np.zeros_like(contact)
     before[:, 1:] = contact[:, :-1]
     starts = contact & ~before
@@ -276,3 +289,112 @@ def hard_braking(
         collides = bool(np.any(g[ahead] - (kept - s[window])[ahead] <= 0.0))
         out.append((float(t[k0]), int(ids[k0]) if len(ids) else -1, close or collides))
     return out
+
+
+def episode_metrics(
+    series: pd.DataFrame, dt_s: float, overlap_m: float, ttc_star_s: float = 3.0
+) -> dict[str, Any]:
+    """Safety, comfort, efficiency and solver metrics of one episode's series.
+
+    The safety columns of :func:`run_episode` (``ttc_s``, ``drac_mps2``, ``lead_gap_m``, the
+    contacts, the rear gap and TTC, ``n_seen``) are read where the series has them; a series
+    without them (the HDV's columns only) is scored against the HDV alone, ``overlap_m`` being the
+    sum of the two lengths (a collision is an overlap in the lane).
+    """
+    if "contact_at_fault" not in series:  # HDV columns only: score against the HDV alone
+        series = series.assign(
+            **_safety_columns(
+                series["gap_m"].to_numpy(dtype=float)[None, :],
+                series["in_lane"].to_numpy(dtype=bool)[None, :],
+                series["v_ego_mps"].to_numpy(dtype=float),
+                series["v_hdv_mps"].to_numpy(dtype=float)[None, :],
+                np.array([overlap_m]),
+            )
+        )
+    ttc = series["ttc_s"].to_numpy()
+    lead_gap = series["lead_gap_m"].to_numpy(dtype=float)
+    ahead = np.isfinite(lead_gap)  # a vehicle ahead in the lane (not wholly behind the ADS)
+    finite = ttc[np.isfinite(ttc) & ahead]
+    drac = series["drac_mps2"].to_numpy(dtype=float)
+    at_fault = series["contact_at_fault"].to_numpy(dtype=bool)
+    not_at_fault = series["contact_not_at_fault"].to_numpy(dtype=bool)
+    rear_ttc = series["rear_ttc_s"].to_numpy(dtype=float)
+    rear_gap = series["rear_gap_m"].to_numpy(dtype=float)
+    a = series["a_ego_mps2"].to_numpy()
+    rear_braking = _rear_ends_while_braking(series, dt_s)
+    solve = series["solve_time_s"].to_numpy()
+    counts = Counter(series["state"])
+    seen = series["n_seen"].to_numpy() if "n_seen" in series else np.ones(len(series))
+    trigger = series["critical_id"].to_numpy() if "critical_id" in series else np.full(len(series), -1)
+    braking = hard_braking(
+        series["t_s"].to_numpy(),
+        a,
+        series["v_ego_mps"].to_numpy(dtype=float),
+        series["s_ego_m"].to_numpy(dtype=float),
+        lead_gap,
+        trigger,
+        dt_s,
+    )
+    unwarranted = [(t, vid) for t, vid, ok in braking if not ok]
+    return {
+        "collision": bool(np.any(at_fault | not_at_fault)),
+        "collision_at_fault": bool(np.any(at_fault)),
+        "collision_not_at_fault": bool(np.any(not_at_fault)),
+        "collision_rear_end": bool(series["contact_rear_end"].any())
+        if "contact_rear_end" in series
+        else False,
+        "collision_rear_end_braking": rear_braking > 0,
+        "rear_ends_while_braking": rear_braking,
+        "contacts_at_fault": int(series.attrs.get("contacts_at_fault", int(np.any(at_fault)))),
+        "contacts_not_at_fault": int(series.attrs.get("contacts_not_at_fault", int(np.any(not_at_fault)))),
+        "fallbacks": int(np.sum(series["status"].to_numpy() == PlanStatus.FALLBACK.value)),
+        "escalated_steps": int(series["escalated"].sum()) if "escalated" in series else 0,
+        "rear_limited_steps": int(series["rear_limited"].sum()) if "rear_limited" in series else 0,
+        "branched_steps": int((series["branches"] > 1).sum()) if "branches" in series else 0,
+        "binding_steps": int((series["binding_branch"] > 0).sum()) if "binding_branch" in series else 0,
+        "min_ttc_s": float(ttc.min()) if len(ttc) else float("inf"),
+        "mean_finite_ttc_s": float(finite.mean()) if len(finite) else float("inf"),
+        "tet_s": tet_s(ttc, dt_s, ttc_star_s),
+        "tit_s2": tit_s2(ttc, dt_s, ttc_star_s),
+        "max_drac_mps2": float(drac.max()) if len(drac) else 0.0,
+        "min_gap_in_lane_m": float(lead_gap[ahead].min()) if ahead.any() else float("inf"),
+        "min_rear_ttc_s": float(rear_ttc.min()) if len(rear_ttc) else float("inf"),
+        "min_rear_gap_m": float(rear_gap.min()) if len(rear_gap) else float("inf"),
+        "n_vehicles_seen": int(series.attrs.get("n_vehicles_seen", int(seen.max(initial=0)))),
+        "mean_vehicles_perceived": float(np.mean(seen)) if len(seen) else 0.0,
+        "max_decel_mps2": float(max(0.0, -a.min())),
+        "rms_jerk_mps3": rms_jerk_mps3(a, dt_s),
+        "hard_braking": len(braking),
+        "unwarranted_hard_braking": len(unwarranted),
+        "unwarranted_hard_braking_at": ";".join(f"{t:.2f}@{vid}" for t, vid in unwarranted),
+        "mean_speed_mps": float(series["v_ego_mps"].mean()),
+        "distance_m": float(series["s_ego_m"].iloc[-1] - series["s_ego_m"].iloc[0]),
+        "time_in_state_s": {k: round(v * dt_s, 3) for k, v in sorted(counts.items())},
+        "solve_ms_median": float(np.median(solve) * 1e3),
+        "solve_ms_p99": float(np.percentile(solve, 99) * 1e3),
+    }
+
+
+REAR_END_BRAKING_MPS2 = 1.0
+"""A rear-end collision counts as *while braking* when the ADS decelerated harder than this within
+the second before it [m/s²]: the ones its braking may have provoked (the others hit an ADS that
+kept or gained speed: a replayed follower that does not see it)."""
+
+
+def _rear_ends_while_braking(series: pd.DataFrame, dt_s: float) -> int:
+    """Rear-end contacts that began within a second of the ADS braking harder than 1 m/s²."""
+    if "contact_rear_end" not in series:
+        return 0
+    rear = series["contact_rear_end"].to_numpy(dtype=bool)
+    starts = np.flatnonzero(rear & ~np.r_[False, rear[:-1]])
+    a = series["a_ego_mps2"].to_numpy(dtype=float)
+    back = max(1, round(1.0 / dt_s))
+    return int(sum(a[max(0, k - back) : k + 1].min() < -REAR_END_BRAKING_MPS2 for k in starts))
+
+
+def _safety_columns(
+    gap: np.ndarray, in_lane: np.ndarray, v_ego: np.ndarray, v_other: np.ndarray, overlap: np.ndarray
+) -> dict[str, np.ndarray]:
+    """The per-step safety columns of the series (:func:`~mpcmerge.sim.metrics.scene_safety`)."""
+    out = scene_safety(gap, in_lane, v_ego, v_other, overlap)
+    return {k: v for k, v in out.items() if v.ndim == 1}

@@ -59,6 +59,8 @@ class GridSpec:
     bounded_lane: bool = True
     """The two-body replay's ADS lane ends at the target lane's left boundary
     (:func:`~mpcmerge.sim.evaluate.build_tasks`; ``False``: everything left of the merge boundary)."""
+    seat: str = "follower"
+    """Recorded traffic: the seat the ADS takes (:data:`~mpcmerge.sim.seat.SEATS`)."""
     workers: int = 2
     """Processes (1: sequential)."""
     n_boot: int = 1000
@@ -101,6 +103,7 @@ class GridSpec:
             traffic_config=TrafficConfig(sensor_range_m=self.sensor_range_m),
             rear_guard=self.rear_guard,
             bounded_lane=self.bounded_lane,
+            seat=self.seat,
         )
 
 
@@ -175,6 +178,7 @@ def evaluate_to_folder(
         "data": str(data),
         "sensor_range_m": spec.sensor_range_m if spec.traffic == "recorded" else None,
         "n_events_run": int(rows["event_id"].nunique()),
+        "events_without_seat": _without_seat(data, spec),
         "horizons_s": [float(h) for h in spec.horizons],
     }
     two_body = spec.traffic == "hdv"  # Table 3 and the Scenario figures are the paper's protocol
@@ -216,6 +220,16 @@ def evaluate_to_folder(
             written.append(drawn.name)
     write_json(summary, out / "metrics.json")  # last: its presence means the folder is complete
     return {**summary, "table3_markdown": markdown, "written": written, "wall_s": time.perf_counter() - t0}
+
+
+def _without_seat(data: str | Path, spec: GridSpec) -> list[int]:
+    """Recorded traffic: the selected events with no episode in the spec's seat (none otherwise)."""
+    if spec.traffic != "recorded":
+        return []
+    from mpcmerge.data.dataset import load_dataset
+    from mpcmerge.sim.evaluate import events_without_seat
+
+    return events_without_seat(load_dataset(data), spec.seat, n_events=spec.events)
 
 
 def _unmark(out: Path) -> None:

@@ -119,11 +119,34 @@ def unwarranted_braking(g: pd.DataFrame) -> dict[str, Any]:
     }
 
 
+def _progress(g: pd.DataFrame) -> dict[str, Any]:
+    """Distance covered relative to the seat's human in the same episodes (nuPlan's ego progress).
+
+    The ratio of the summed distances, and the median and 10th percentile of the per-episode
+    ratios (``None`` without a human: the paper's placement, the two-body replay).
+    """
+    if "progress_ratio" not in g:
+        return {"total": None, "median": None, "p10": None, "n": 0}
+    ratio = g["progress_ratio"].to_numpy(dtype=float)
+    ok = np.isfinite(ratio)
+    if not ok.any():
+        return {"total": None, "median": None, "p10": None, "n": 0}
+    dist = g["distance_m"].to_numpy(dtype=float)[ok]
+    human = g["human_distance_m"].to_numpy(dtype=float)[ok]
+    return {
+        "total": round(float(dist.sum() / human.sum()), 4),
+        "median": round(float(np.median(ratio[ok])), 4),
+        "p10": round(float(np.percentile(ratio[ok], 10)), 4),
+        "n": int(ok.sum()),
+    }
+
+
 def _run_entry(g: pd.DataFrame) -> dict[str, Any]:
     ttc = g["min_ttc_s"].to_numpy(dtype=float)
     rear = g["min_rear_ttc_s"].to_numpy(dtype=float) if "min_rear_ttc_s" in g else np.full(len(g), np.inf)
     return {
         "traffic": str(g["traffic"].iloc[0]) if "traffic" in g else "hdv",
+        "seat": str(g["seat"].iloc[0]) if "seat" in g else "paper",
         "planner": str(g["planner"].iloc[0]),
         "predictor": str(g["predictor"].iloc[0]),
         "n_episodes": len(g),
@@ -147,6 +170,7 @@ def _run_entry(g: pd.DataFrame) -> dict[str, Any]:
         "max_decel_mps2": {"p95": round(float(np.percentile(g["max_decel_mps2"], 95)), 4)},
         "rms_jerk_mps3": {"mean": round(float(g["rms_jerk_mps3"].mean()), 4)},
         "unwarranted_hard_braking": unwarranted_braking(g),
+        "progress_ratio": _progress(g),
         "solve_ms": {
             "median": round(float(g["solve_ms_median"].median()), 4),
             "p99": round(float(np.percentile(g["solve_ms_p99"], 99)), 4),

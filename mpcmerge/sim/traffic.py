@@ -357,6 +357,7 @@ def recorded_traffic(
     ego_s0_m: float,
     ego_length_m: float,
     config: TrafficConfig | None = None,
+    seat_id: int | None = None,
 ) -> Traffic:
     """Every recorded vehicle that can come within sensor range of the ADS during an episode.
 
@@ -374,6 +375,10 @@ def recorded_traffic(
         The ADS's length [m].
     config
         Sensor range.
+    seat_id
+        The recorded vehicle whose seat the ADS takes (:mod:`mpcmerge.sim.seat`): it is removed.
+        ``None``: the ADS is placed by the paper's rule and the event's target-lane follower is
+        removed.
     """
     cfg = config or TrafficConfig()
     f = event.features
@@ -394,9 +399,9 @@ def recorded_traffic(
     )
     ids = [hdv_id] + [int(v) for v in sp.index[near] if int(v) != hdv_id]
     removed = []
-    follower = int(f.get("follower_id", -1))
-    if follower >= 0 and follower in ids:
-        removed.append(follower)
+    replaced = int(f.get("follower_id", -1)) if seat_id is None else int(seat_id)
+    if replaced >= 0 and replaced in ids:
+        removed.append(replaced)
     kept: list[int] = []
     rows_s, rows_v, rows_d = [], [], []
     for vid in ids:

@@ -35,6 +35,8 @@ RUN_KEYS = {
     "max_decel_mps2",
     "rms_jerk_mps3",
     "unwarranted_hard_braking",
+    "progress_ratio",
+    "seat",
     "solve_ms",
 }
 
