@@ -13,9 +13,10 @@ Stages, each into its own folder under ``--out`` (default ``runs/demo``):
 5. ``planning``: the closed loop, rule, MPC and IDM planners × no prediction, the oracle and the
    transformer (fed the online style estimate), on :attr:`DemoConfig.plan_events` events evenly
    spaced by id, with the Scenario figures (``mpcmerge plan evaluate``; the two-body replay);
-6. ``traffic``: the same planners and predictors (and constant velocity) in recorded traffic,
-   every recorded vehicle within 150 m replayed, on :attr:`DemoConfig.traffic_events` events
-   (``mpcmerge plan evaluate --traffic recorded``);
+6. ``traffic``: the same planners and predictors (and constant velocity) in recorded traffic, the
+   ADS in the recorded follower's seat and every other recorded vehicle within 150 m replayed, with
+   the ``human`` row (that seat's own drive), on :attr:`DemoConfig.traffic_events` events
+   (``mpcmerge plan evaluate --traffic recorded --planners rule mpc idm human``);
 7. ``cosim``: the ADS inside SUMO among reactive drivers, :attr:`DemoConfig.cosim_minutes`
    simulated minutes per cell, SUMO's own driver and the rule and MPC planners with no
    prediction, constant velocity and the demo transformer (``mpcmerge cosim``);
@@ -279,6 +280,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             common,
             events=cfg.traffic_events,
             traffic="recorded",
+            planners=(*common.planners, "human"),
             predictors=("none", "cv", "oracle", "transformer"),
         ),
     }
@@ -339,6 +341,11 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 def _load(path: Path) -> dict[str, Any]:
     result: dict[str, Any] = json.loads(path.read_text())
     return result
+
+
+def _ratio(x: float | None) -> str:
+    """A progress ratio, or "–" where there is no human to compare with."""
+    return "–" if x is None or not math.isfinite(x) else f"{x:.3f}"
 
 
 def _f(x: Any, digits: int = 2) -> str:
@@ -506,24 +513,28 @@ def traffic_table(metrics: dict[str, Any]) -> list[str]:
     lines = [
         "## Closed loop in recorded traffic",
         "",
-        f"{cfg['n_events_run']} events, t_p = {cfg['horizons_s']} s; every recorded vehicle within "
-        f"{cfg['sensor_range_m']:.0f} m of the ADS replays its record (non-reactive). At fault: the ADS "
-        "ran into a vehicle ahead in its lane; not at fault: a vehicle ran into it (mostly replayed "
-        "followers, which do not brake for it; *while braking*: within a second of the ADS braking "
-        "harder than 1 m/s²) or cut in beside it.",
+        f"{cfg['n_events_run']} events, t_p = {cfg['horizons_s']} s; the ADS takes the seat of the "
+        f"recorded {cfg.get('seat', 'follower')} of each merge, from its recorded state, and every other "
+        f"recorded vehicle within {cfg['sensor_range_m']:.0f} m replays its record (non-reactive); "
+        "`human` is that seat's own recorded drive, scored by the same code, and *progress* the "
+        "distance covered relative to it. At fault: the ADS ran into a vehicle ahead in its lane; not "
+        "at fault: a vehicle ran into it (mostly replayed followers, which do not brake for it; *while "
+        "braking*: within a second of the ADS braking harder than 1 m/s²) or cut in beside it.",
         "",
         "| planner + predictor | episodes | at fault | not at fault (rear-end / while braking) "
         "| vehicles seen | min TTC p10 / median [s] | rear TTC p10 [s] | TET mean [s] "
-        "| max decel p95 [m/s²] | fallbacks |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| max decel p95 [m/s²] | RMS jerk [m/s³] | progress vs human | fallbacks |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in metrics["runs"]:
+        progress = (r.get("progress_ratio") or {}).get("total")
         lines.append(
             f"| {r['planner']} + {r['predictor']} | {r['n_episodes']} | {r['collisions_at_fault']} "
             f"| {r['collisions_not_at_fault']} ({r['collisions_rear_end']} / "
             f"{r['collisions_rear_end_braking']}) | {_f(r['n_vehicles_seen'], 1)} "
             f"| {_f(r['min_ttc_s']['p10'])} / {_f(r['min_ttc_s']['median'])} | {_f(r['rear_ttc_s']['p10'])} "
-            f"| {_f(r['tet_s']['mean'], 3)} | {_f(r['max_decel_mps2']['p95'])} | {r['fallbacks']} |"
+            f"| {_f(r['tet_s']['mean'], 3)} | {_f(r['max_decel_mps2']['p95'])} "
+            f"| {_f(r['rms_jerk_mps3']['mean'])} | {_ratio(progress)} | {r['fallbacks']} |"
         )
     return lines
 
@@ -536,14 +547,16 @@ def cosim_table(metrics: dict[str, Any]) -> list[str]:
         "",
         f"Seed {metrics['seed']}, {metrics['minutes']:g} simulated minutes per cell, an ADS every "
         f"{cfg['ads_every_s']:g} s after a {cfg['warmup_s']:g} s warm-up; SUMO's drivers react to the "
-        "ADS. `sumo` is SUMO's own driver in the same seats. An encounter is one ADS's passage of "
+        "ADS. `sumo` is SUMO's own driver in the same seats, the paired baseline (as `human` in "
+        "recorded traffic); *progress*: the median over encounters of the ADS's pace (distance over "
+        "time) relative to SUMO's driver in the same seat. An encounter is one ADS's passage of "
         "the merge; *with a merge*: a ramp vehicle entered the target lane within "
         f"{cfg['merge_radius_m']:g} m of it. At fault: the ADS ran into the vehicle ahead.",
         "",
         "| planner + predictor | encounters (with a merge) | collisions (at fault) "
         "| min TTC p10 / median [s] | TET mean [s] | max decel p95 [m/s²] | RMS jerk mean [m/s³] "
-        "| merges ahead | step median / p99 [ms] |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| progress vs sumo | merges ahead | step median / p99 [ms] |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in metrics["runs"]:
         ttc, step = r["min_ttc_s"], r["step_ms"]
@@ -553,7 +566,8 @@ def cosim_table(metrics: dict[str, Any]) -> list[str]:
             f"| {r['planner']} + {r['predictor']} | {enc} | {r['collisions']} ({r['collisions_at_fault']}) "
             f"| {_f(ttc['p10'])} / {_f(ttc['median'])} | {_f(r['tet_s']['mean'])} "
             f"| {_f(r['max_decel_mps2']['p95'])} | {_f(r['rms_jerk_mps3']['mean'])} "
-            f"| {_f(r['merges_ahead_share'])} | {steps} |"
+            f"| {_ratio((r.get('progress_ratio') or {}).get('median'))} | {_f(r['merges_ahead_share'])} "
+            f"| {steps} |"
         )
     for note in metrics.get("notes", []):
         lines += ["", f"Note: {note}."]

@@ -19,6 +19,7 @@ from mpcmerge.planning.base import (
     VehicleState,
 )
 from mpcmerge.planning.model import actuator_lag_model
+from mpcmerge.planning.params import StrategyParams
 from mpcmerge.prediction.base import Prediction, Predictor
 from mpcmerge.prediction.context import SceneContext, SiteGeometry
 from mpcmerge.road import Road
@@ -127,8 +128,8 @@ def make_scenario(
     seat
         The recorded vehicle the ADS replaces (:func:`~mpcmerge.sim.seat.seat_of`): the episode is
         cut to the times its record covers, the ADS starts from its recorded station, speed along
-        the road and acceleration, with its length; ``None``: the paper's placement (``v0_mps``,
-        ``merge_gap_m``).
+        the road and acceleration (within the ADS's default actuator limits, −6 to 2 m/s²), with
+        its length and width; ``None``: the paper's placement (``v0_mps``, ``merge_gap_m``).
 
     Raises
     ------
@@ -154,7 +155,9 @@ def make_scenario(
             )
         cfg = replace(cfg, ego_length_m=seat.length_m, ego_width_m=seat.width_m)
         s_seat, v_seat, a_seat = seat.states(np.array([t0]))[0]
-        ego0 = VehicleState(s_m=float(s_seat), v_mps=max(float(v_seat), 0.0), a_mps2=float(a_seat))
+        limits = StrategyParams()  # the ADS cannot start outside its actuator limits
+        a0 = min(max(float(a_seat), -limits.a_d_mps2), limits.a_max_mps2)
+        ego0 = VehicleState(s_m=float(s_seat), v_mps=max(float(v_seat), 0.0), a_mps2=a0)
     else:
         s0 = s_lcp - 0.5 * (length + cfg.ego_length_m) - cfg.merge_gap_m - cfg.v0_mps * (t_lcp - t0)
         ego0 = VehicleState(s_m=s0, v_mps=cfg.v0_mps, a_mps2=0.0)

@@ -306,16 +306,18 @@ def cmd_cosim(args: argparse.Namespace) -> int:
         print(f"note: {note}")
     print(
         "| planner | predictor | encounters (with merge) | collisions (at fault) | min TTC p10 / median [s] "
-        "| TET mean [s] | max decel p95 [m/s²] | RMS jerk [m/s³] | merges ahead | step median / p99 [ms] |"
+        "| TET mean [s] | max decel p95 [m/s²] | RMS jerk [m/s³] | progress vs sumo (median) "
+        "| merges ahead | step median / p99 [ms] |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in metrics["runs"]:
         ttc, step = r["min_ttc_s"], r["step_ms"]
         print(
             f"| {r['planner']} | {r['predictor']} | {r['n_encounters']} ({r['n_encounters_with_merge']}) "
             f"| {r['collisions']} ({r['collisions_at_fault']}) | {ttc['p10']} / {ttc['median']} "
             f"| {r['tet_s']['mean']} | {r['max_decel_mps2']['p95']} | {r['rms_jerk_mps3']['mean']} "
-            f"| {r['merges_ahead_share']} | {step['median']} / {step['p99']} |"
+            f"| {r['progress_ratio']['median']} | {r['merges_ahead_share']} "
+            f"| {step['median']} / {step['p99']} |"
         )
     print(f"wrote {args.out}/metrics.json and encounters.parquet ({metrics['wall_s']} s)")
     return 0

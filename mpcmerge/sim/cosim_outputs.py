@@ -38,6 +38,7 @@ __all__ = [
     "cosim_cells",
     "cosim_to_folder",
     "encounter_row",
+    "pair_with_sumo",
     "plot_min_ttc",
     "plot_speed_profiles",
     "run_cell",
@@ -105,6 +106,7 @@ def encounter_row(enc: Encounter, cfg: CosimConfig, planner: str, predictor: str
         "unwarranted_hard_braking": len(unwarranted),
         "unwarranted_hard_braking_at": ";".join(f"{t:.2f}@{vid}" for t, vid in unwarranted),
         "mean_speed_mps": float(v_ego.mean()) if n_t else float("nan"),
+        "distance_m": float(s_ego[-1] - s_ego[0]) if n_t else 0.0,
         "n_merges": len(merges),
         "merges_ahead": merges.count("ahead"),
         "n_vehicles_seen": len(ids),
@@ -116,6 +118,25 @@ def encounter_row(enc: Encounter, cfg: CosimConfig, planner: str, predictor: str
 def _q(x: np.ndarray, q: float) -> float | None:
     x = x[np.isfinite(x)]
     return round(float(np.quantile(x, q)), 4) if len(x) else None
+
+
+def _paired_progress(rows: pd.DataFrame) -> dict[str, Any]:
+    """Pace against SUMO's driver in the same seats (the paired baseline).
+
+    The median and 10th percentile of the per-encounter ratios of mean pace (distance over
+    duration), and their number.
+    """
+    if "progress_ratio" not in rows:
+        return {"median": None, "p10": None, "n": 0}
+    ratio = rows["progress_ratio"].to_numpy(dtype=float)
+    ratio = ratio[np.isfinite(ratio)]
+    if not len(ratio):
+        return {"median": None, "p10": None, "n": 0}
+    return {
+        "median": round(float(np.median(ratio)), 4),
+        "p10": round(float(np.percentile(ratio, 10)), 4),
+        "n": len(ratio),
+    }
 
 
 def run_entry(rows: pd.DataFrame, step_ms: list[float]) -> dict[str, Any]:
@@ -136,6 +157,7 @@ def run_entry(rows: pd.DataFrame, step_ms: list[float]) -> dict[str, Any]:
         "rms_jerk_mps3": {"mean": round(float(rows["rms_jerk_mps3"].mean()), 4)},
         "unwarranted_hard_braking": unwarranted_braking(rows.rename(columns={"ads_id": "event_id"})),
         "mean_speed_mps": round(float(rows["mean_speed_mps"].mean()), 4),
+        "progress_ratio": _paired_progress(rows),
         "merges_ahead_share": (
             round(float(rows["merges_ahead"].sum() / n_merge.sum()), 4) if n_merge.sum() else None
         ),
@@ -358,6 +380,7 @@ def cosim_to_folder(
     all_rows: list[dict[str, Any]] = []
     runs = []
     series = pd.concat([results[j][3] for j in range(len(cells))], ignore_index=True)
+    pair_with_sumo([r for j in range(len(cells)) for r in results[j][0]])
     for j, cell in enumerate(cells):
         rows, step_ms, wall, _ = results[j]
         if not rows:
@@ -384,6 +407,23 @@ def cosim_to_folder(
     write_json(metrics, out / "metrics.json")  # last: its presence means the run is complete
     shutil.rmtree(work, ignore_errors=True)
     return metrics, notes
+
+
+def pair_with_sumo(rows: Sequence[dict[str, Any]]) -> None:
+    """Set each encounter row's ``progress_ratio``: its pace over SUMO's own driver's in the same seat.
+
+    ``rows`` are the encounter rows of one run (one seed, every cell); pace is distance over
+    duration. A row without SUMO's driver's encounter of the same ADS id gets NaN (SUMO's rows get 1).
+    """
+    pace = {
+        int(r["ads_id"]): r["distance_m"] / r["duration_s"]
+        for r in rows
+        if r["planner"] == "sumo" and r["duration_s"] > 0 and r["distance_m"] > 0
+    }
+    for row in rows:
+        human = pace.get(int(row["ads_id"]))
+        own = row["distance_m"] / row["duration_s"] if row["duration_s"] > 0 else float("nan")
+        row["progress_ratio"] = own / human if human else float("nan")
 
 
 def _cell_label(planner: object, predictor: object) -> str:

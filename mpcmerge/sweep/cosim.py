@@ -166,9 +166,20 @@ def _run_cosim_cell(key: str, cell: CosimCell) -> dict[str, Any]:
     }
 
 
+def _paired(keys: Sequence[str], records: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The records with each encounter's progress against SUMO's driver of its seed's run."""
+    from mpcmerge.sim.cosim_outputs import pair_with_sumo
+
+    out = {k: {**records[k], "rows": [dict(r) for r in records[k]["rows"]]} for k in keys}
+    for seed in sorted({rec["seed"] for rec in out.values()}):
+        pair_with_sumo([r for rec in out.values() if rec["seed"] == seed for r in rec["rows"]])
+    return out
+
+
 def _table(keys: Sequence[str], records: dict[str, dict[str, Any]]) -> pd.DataFrame:
     import pandas as pd
 
+    records = _paired(keys, records)
     rows = []
     for key in sorted(keys):
         rec = records[key]
@@ -182,6 +193,7 @@ def _summary(spec: CosimSweep, keys: Sequence[str], records: dict[str, dict[str,
 
     from mpcmerge.sim.cosim_outputs import run_entry
 
+    records = _paired(keys, records)
     groups = []
     for seed in spec.seeds:
         runs = []

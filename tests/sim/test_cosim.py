@@ -115,14 +115,24 @@ def test_mpc_in_sumo_is_deterministic_and_complete(tmp_path):
     a = pd.read_parquet(tmp_path / "a" / "encounters.parquet")
     b = pd.read_parquet(tmp_path / "b" / "encounters.parquet")
     mpc = a[a["planner"] == "mpc"].reset_index(drop=True)
-    pd.testing.assert_frame_equal(mpc, b)  # same seed, same rows (the other cell changes nothing)
+    # same seed, same rows (the other cell changes nothing but the pairing with SUMO's driver)
+    pd.testing.assert_frame_equal(mpc.drop(columns="progress_ratio"), b.drop(columns="progress_ratio"))
+    assert b["progress_ratio"].isna().all()  # no SUMO cell in the run: no paired baseline
+    sumo = a[a["planner"] == "sumo"]
+    assert np.allclose(sumo["progress_ratio"], 1.0) and np.isfinite(mpc["progress_ratio"]).all()
+    by_seat = sumo.set_index("ads_id")
+    pace = (
+        by_seat.loc[mpc["ads_id"], "distance_m"].to_numpy()
+        / by_seat.loc[mpc["ads_id"], "duration_s"].to_numpy()
+    )
+    assert mpc["progress_ratio"].to_numpy() == pytest.approx(mpc["distance_m"] / mpc["duration_s"] / pace)
     runs = {(r["planner"], r["predictor"]): r for r in m1["runs"]}
     assert set(runs) == {("sumo", "none"), ("mpc", "cv")}
     r = runs[("mpc", "cv")]
     assert r["n_encounters"] == runs[("sumo", "none")]["n_encounters"] >= 5  # the same seats
     assert r["collisions_at_fault"] == 0 and r["step_ms"]["median"] > 0
     for key in ("n_encounters_with_merge", "min_ttc_s", "tet_s", "max_decel_mps2", "rms_jerk_mps3",
-                "mean_speed_mps", "merges_ahead_share"):  # fmt: skip
+                "mean_speed_mps", "merges_ahead_share", "progress_ratio"):  # fmt: skip
         assert key in r
     assert runs[("sumo", "none")]["step_ms"]["median"] is None  # SUMO's driver plans nothing of ours
     assert np.all(np.isfinite(a["mean_speed_mps"])) and set(a["end_reason"]) <= {"handed back", "run ended"}

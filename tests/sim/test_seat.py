@@ -56,7 +56,8 @@ def test_the_human_row_is_the_seats_recorded_drive(data_dir):  # noqa: F811
     track = _tracks_by_id(ds)[3]
     t = episode.series["t_s"].to_numpy()
     assert episode.series["s_ego_m"].to_numpy() == pytest.approx(np.interp(t, track["t_s"], track["s_m"]))
-    assert episode.series["v_ego_mps"].to_numpy() == pytest.approx(np.interp(t, track["t_s"], track["vs_mps"]))
+    v = np.interp(t, track["t_s"], track["vs_mps"])
+    assert episode.series["v_ego_mps"].to_numpy() == pytest.approx(v)
     (event,) = ds.merge_events()
     tracks = _tracks_by_id(ds)
     track = tracks[3]
