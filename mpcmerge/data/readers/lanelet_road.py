@@ -93,24 +93,23 @@ def _lane_chains(infos: Mapping[int, LaneletInfo], roles: Mapping[int, LaneRole]
         a: infos[a].successors[0] for a in infos if infos[a].successors and joins(a, infos[a].successors[0])
     }
     has_prev = set(nxt.values())
-    chains, seen = [], set()
-    for head in sorted(infos):
-        if head in has_prev or head in seen:
-            continue
+    chains: list[list[int]] = []
+    seen: set[int] = set()
+
+    def walk(head: int) -> None:
         chain = [head]
         seen.add(head)
         while chain[-1] in nxt and nxt[chain[-1]] not in seen:
             chain.append(nxt[chain[-1]])
             seen.add(chain[-1])
         chains.append(chain)
+
+    for head in sorted(infos):
+        if head not in has_prev and head not in seen:
+            walk(head)
     for k in sorted(set(infos) - seen):  # a circle of lanelets: one lane from its smallest id
         if k not in seen:
-            chain = [k]
-            seen.add(k)
-            while chain[-1] in nxt and nxt[chain[-1]] not in seen:
-                chain.append(nxt[chain[-1]])
-                seen.add(chain[-1])
-            chains.append(chain)
+            walk(k)
     return chains
 
 
