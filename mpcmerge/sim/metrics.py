@@ -150,7 +150,9 @@ def scene_safety(
     touching
         ``(n, T)``: the vehicle's body overlaps the ADS's laterally (their centres closer than half
         the sum of their widths). With it a contact is an overlap of the two bodies, whatever the
-        lanes; without it (``None``), an overlap along the road of a vehicle in the ADS's lane.
+        lanes, and a vehicle in the lane beside the ADS (overlapping it along the road, not across)
+        is not a vehicle ahead (no TTC 0 for it); without it (``None``), an overlap along the road
+        of a vehicle in the ADS's lane is a contact (TTC 0).
 
     Returns
     -------
@@ -210,8 +212,11 @@ def scene_safety(
     at_fault = _runs(contact, starts, starts & was_ahead)
     rear_end = _runs(contact, starts, starts & was_behind)  # a follower ran into the ADS
     not_at_fault = contact & ~at_fault
-    # vehicles ahead in the lane: not wholly behind the ADS, and not a follower touching its rear
+    # vehicles ahead in the lane: not wholly behind the ADS, and not a follower touching its rear;
+    # with the bodies known, one beside the ADS (overlapping along the road, not across it) is not ahead
     ahead = lane & (gap > -over) & ~rear_end
+    if touching is not None:
+        ahead &= (gap > 0) | np.asarray(touching, dtype=bool)
     ttc = np.where(ahead, ttc_s(gap, v_ego, v_other, lane, over), np.inf).min(axis=0)
     drac = np.where(ahead, drac_mps2(gap, v_ego, v_other, lane, over), 0.0).max(axis=0)
     lead_gap = np.where(ahead, gap, np.inf).min(axis=0)

@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from mpcmerge.sim.metrics import drac_mps2, overlapping, rms_jerk_mps3, tet_s, tit_s2, ttc_s
+from mpcmerge.sim.metrics import drac_mps2, overlapping, rms_jerk_mps3, scene_safety, tet_s, tit_s2, ttc_s
 
 
 def test_ttc_hand_computed():
@@ -83,3 +83,23 @@ def test_hard_braking_is_warranted_by_a_close_leader_or_a_collision_without_it()
     far[70:] = 31.0
     assert [ok for *_, ok in hard_braking(t, a, v, s_braking, far, ids, dt)] == [False, True]
     assert [ok for *_, ok in hard_braking(t, a, v, s, far, ids, dt)] == [False, False]  # no braking gain
+
+
+def test_with_the_bodies_known_a_vehicle_beside_is_no_contact_and_not_ahead():
+    """Recorded traffic gives scene_safety the lateral overlap of the bodies: a vehicle whose body is
+    in the ADS's lane beside it (overlapping along the road, not across) neither touches the ADS nor
+    is a vehicle ahead; the same vehicle touching it is a contact (TTC 0)."""
+    gap = np.array([[5.0, 1.0, -2.0, -2.0, 3.0]])
+    in_lane = np.ones((1, 5), dtype=bool)
+    v_ego, v_other = np.full(5, 20.0), np.full((1, 5), 15.0)
+    over = np.array([9.0])
+    beside = np.array([[False, False, False, False, False]])
+    out = scene_safety(gap, in_lane, v_ego, v_other, over, beside)
+    assert not out["contact_at_fault"].any() and not out["contact_not_at_fault"].any()
+    assert np.isinf(out["ttc_s"][2:4]).all() and np.isinf(out["lead_gap_m"][2:4]).all()
+    assert out["ttc_s"][1] == pytest.approx(1.0 / 5.0)
+    touching = np.array([[False, False, True, True, False]])
+    out = scene_safety(gap, in_lane, v_ego, v_other, over, touching)
+    assert out["contact_at_fault"][2:4].all() and (out["ttc_s"][2:4] == 0.0).all()
+    legacy = scene_safety(gap, in_lane, v_ego, v_other, over)  # the two-body rule: in the lane is enough
+    assert legacy["contact_at_fault"][2:4].all()
