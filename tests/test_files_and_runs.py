@@ -477,12 +477,13 @@ def test_flipped_bits_in_the_rows_never_change_a_value(reference, tmp_path):
             assert isinstance(exc, DataFormatError) and "is not a sweep row" in str(exc)
             continue
         # a flip that loads changes no value: the last newline (the last row is then a torn line,
-        # run again), or an exponent's case (1e-05 and 1E-05 are one number; the rows hold timings,
-        # so whether a drawn position is an exponent depends on the machine)
+        # run again), an exponent's case (1e-05 and 1E-05 are one number), or a digit beyond a
+        # double's precision (two 17-digit decimals can be one double). The rows hold timings, so
+        # which of these a drawn position is depends on the machine: only the values are checked.
         if pos == len(data) - 1:
             assert list(got) == list(good)[:-1]
         else:
-            assert chr(data[pos]) in "eE" and chr(flipped[pos]) in "eE" and list(got) == list(good)
+            assert list(got) == list(good)
         assert all(json.dumps(got[k]) == json.dumps(good[k]) for k in got)
     assert errors >= 390
 

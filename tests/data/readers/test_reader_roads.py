@@ -198,4 +198,8 @@ def test_in_the_recorded_loop_the_merged_vehicle_leads_from_its_first_overlap(
         first = int(np.argmax(body))
         assert not in_lane[:first].any()  # never before its body reaches in
         assert in_lane[first:][ahead[first:]].all()  # and from then on, while ahead, its leader
-        assert np.isfinite(series["lead_gap_m"].to_numpy()[first:][ahead[first:]]).all()
+        # the safety metrics take it as the vehicle ahead once it is wholly ahead (beside, not touching,
+        # it is no conflict ahead)
+        clear = series["gap_m"].to_numpy() > 0
+        assert clear[first:].any()
+        assert np.isfinite(series["lead_gap_m"].to_numpy()[first:][clear[first:]]).all()
