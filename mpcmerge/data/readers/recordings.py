@@ -10,6 +10,7 @@ other time windows. :func:`recordings` groups the files of a folder by recording
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,16 +46,20 @@ def lanes_key(road: Road | None) -> str:
 
 def _shift(a: Scene, b: Scene) -> int | None:
     """The time shift (in steps) that makes ``b`` part of ``a``'s recording, or ``None``."""
-    if a.dt != b.dt or (a.road is None) != (b.road is None):
+    if a.dt != b.dt or lanes_key(a.road) != lanes_key(b.road):
         return None
-    if lanes_key(a.road) != lanes_key(b.road):
-        return None
-    ta, tb = a.table, b.table
+    shift = _candidate_shift(a.table, b.table, a.dt)
+    return shift if shift is not None and _agree(a.table, b.table, a.dt, shift) else None
+
+
+def _candidate_shift(ta: pd.DataFrame, tb: pd.DataFrame, dt: float) -> int | None:
+    """The time shift [steps] that puts an obstacle's first state in ``tb`` on a state of ``ta``.
+
+    The first obstacle of both tables (by id) whose first state in ``tb`` lies at a position of the
+    same id in ``ta`` gives it; ``None`` without one.
+    """
     common = np.intersect1d(ta["vehicle_id"].unique(), tb["vehicle_id"].unique())
-    if not len(common):
-        return None
     ga, gb = ta.groupby("vehicle_id"), tb.groupby("vehicle_id")
-    shift = None
     for vid in common:
         ra, first = ga.get_group(vid), gb.get_group(vid).iloc[0]
         hit = np.flatnonzero(
@@ -62,20 +67,28 @@ def _shift(a: Scene, b: Scene) -> int | None:
             & (np.abs(ra["d_m"].to_numpy() - first["d_m"]) <= _SAME_POSITION_M)
         )
         if len(hit):
-            shift = round((float(ra["t_s"].iloc[hit[0]]) - float(first["t_s"])) / a.dt)
-            break
-    if shift is None:
-        return None
-    # every obstacle of both files must agree at the aligned times
-    steps_a = np.round(ta["t_s"].to_numpy() / a.dt).astype("int64")
-    steps_b = np.round(tb["t_s"].to_numpy() / b.dt).astype("int64") + shift
-    ka = pd.DataFrame({"vehicle_id": ta["vehicle_id"], "k": steps_a, "s": ta["s_m"], "d": ta["d_m"]})
-    kb = pd.DataFrame({"vehicle_id": tb["vehicle_id"], "k": steps_b, "s": tb["s_m"], "d": tb["d_m"]})
+            offset = (float(ra["t_s"].iloc[hit[0]]) - float(first["t_s"])) / dt
+            return round(offset) if math.isfinite(offset) and abs(offset) < 2.0**53 else None
+    return None
+
+
+def _agree(ta: pd.DataFrame, tb: pd.DataFrame, dt: float, shift: int) -> bool:
+    """Whether every obstacle of both tables is at one position at the aligned times (and some are)."""
+    with np.errstate(all="ignore"):
+        ka_f, kb_f = np.round(ta["t_s"].to_numpy() / dt), np.round(tb["t_s"].to_numpy() / dt)
+    if not (np.all(np.abs(ka_f) < 2.0**53) and np.all(np.abs(kb_f) < 2.0**53)):
+        return False  # time steps beyond 2**53 are no recording's
+    ka = pd.DataFrame(
+        {"vehicle_id": ta["vehicle_id"], "k": ka_f.astype("int64"), "s": ta["s_m"], "d": ta["d_m"]}
+    )
+    kb = pd.DataFrame(
+        {"vehicle_id": tb["vehicle_id"], "k": kb_f.astype("int64") + shift, "s": tb["s_m"], "d": tb["d_m"]}
+    )
     both = ka.merge(kb, on=["vehicle_id", "k"])
     if both.empty:
-        return None
+        return False
     far = np.maximum(np.abs(both["s_x"] - both["s_y"]), np.abs(both["d_x"] - both["d_y"]))
-    return shift if float(far.max()) <= _SAME_POSITION_M else None
+    return float(far.max()) <= _SAME_POSITION_M
 
 
 def recordings(scenes: Sequence[Scene]) -> list[list[int]]:
@@ -94,6 +107,8 @@ def recordings(scenes: Sequence[Scene]) -> list[list[int]]:
 def join_recording(scenes: Sequence[Scene]) -> pd.DataFrame:
     """The files of one recording as one table, on the first file's time steps, each state once."""
     first = scenes[0]
+    if len(scenes) == 1:  # one file: its table as it was read
+        return first.table
     dt = first.dt
     parts = []
     for sc in scenes:

@@ -13,6 +13,7 @@ there and merges into the road lane of the SUMO lane on its left, if that one go
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -25,6 +26,11 @@ from mpcmerge.road import Lane, Road
 from mpcmerge.types import LaneRole
 
 __all__ = ["road_from_net"]
+
+
+MAX_COORDINATE_M = 1e7
+"""Lane shape coordinates and widths beyond this magnitude are refused: no road is that large (and
+their squares overflow)."""
 
 
 def _boundaries(shape: list[tuple[float, float]], width: float) -> tuple[np.ndarray, np.ndarray]:
@@ -62,6 +68,8 @@ def _check_xml(path: Path) -> None:
         raise DataFormatError(
             f"{path}: not a readable SUMO network (XML breaks at line {line}, column {col}: {exc})"
         ) from exc
+    except (LookupError, ValueError) as exc:  # an encoding the XML declaration names that is not one
+        raise DataFormatError(f"{path}: not a readable SUMO network ({exc})") from exc
     except OSError as exc:
         raise DataFormatError(f"{path}: cannot read the SUMO network ({exc.strerror or exc})") from exc
 
@@ -114,6 +122,10 @@ def road_from_net(
                     f"{path}: <lane id={lid!r}> is not in the site's lane table "
                     f"(lanes {sorted(lanes)[:6]} ...)"
                 )
+            shape = lane.getShape()
+            arr = np.asarray(shape, dtype=float)
+            if len(shape) < 2 or not np.all(np.isfinite(arr)) or np.abs(arr).max() > MAX_COORDINATE_M:
+                raise DataFormatError(f"{path}: <lane id={lid!r}> has no usable shape ({shape!r})")
             groups.setdefault(int(lanes[lid][0]), []).append(lane)
     if not groups:
         raise DataFormatError(f"{path}: the network has no lane")
@@ -122,10 +134,13 @@ def road_from_net(
         members.sort(key=lambda ln: float(np.mean([p[0] for p in ln.getShape()])))
         rights, lefts = [], []
         for ln in members:
-            shape = ln.getShape()
-            if len(shape) < 2 or not np.all(np.isfinite(np.asarray(shape, dtype=float))):
-                raise DataFormatError(f"{path}: <lane id={ln.getID()!r}> has no usable shape ({shape!r})")
-            r, left = _boundaries(shape, float(ln.getWidth()))
+            shape = ln.getShape()  # checked above
+            width = float(ln.getWidth())
+            if not (math.isfinite(width) and 0 < width <= MAX_COORDINATE_M):
+                raise DataFormatError(
+                    f"{path}: <lane id={ln.getID()!r}> has width {width!r}; not a lane width"
+                )
+            r, left = _boundaries(shape, width)
             rights.append(r)
             lefts.append(left)
         right_pts, left_pts = np.vstack(rights), np.vstack(lefts)

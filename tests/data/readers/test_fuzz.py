@@ -9,6 +9,7 @@ from __future__ import annotations
 import gzip
 import json
 import os
+import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -537,3 +538,20 @@ def test_pristine_fixtures_read_to_validated_tables(targets: dict[str, fz.Target
             continue
         for _, table in _pristine(target, tmp_path / name):
             pd.testing.assert_frame_equal(validate_tracks(table), table)
+
+
+def test_the_sumo_network_road_names_an_unknown_encoding_and_huge_shapes(
+    targets: dict[str, fz.Target], tmp_path: Path
+) -> None:
+    # two findings of `python -m benchmarks.fuzz_readers --readers sumo_net`: a LookupError from an
+    # XML declaration's unknown encoding, and overflow warnings from a lane shape of 1e300 m
+    target = targets["sumo_net"]
+    data = target.files["merge.net.xml"]
+    huge = re.sub(rb'(<lane id="main[^"]*"[^>]*? shape=")[-0-9.]+', rb"\g<1>1e300", data, count=1)
+    for mutated, match in (
+        (data.replace(b'encoding="UTF-8"', b'encoding="UTN-8"', 1), "unknown encoding"),
+        (huge, "no usable shape"),
+    ):
+        assert mutated != data
+        res = fz.read_mutated(target, tmp_path / "case", "merge.net.xml", mutated, "regression")
+        assert res.outcome == "data_format_error" and match in res.message, res.message
