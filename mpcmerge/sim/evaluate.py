@@ -353,12 +353,14 @@ def build_tasks(
     rear_guard: bool = True,
     bounded_lane: bool = True,
     seat: str = "follower",
+    unseated: list[int] | None = None,
 ) -> list[EpisodeTask]:
     """The tasks of a grid (see :func:`run_grid`).
 
     In recorded traffic the ADS takes ``seat`` (:mod:`mpcmerge.sim.seat`); an event without that
-    seat (no such vehicle, or a record too short) has no task (:func:`events_without_seat` lists
-    them). The two-body replay ignores ``seat``: the paper's placement.
+    seat (no such vehicle, or a record too short) has no task, and its id is appended to
+    ``unseated`` where given (:func:`events_without_seat` lists them too). The two-body replay
+    ignores ``seat``: the paper's placement.
 
     With ``bounded_lane`` the two-body replay's ADS lane is the event's target lane, its left
     boundary mirrored about the lane's centre (the median offset of the mainline rows in it,
@@ -380,7 +382,10 @@ def build_tasks(
     settings = _settings(planners, predictors, horizons_s)
     seats: dict[int, Seat | None] = {int(e.features["event_id"]): None for e in events}
     if traffic == "recorded" and seat != "paper":
+        selected = [int(e.features["event_id"]) for e in events]
         seats, events = _seated(events, tracks, seat, scenario_config)
+        if unseated is not None:
+            unseated.extend(sorted(set(selected) - {int(e.features["event_id"]) for e in events}))
     elif seat not in SEATS:
         raise ConfigError(f"unknown seat {seat!r}; expected one of {SEATS}")
     if any(p == HUMAN for p, _, _ in settings) and (traffic != "recorded" or seat == "paper"):

@@ -85,8 +85,10 @@ class GridSpec:
         """The options as a JSON-able mapping (a cache key, the ``config`` of ``metrics.json``)."""
         return jsonable(asdict(self))
 
-    def tasks(self, data: str | Path, *, keep_series: bool = False) -> list[EpisodeTask]:
-        """The episodes of this run on a data folder."""
+    def tasks(
+        self, data: str | Path, *, keep_series: bool = False, unseated: list[int] | None = None
+    ) -> list[EpisodeTask]:
+        """The episodes of this run on a data folder (``unseated``: gets the events without a seat)."""
         from mpcmerge.data.dataset import load_dataset
 
         return build_tasks(
@@ -104,6 +106,7 @@ class GridSpec:
             rear_guard=self.rear_guard,
             bounded_lane=self.bounded_lane,
             seat=self.seat,
+            unseated=unseated,
         )
 
 
@@ -167,7 +170,8 @@ def evaluate_to_folder(
     from mpcmerge.sim.figures import choose_scenario_event, plot_scenario
 
     t0 = time.perf_counter()
-    tasks = spec.tasks(data)
+    unseated: list[int] = []
+    tasks = spec.tasks(data, unseated=unseated)
     rows, _ = run_tasks(tasks, workers=spec.workers, progress=progress)
     out = Path(out)
     _unmark(out)
@@ -178,7 +182,7 @@ def evaluate_to_folder(
         "data": str(data),
         "sensor_range_m": spec.sensor_range_m if spec.traffic == "recorded" else None,
         "n_events_run": int(rows["event_id"].nunique()),
-        "events_without_seat": _without_seat(data, spec),
+        "events_without_seat": unseated,
         "horizons_s": [float(h) for h in spec.horizons],
     }
     two_body = spec.traffic == "hdv"  # Table 3 and the Scenario figures are the paper's protocol
@@ -220,16 +224,6 @@ def evaluate_to_folder(
             written.append(drawn.name)
     write_json(summary, out / "metrics.json")  # last: its presence means the folder is complete
     return {**summary, "table3_markdown": markdown, "written": written, "wall_s": time.perf_counter() - t0}
-
-
-def _without_seat(data: str | Path, spec: GridSpec) -> list[int]:
-    """Recorded traffic: the selected events with no episode in the spec's seat (none otherwise)."""
-    if spec.traffic != "recorded":
-        return []
-    from mpcmerge.data.dataset import load_dataset
-    from mpcmerge.sim.evaluate import events_without_seat
-
-    return events_without_seat(load_dataset(data), spec.seat, n_events=spec.events)
 
 
 def _unmark(out: Path) -> None:

@@ -104,8 +104,9 @@ def test_seats_and_their_errors(data_dir):  # noqa: F811
     ds2 = type(ds)(folder=ds.folder, tracks=tracks2, events=ds.events, summary=ds.summary, road=ds.road)
     (event2,) = ds2.merge_events()
     assert int(event2.features["follower_id"]) == -1
-    assert build_tasks(ds2, ["mpc"], ["none"], traffic="recorded") == []
-    assert events_without_seat(ds2) == [int(event.features["event_id"])]
+    unseated: list[int] = []
+    assert build_tasks(ds2, ["mpc"], ["none"], traffic="recorded", unseated=unseated) == []
+    assert unseated == events_without_seat(ds2) == [int(event.features["event_id"])]
     assert events_without_seat(ds) == []
 
 
