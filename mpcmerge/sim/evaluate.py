@@ -455,15 +455,10 @@ def events_without_seat(
     scenario_config: ScenarioConfig | None = None,
 ) -> list[int]:
     """The ids of the selected events that have no episode in ``seat`` (recorded traffic)."""
-    events = select_events(dataset.merge_events(), n_events)
-    if seat == "paper":
-        return []
-    tracks = {
-        int(str(v)): g.reset_index(drop=True) for v, g in dataset.tracks.groupby("vehicle_id", sort=True)
-    }
-    _, kept = _seated(events, tracks, seat, scenario_config)
-    have = {int(e.features["event_id"]) for e in kept}
-    return sorted(int(e.features["event_id"]) for e in events if int(e.features["event_id"]) not in have)
+    unseated: list[int] = []
+    kw: dict[str, Any] = {"scenario_config": scenario_config, "traffic": "recorded", "seat": seat}
+    build_tasks(dataset, [], n_events=n_events, unseated=unseated, **kw)
+    return unseated
 
 
 def _init_worker(neural: bool) -> None:
