@@ -515,11 +515,17 @@ def traffic_table(metrics: dict[str, Any]) -> list[str]:
         "",
         f"{cfg['n_events_run']} events, t_p = {cfg['horizons_s']} s; the ADS takes the seat of the "
         f"recorded {cfg.get('seat', 'follower')} of each merge, from its recorded state, and every other "
-        f"recorded vehicle within {cfg['sensor_range_m']:.0f} m replays its record (non-reactive); "
-        "`human` is that seat's own recorded drive, scored by the same code, and *progress* the "
+        f"recorded vehicle within {cfg['sensor_range_m']:.0f} m replays its record"
+        + (
+            " (a vehicle in the ADS's lane that its record would bring closer to the vehicle ahead than "
+            "it came in the recording brakes instead: reactive followers); "
+            if cfg.get("followers", "replay") == "reactive"
+            else " (non-reactive); "
+        )
+        + "`human` is that seat's own recorded drive, scored by the same code, and *progress* the "
         "distance covered relative to it. At fault: the ADS ran into a vehicle ahead in its lane; not "
-        "at fault: a vehicle ran into it (mostly replayed followers, which do not brake for it; *while "
-        "braking*: within a second of the ADS braking harder than 1 m/s²) or cut in beside it.",
+        "at fault: a vehicle ran into it (a follower; *while braking*: within a second of the ADS "
+        "braking harder than 1 m/s²) or cut in beside it (replayed mergers do not wait for the ADS).",
         "",
         "| planner + predictor | episodes | at fault | not at fault (rear-end / while braking) "
         "| vehicles seen | min TTC p10 / median [s] | rear TTC p10 [s] | TET mean [s] "

@@ -23,6 +23,7 @@ from mpcmerge.planning.params import StrategyParams
 from mpcmerge.prediction.base import Prediction, Predictor
 from mpcmerge.prediction.context import SceneContext, SiteGeometry
 from mpcmerge.road import Road
+from mpcmerge.sim.followers import ReactiveFollowers
 from mpcmerge.sim.metrics import episode_metrics, scene_safety
 from mpcmerge.sim.seat import MIN_SEAT_S, Seat
 from mpcmerge.sim.traffic import Traffic, hdv_traffic
@@ -383,6 +384,20 @@ def run_episode(
     recorded = getattr(planner, "recorded_states", None)
     if recorded is not None and len(recorded) != n:
         raise ConfigError(f"run_episode: the recorded drive has {len(recorded)} steps, the episode {n}")
+    followers = None
+    if traffic.recorded and traffic.followers == "reactive":
+        # the realised states: a reacting vehicle's columns are overwritten step by step
+        traffic = replace(traffic, s_m=traffic.s_m.copy(), v_mps=traffic.v_mps.copy())
+        followers = ReactiveFollowers(
+            traffic,
+            seat_s_m=traffic.seat_s_m,
+            seat_d_m=traffic.seat_d_m,
+            ego_length_m=cfg.ego_length_m,
+            ego_width_m=cfg.ego_width_m,
+            dt_s=dt,
+            default_width_m=DEFAULT_WIDTH_M,
+            params=traffic.follower_params,
+        )
     planner.reset()
     reset = getattr(predictor, "reset", None)
     if callable(reset):
@@ -408,9 +423,18 @@ def run_episode(
     rows: list[dict[str, Any]] = []
     ego_s = np.empty(n)
     ego_v = np.empty(n)
+    # where the ADS is across the road: the recorded driver's offset, else its lane's centre
+    ego_d = np.full(n, ads_d)
+    recorded_d = getattr(planner, "recorded_d_m", None)
     seen_ids: set[int] = set()
     for k, t in enumerate(times):
         ego_s[k], ego_v[k] = x[0], x[1]
+        if recorded_d is not None:
+            ego_d[k] = recorded_d[k]
+        elif road is not None and traffic.ego_lane_id is not None:
+            ego_d[k] = road.centre_d(traffic.ego_lane_id, float(x[0]))
+        if followers is not None:
+            followers.step(k, float(x[0]), float(x[1]), float(ego_d[k]))
         s_col, v_col, d_col = traffic.s_m[:, k], traffic.v_mps[:, k], traffic.d_m[:, k]
         with np.errstate(invalid="ignore"):
             perceived = np.abs(s_col - x[0]) <= traffic.sensor_range_m  # NaN (not on the road): no
@@ -465,6 +489,9 @@ def run_episode(
                     ads = (float(x[0]), ads_d, float(x[1]), cfg.ego_length_m)
                     scenes = _scene_contexts(block, k, vids, lengths[wanted], ads)
                 forecasts = _forecast(predictor, traffic, vids, uptos, pred_horizon, dt, ps, scenes)
+                if followers is not None:
+                    moved = zip(wanted, forecasts, strict=True)
+                    forecasts = [followers.shift(int(i), k, f, float(t)) for i, f in moved]
                 predictions = dict(zip(vids, forecasts, strict=True))
         res = planner.plan(obs, predictions if predictor is not None else None)
         hdv_entry = estimators.get(hdv_id)
@@ -504,17 +531,8 @@ def run_episode(
     gaps = traffic.s_m - ego_s[None, :] - 0.5 * (lengths[:, None] + cfg.ego_length_m)
     touching = None
     if traffic.recorded:  # a contact is an overlap of the bodies: where the ADS is laterally counts
-        ego_d = getattr(planner, "recorded_d_m", None)
-        if ego_d is None:
-            ego_d = (
-                np.array([road.centre_d(traffic.ego_lane_id, s) for s in ego_s])
-                if road is not None and traffic.ego_lane_id is not None
-                else np.full(n, ads_d)
-            )
         with np.errstate(invalid="ignore"):
-            touching = np.abs(traffic.d_m - np.asarray(ego_d)[None, :]) < 0.5 * (
-                widths[:, None] + cfg.ego_width_m
-            )
+            touching = np.abs(traffic.d_m - ego_d[None, :]) < 0.5 * (widths[:, None] + cfg.ego_width_m)
     safety = scene_safety(
         gaps,
         traffic.occupancy(traffic.s_m, traffic.d_m, DEFAULT_WIDTH_M),
@@ -530,6 +548,7 @@ def run_episode(
         contacts_at_fault=int(safety["contacts_at_fault"]),
         contacts_not_at_fault=int(safety["contacts_not_at_fault"]),
         n_vehicles_seen=len(seen_ids),
+        n_followers_reacted=0 if followers is None else int(followers.reacting.sum()),
     )
     overlap = scenario.hdv_length_m + cfg.ego_length_m
     return Episode(

@@ -65,6 +65,7 @@ def _spec(args: argparse.Namespace, **kw: Any) -> Any:
         rear_guard=not args.no_rear_guard,
         bounded_lane=not args.unbounded_lane,
         seat=args.seat,
+        followers=args.followers,
         workers=args.workers,
         n_boot=args.n_boot,
         seed=args.seed,
@@ -181,6 +182,7 @@ def add_commands(groups: Any) -> None:
     """Add the ``plan`` group to the CLI's sub-parsers ``groups``."""
     from mpcmerge.planning.registry import DEFAULT_HORIZON_S, DEFAULT_PLANNERS, PLANNERS
     from mpcmerge.prediction.registry import PREDICTORS
+    from mpcmerge.sim.followers import FOLLOWER_MODES
     from mpcmerge.sim.seat import HUMAN, SEATS
     from mpcmerge.sim.traffic import TRAFFIC_MODES
 
@@ -218,6 +220,14 @@ def add_commands(groups: Any) -> None:
             "'follower' = the target-lane vehicle the merger cut in front of (default), 'leader' = the "
             "one it merged behind, 'paper' = the paper's two-body placement among the replayed traffic; "
             "the planner 'human' replays the seat's own drive",
+        )
+        p.add_argument(
+            "--followers",
+            choices=FOLLOWER_MODES,
+            default="reactive",
+            help="recorded traffic: 'reactive' = a vehicle in the ADS's lane that its record would bring "
+            "closer to the vehicle ahead than it came in the recording brakes for it (IDM with its "
+            "recorded gap; default), 'replay' = every vehicle keeps its record (non-reactive)",
         )
         p.add_argument(
             "--no-rear-guard",

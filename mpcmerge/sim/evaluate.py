@@ -97,6 +97,7 @@ METRIC_KEYS = (
     "min_rear_ttc_s",
     "min_rear_gap_m",
     "n_vehicles_seen",
+    "followers_reacted",
     "mean_vehicles_perceived",
     "max_decel_mps2",
     "rms_jerk_mps3",
@@ -242,6 +243,8 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
             ego_length_m=cfg.ego_length_m,
             config=task.traffic_config,
             seat_id=None if task.seat is None else task.seat.vehicle_id,
+            seat_s_m=None if human is None else human[:, 0],
+            seat_d_m=None if task.seat is None else task.seat.d_at(times),
         )
     predictor: Predictor | None
     if task.predictor == "transformer" and task.model_path is not None:

@@ -366,6 +366,7 @@ def episode_metrics(
         "min_rear_ttc_s": float(rear_ttc.min()) if len(rear_ttc) else float("inf"),
         "min_rear_gap_m": float(rear_gap.min()) if len(rear_gap) else float("inf"),
         "n_vehicles_seen": int(series.attrs.get("n_vehicles_seen", int(seen.max(initial=0)))),
+        "followers_reacted": int(series.attrs.get("n_followers_reacted", 0)),
         "mean_vehicles_perceived": float(np.mean(seen)) if len(seen) else 0.0,
         "max_decel_mps2": float(max(0.0, -a.min())),
         "rms_jerk_mps3": rms_jerk_mps3(a, dt_s),

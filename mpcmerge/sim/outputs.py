@@ -61,6 +61,9 @@ class GridSpec:
     (:func:`~mpcmerge.sim.evaluate.build_tasks`; ``False``: everything left of the merge boundary)."""
     seat: str = "follower"
     """Recorded traffic: the seat the ADS takes (:data:`~mpcmerge.sim.seat.SEATS`)."""
+    followers: str = "reactive"
+    """Recorded traffic: how the replayed vehicles respond to the ADS
+    (:data:`~mpcmerge.sim.followers.FOLLOWER_MODES`)."""
     workers: int = 2
     """Processes (1: sequential)."""
     n_boot: int = 1000
@@ -102,7 +105,7 @@ class GridSpec:
             style_model_path=self.style_model,
             prediction_interval_s=self.prediction_interval_s,
             traffic=self.traffic,
-            traffic_config=TrafficConfig(sensor_range_m=self.sensor_range_m),
+            traffic_config=TrafficConfig(sensor_range_m=self.sensor_range_m, followers=self.followers),
             rear_guard=self.rear_guard,
             bounded_lane=self.bounded_lane,
             seat=self.seat,
@@ -181,6 +184,7 @@ def evaluate_to_folder(
         **spec.settings(),
         "data": str(data),
         "sensor_range_m": spec.sensor_range_m if spec.traffic == "recorded" else None,
+        "followers": spec.followers if spec.traffic == "recorded" else None,
         "n_events_run": int(rows["event_id"].nunique()),
         "events_without_seat": unseated,
         "horizons_s": [float(h) for h in spec.horizons],

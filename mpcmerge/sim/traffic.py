@@ -1,11 +1,14 @@
 """The other vehicles of a closed loop: the HDV alone, or every recorded vehicle around the ADS.
 
-Two ways to move the other vehicles (DESIGN.md, "Three closed loops"), both non-reactive replays:
+Two ways to move the other vehicles (DESIGN.md, "Three closed loops"):
 
 * **two-body** (``--traffic hdv``, the paper's protocol): the merging HDV replays its record and
   nothing else is on the road (:func:`hdv_traffic`).
-* **recorded traffic** (``--traffic recorded``, nuPlan's closed loop with non-reactive agents):
-  every recorded vehicle replays its record; the ADS perceives those within
+* **recorded traffic** (``--traffic recorded``, nuPlan's closed loop): every recorded vehicle
+  replays its record, except that a vehicle in the ADS's lane whose record would bring it closer to
+  the vehicle ahead than it came in the recording reacts (:mod:`mpcmerge.sim.followers`;
+  ``TrafficConfig.followers="replay"``: nobody reacts, nuPlan's non-reactive agents); the ADS
+  perceives those within
   :attr:`TrafficConfig.sensor_range_m` ahead and behind, in every lane (:func:`recorded_traffic`).
   The recorded vehicle whose place the ADS takes is removed: the event's target-lane follower
   (the vehicle directly behind the HDV in the target lane at its LCP), and any recorded vehicle
@@ -44,6 +47,7 @@ from mpcmerge.prediction.base import HISTORY_COLUMNS
 from mpcmerge.prediction.context import SEARCH_RANGE_M
 from mpcmerge.prediction.windows import STATE_COLUMNS, vehicle_series
 from mpcmerge.road import ENCROACHMENT_M, Road
+from mpcmerge.sim.followers import FOLLOWER_MODES, FollowerParams
 from mpcmerge.types import LaneRole
 
 __all__ = [
@@ -68,11 +72,21 @@ class TrafficConfig:
     sensor_range_m: float = 150.0
     """Vehicles whose centre is within this distance ahead or behind the ADS's (along the road,
     any lane) are perceived [m]."""
+    followers: str = "reactive"
+    """How the replayed vehicles respond to the ADS (:data:`~mpcmerge.sim.followers.FOLLOWER_MODES`):
+    ``reactive`` (a vehicle its record would bring closer to the vehicle ahead than in the
+    recording reacts, :mod:`mpcmerge.sim.followers`) or ``replay`` (every record is kept)."""
+    follower_params: FollowerParams = field(default_factory=FollowerParams)
+    """The reacting vehicles' car-following model."""
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.sensor_range_m) or self.sensor_range_m <= 0:
             raise ConfigError(
                 f"TrafficConfig.sensor_range_m must be a positive number, got {self.sensor_range_m!r}"
+            )
+        if self.followers not in FOLLOWER_MODES:
+            raise ConfigError(
+                f"TrafficConfig.followers must be one of {FOLLOWER_MODES}, got {self.followers!r}"
             )
 
 
@@ -141,6 +155,15 @@ class Traffic:
     """The site's road (``None``: the ADS's lane is the band ``[right_d_m, left_d_m)``)."""
     ego_lane_id: int | None = None
     """The ADS's lane in :attr:`road`."""
+    followers: str = "replay"
+    """``reactive``: vehicles react to the ADS (:mod:`mpcmerge.sim.followers`); ``replay``: none does."""
+    seat_s_m: np.ndarray | None = field(default=None, repr=False)
+    """The station of the recorded vehicle whose place the ADS takes, on the control grid ``(T,)``
+    (``NaN`` outside its record; ``None``: nobody's): where the recording's followers followed it."""
+    seat_d_m: np.ndarray | None = field(default=None, repr=False)
+    """Its lateral offset on the control grid ``(T,)`` [m] (``None`` with :attr:`seat_s_m`)."""
+    follower_params: FollowerParams | None = field(default=None, repr=False)
+    """The reacting vehicles' model (``None``: :class:`~mpcmerge.sim.followers.FollowerParams`)."""
 
     def occupancy(self, s_m: np.ndarray, d_m: np.ndarray, default_width_m: float) -> np.ndarray:
         """Whether the vehicles are in the ADS's lane at stations ``s_m`` and offsets ``d_m``.
@@ -358,6 +381,8 @@ def recorded_traffic(
     ego_length_m: float,
     config: TrafficConfig | None = None,
     seat_id: int | None = None,
+    seat_s_m: np.ndarray | None = None,
+    seat_d_m: np.ndarray | None = None,
 ) -> Traffic:
     """Every recorded vehicle that can come within sensor range of the ADS during an episode.
 
@@ -379,6 +404,10 @@ def recorded_traffic(
         The recorded vehicle whose seat the ADS takes (:mod:`mpcmerge.sim.seat`): it is removed.
         ``None``: the ADS is placed by the paper's rule and the event's target-lane follower is
         removed.
+    seat_s_m, seat_d_m
+        The seat's recorded station and offset on ``times`` (where reactive followers measure their
+        recorded gaps; :attr:`Traffic.seat_s_m`). ``None``: the removed seat's (or follower's)
+        record resampled here.
     """
     cfg = config or TrafficConfig()
     f = event.features
@@ -421,6 +450,10 @@ def recorded_traffic(
         rows_v.append(v)
         rows_d.append(d)
     points = {vid: index.merge_points[vid] for vid in kept if vid in index.merge_points}
+    if seat_s_m is None and replaced >= 0 and replaced in removed:
+        t_seat, x_seat = index.series[replaced]
+        seat_s_m = _resample(times, t_seat, x_seat[:, 0])
+        seat_d_m = _resample(times, t_seat, x_seat[:, 1])
     return Traffic(
         ids=np.array(kept),
         length_m=np.array([index.length_m[v] for v in kept]),
@@ -438,6 +471,10 @@ def recorded_traffic(
         width_m=np.array([index.width_m.get(v, math.nan) for v in kept]),
         road=index.road if index.road is not None and lane in index.road.lane_ids else None,
         ego_lane_id=lane if index.road is not None and lane in index.road.lane_ids else None,
+        followers=cfg.followers,
+        seat_s_m=None if seat_s_m is None else np.asarray(seat_s_m, dtype=float),
+        seat_d_m=None if seat_d_m is None else np.asarray(seat_d_m, dtype=float),
+        follower_params=cfg.follower_params,
     )
 
 

@@ -16,7 +16,13 @@ from mpcmerge.sim import evaluate
 from mpcmerge.sim.closed_loop import make_scenario, run_episode
 from mpcmerge.sim.cosim import CosimConfig, Encounter, _encounter_step, _StepScene
 from mpcmerge.sim.evaluate import build_tasks, run_task
-from mpcmerge.sim.traffic import TrafficIndex, context_traffic, hdv_traffic, recorded_traffic
+from mpcmerge.sim.traffic import (
+    TrafficConfig,
+    TrafficIndex,
+    context_traffic,
+    hdv_traffic,
+    recorded_traffic,
+)
 from tests.data.synthetic import LANE_W, merge_scene, vehicle
 
 EGO_LEN = 4.6
@@ -101,7 +107,11 @@ class NoScene(ConstantVelocityPredictor):
 
 def test_recorded_traffic_scenes_hold_every_other_vehicle_and_the_ads(data):
     ds, event, scenario, times, index = data
-    traffic = recorded_traffic(index, event, times, ego_s0_m=scenario.ego0.s_m, ego_length_m=EGO_LEN)
+    # the scenes are checked against the recorded states: nobody reacts
+    replay = TrafficConfig(followers="replay")
+    traffic = recorded_traffic(
+        index, event, times, ego_s0_m=scenario.ego0.s_m, ego_length_m=EGO_LEN, config=replay
+    )
     assert traffic.removed_ids == (3,)
     rec = SceneRecorder()
     ep = run_episode(scenario, RuleBasedPlanner(), rec, traffic=traffic)

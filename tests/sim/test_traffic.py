@@ -205,6 +205,7 @@ def test_plan_evaluate_in_recorded_traffic(data_dir, tmp_path, capsys):
     assert args.func(args) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["config"]["traffic"] == "recorded" and metrics["config"]["horizons_s"] == [10.0]
+    assert metrics["config"]["followers"] == "reactive"  # the default
     assert "table3" not in metrics and not (out / "table3.md").exists()  # Table 3 is two-body
     for run in metrics["runs"]:
         assert run["traffic"] == "recorded"
@@ -235,6 +236,17 @@ def test_plan_simulate_in_recorded_traffic(data_dir, tmp_path):
     assert args.func(args) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["traffic"] == "recorded"
+    replay = tmp_path / "replay"
+    args = _parser().parse_args(
+        [
+            *("plan", "simulate", "--data", str(data_dir), "--out", str(replay), "--traffic", "recorded"),
+            *("--planner", "mpc", "--predictor", "oracle", "--workers", "1", "--n-boot", "20"),
+            *("--followers", "replay"),
+        ]
+    )
+    assert args.func(args) == 0
+    (replayed,) = json.loads((replay / "metrics.json").read_text())["episodes"]
+    assert replayed["followers_reacted"] == 0
     (episode,) = metrics["episodes"]
     assert episode["traffic"] == "recorded" and episode["n_vehicles_seen"] == 3
     series = pd.read_parquet(out / "series.parquet")
