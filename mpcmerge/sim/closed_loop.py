@@ -387,7 +387,7 @@ def run_episode(
     followers = None
     if traffic.recorded and traffic.followers == "reactive":
         # the realised states: a reacting vehicle's columns are overwritten step by step
-        traffic = replace(traffic, s_m=traffic.s_m.copy(), v_mps=traffic.v_mps.copy())
+        traffic = replace(traffic, s_m=traffic.s_m.copy(), v_mps=traffic.v_mps.copy(), d_m=traffic.d_m.copy())
         followers = ReactiveFollowers(
             traffic,
             seat_s_m=traffic.seat_s_m,

@@ -22,13 +22,16 @@ its gap and approach speed to the vehicle now ahead of it (the ADS, or a followe
 before it), ``a_rec`` and ``v_rec`` its recorded acceleration and speed (away from any leader it
 drives its recorded speed profile). IDM's own free-road term is left out: the record is the desired
 speed. The vehicles behind a reacting one are checked against it in turn, so a chain of followers
-reacts. A reacting vehicle's lateral motion stays its record's (in time); it leaves the road when its
-record ends.
+reacts. A reacting vehicle keeps its lane, at the lateral offset it had when it began to react: the
+lane changes of its record were made into gaps around its recorded position, which it has left (a
+follower that replayed them tens of metres behind its record changed back into the ADS's lane in
+front of it, into a queue it was not in). It leaves the road when its record ends.
 
 **Exactness for the human row.** In the ``human`` row the ADS stands exactly where the seat's record
 does, so every vehicle's gap equals its recorded gap and nothing reacts: the row is the recording,
 bit for bit, in both modes. A reacting vehicle's forecast is its recorded-history forecast shifted
-by how far (and how much slower) it is than its record (:meth:`ReactiveFollowers.shift`).
+by how far (and how much slower) it is than its record, at its kept offset
+(:meth:`ReactiveFollowers.shift`).
 
 The follower's limits default to SUMO's default passenger car (``accel`` 2.6, ``decel`` 4.5,
 ``emergencyDecel`` 9 m/s^2), the simulator that made the default data. IDM reacts at once (no
@@ -122,9 +125,9 @@ def _leader(
 class ReactiveFollowers:
     """The reacting vehicles of one recorded-traffic episode (module docstring).
 
-    ``traffic``'s ``s_m`` and ``v_mps`` are the realised states: :meth:`step` overwrites column
-    ``k`` of a vehicle that reacts, before the ADS perceives step ``k``. Give it a traffic whose
-    arrays are its own (:func:`~mpcmerge.sim.closed_loop.run_episode` copies them).
+    ``traffic``'s ``s_m``, ``v_mps`` and ``d_m`` are the realised states: :meth:`step` overwrites
+    column ``k`` of a vehicle that reacts, before the ADS perceives step ``k``. Give it a traffic
+    whose arrays are its own (:func:`~mpcmerge.sim.closed_loop.run_episode` copies them).
     """
 
     def __init__(
@@ -144,6 +147,7 @@ class ReactiveFollowers:
         self.dt = float(dt_s)
         self.s_rec = traffic.s_m.copy()
         self.v_rec = traffic.v_mps.copy()
+        self.d_rec = traffic.d_m.copy()
         n, steps = self.s_rec.shape
         self.a_rec = np.zeros((n, steps))
         if steps > 1:
@@ -164,18 +168,22 @@ class ReactiveFollowers:
         self.widths = widths
         self.reacting = np.zeros(n, dtype=bool)
         self.first_step = np.full(n, -1)
+        self.d_kept = np.full(n, np.nan)
+        """The lateral offset each reacting vehicle keeps [m]."""
         self._ego_prev = (math.nan, math.nan, math.nan)
         self._recorded_lane: dict[int, np.ndarray] = {}
 
-    def _lane(self, s: np.ndarray, k: int) -> np.ndarray:
+    def _lane(self, s: np.ndarray, k: int, recorded: bool = False) -> np.ndarray:
+        d = (self.d_rec if recorded else self.traffic.d_m)[:, k]
         with np.errstate(invalid="ignore"):
-            lane = self.traffic.occupancy(s, self.traffic.d_m[:, k], self.default_width)
+            lane = self.traffic.occupancy(s, d, self.default_width)
             return np.asarray(lane, dtype=bool) & np.isfinite(s)
 
     def _lead(
-        self, i: int, k: int, s: np.ndarray, lane: np.ndarray, v: np.ndarray, ego: Ego
+        self, i: int, k: int, s: np.ndarray, lane: np.ndarray, v: np.ndarray, ego: Ego, recorded: bool = False
     ) -> tuple[float, float]:
-        return _leader(i, s, lane, self.traffic.length_m, v, ego, self.traffic.d_m[:, k], self.widths)
+        d = (self.d_rec if recorded else self.traffic.d_m)[:, k]
+        return _leader(i, s, lane, self.traffic.length_m, v, ego, d, self.widths)
 
     def _accel(self, i: int, k: int, s: np.ndarray, v: np.ndarray, lane: np.ndarray, ego: Ego) -> float:
         """A reacting vehicle's acceleration at step ``k`` in the realised scene."""
@@ -196,10 +204,10 @@ class ReactiveFollowers:
         s = self.s_rec[:, k]
         lane = self._recorded_lane.get(k)
         if lane is None:
-            lane = self._recorded_lane[k] = self._lane(s, k)
+            lane = self._recorded_lane[k] = self._lane(s, k, recorded=True)
             self._recorded_lane.pop(k - 2, None)
         seat = (float(self.seat_s[k]), self.ego_length, math.nan, float(self.seat_d[k]), self.ego_width)
-        return self._lead(i, k, s, lane, self.v_rec[:, k], seat)[0]
+        return self._lead(i, k, s, lane, self.v_rec[:, k], seat, recorded=True)[0]
 
     def step(self, k: int, ego_s_m: float, ego_v_mps: float, ego_d_m: float) -> None:
         """Move the vehicles to step ``k``, the ADS being at ``(s, v, d)`` then (once per step, in order)."""
@@ -222,6 +230,7 @@ class ReactiveFollowers:
             v_new = max(float(v_p[i]) + a * dt, 0.0)
             s_all[i, k] = float(s_p[i]) + 0.5 * (float(v_p[i]) + v_new) * dt
             v_all[i, k] = v_new
+            self.traffic.d_m[i, k] = self.d_kept[i]
 
         for r in np.flatnonzero(self.reacting).tolist():
             advance(r)
@@ -234,6 +243,7 @@ class ReactiveFollowers:
             if gap < self._recorded_gap(i, k) - GAP_TOLERANCE_M:
                 self.reacting[i] = True
                 self.first_step[i] = k
+                self.d_kept[i] = self.traffic.d_m[i, prev]
                 advance(i)
                 lane_k[i] = bool(self._lane(s_all[:, k], k)[i])
 
@@ -246,9 +256,17 @@ class ReactiveFollowers:
         if not (math.isfinite(ds) and math.isfinite(dv)):
             return prediction
         lead = ds + dv * (prediction.t_s - t_s)
+        d = float(self.d_kept[i])
         modes = None
         if prediction.modes is not None:
             modes = prediction.modes.copy()
             modes[:, :, 0] += lead[None, :]
+            modes[:, :, 1] = d
             modes[:, :, 2] += dv
-        return replace(prediction, s_m=prediction.s_m + lead, v_mps=prediction.v_mps + dv, modes=modes)
+        return replace(
+            prediction,
+            s_m=prediction.s_m + lead,
+            d_m=np.full_like(prediction.d_m, d),
+            v_mps=prediction.v_mps + dv,
+            modes=modes,
+        )

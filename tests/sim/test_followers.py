@@ -46,7 +46,7 @@ def _queue(steps: int = 80, gap: float = 3.0, v: float = 10.0) -> tuple[Traffic,
 
 
 def _drive(traffic: Traffic, ego_s: np.ndarray, ego_v: np.ndarray) -> ReactiveFollowers:
-    own = replace(traffic, s_m=traffic.s_m.copy(), v_mps=traffic.v_mps.copy())
+    own = replace(traffic, s_m=traffic.s_m.copy(), v_mps=traffic.v_mps.copy(), d_m=traffic.d_m.copy())
     f = ReactiveFollowers(
         own,
         seat_s_m=traffic.seat_s_m,
@@ -184,3 +184,16 @@ def test_the_human_row_is_the_same_with_reactive_followers(data_dir):  # noqa: F
     assert {k: v for k, v in row_r.items() if "ms" not in k} == {
         k: v for k, v in row_p.items() if "ms" not in k
     }
+
+
+def test_a_reacting_vehicle_keeps_its_lane():
+    """Its record's lane change was made into a gap around its recorded position, which it left."""
+    traffic, seat = _queue(steps=100)
+    d = traffic.d_m.copy()
+    d[0, 50:] = np.linspace(1.75, 5.25, 50)  # the record changes to the next lane from step 50
+    traffic = replace(traffic, d_m=d)
+    ego_s, ego_v = _braking_ads(seat, 10.0, 4.0, from_k=10)
+    f = _drive(traffic, ego_s, ego_v)
+    assert f.reacting[0] and f.first_step[0] < 50
+    np.testing.assert_array_equal(f.traffic.d_m[0], np.full(100, 1.75))
+    assert f.d_rec[0, -1] == pytest.approx(5.25)  # the recorded scene keeps the record
