@@ -7,7 +7,8 @@ projected onto the ADS's lane, whichever gives the stronger braking:
 ``a = a_max [1 − (v/v_0)^δ − (s*/s)^2]``, ``s* = s_0 + max(0, v T + v Δv / (2 √(a_max b)))``,
 
 with the published desired time gap ``T`` (1.5 s), minimum gap ``s_0`` (2 m) and exponent ``δ``
-(4); ``v_0`` the ADS's cruise speed, ``a_max`` its acceleration limit and ``b`` its comfortable
+(4); ``v_0`` the ADS's cruise speed (its lane's lower limit with a road),
+``a_max`` its acceleration limit and ``b`` its comfortable
 braking (:class:`~mpcmerge.planning.params.StrategyParams`). The command is limited to the
 actuator range ``[−a_d, a_max]`` only; IDM has no jerk limit. Nothing here is tuned against the MPC.
 
@@ -41,7 +42,14 @@ from mpcmerge.planning.base import (
     SurroundingVehicle,
 )
 from mpcmerge.planning.params import StrategyParams
-from mpcmerge.planning.scene import Role, assess_scene, checked_once, occupies_lane, predictions_by_id
+from mpcmerge.planning.scene import (
+    Role,
+    assess_scene,
+    checked_once,
+    cruise_speed_mps,
+    occupies_lane,
+    predictions_by_id,
+)
 from mpcmerge.planning.situation import gap_m
 
 __all__ = ["INTERACTION_MPS2", "IDMParams", "IDMPlanner", "idm_accel"]
@@ -153,11 +161,10 @@ class IDMPlanner:
             observation, p, "IDMPlanner", self._clamp_warned
         )
         v = observation.ego.v_mps
+        v0 = cruise_speed_mps(observation, p)
 
         def law(v_lead: float, gap: float) -> float:
-            return idm_accel(
-                v, v_lead, gap, v0=p.v_cruise_mps, a_max=p.a_max_mps2, b=p.a_comfort_mps2, idm=self.idm
-            )
+            return idm_accel(v, v_lead, gap, v0=v0, a_max=p.a_max_mps2, b=p.a_comfort_mps2, idm=self.idm)
 
         free = law(v, math.inf)
         a_cmd, critical = free, None

@@ -30,6 +30,7 @@ from mpcmerge.planning.scene import (
     assess_scene,
     check_observation,
     checked_once,
+    cruise_speed_mps,
     future_on,
     predictions_by_id,
 )
@@ -126,12 +127,18 @@ class MPCConfig:
     Without it an ADS that came to a stop beside a driver stopped half-way through its lane change
     stood until SUMO removed it, the driver waiting for the place the ADS occupied (docs/cosim.md).
     ``False``: the paper's AIA decision (as the rule planner)."""
-    aia_cruise_cap: bool = True
-    """In AIA the references follow the predicted merger, capped at CRUISE's (speed to v_C): the
-    follow references alone, toward a merger far ahead or standing at the end of the acceleration
-    lane, made the ADS speed up to 18 m/s (v_C 13.72) toward the vehicle it was yielding to, and
-    meet it faster when it pulled out (event 0 of seed 42, docs/planning.md). FOLLOW keeps the
-    paper's follow law. ``False``: the follow references alone."""
+    keep_to_cruise: bool = True
+    """In every state the references follow the binding vehicle, capped at CRUISE's (speed to the
+    cruise speed: v_C, or the lane's limit where the road gives a lower one,
+    :func:`~mpcmerge.planning.scene.cruise_speed_mps`). The follow references alone, toward a
+    merger far ahead or standing at the end of the acceleration lane, made the ADS speed up to
+    18 m/s (v_C 13.72) toward the vehicle it was yielding to (event 0 of seed 42); behind a
+    departing leader in recorded traffic they took it to 29 m/s on a road limited to 22.2 m/s,
+    60 m ahead of where the human drove, into a merger's cut-in it then hit at maximum braking
+    (seed 7, event 198; docs/planning.md). ``False``: the follow references alone (the paper's
+    follow law, eq. 17, has no cap; the stored golden sequences were made so)."""
+    aia_cruise_cap: bool | None = None
+    """Deprecated (the cap held in AIA only): use :attr:`keep_to_cruise`, which it sets."""
     conflict_probability: float | None = 0.2
     """AIA for a vehicle outside the lane whose forecast carries a merge probability when the
     probability that it enters while the ADS, keeping its speed, would be within ``D_S`` of it
@@ -260,6 +267,14 @@ class MPCConfig:
         return self.deadline_ms is not None and self.wall_clock_guard
 
     def __post_init__(self) -> None:
+        if self.aia_cruise_cap is not None:
+            warnings.warn(
+                "MPCConfig.aia_cruise_cap is deprecated and will be removed: the references keep to "
+                "the cruise speed in every state; use MPCConfig.keep_to_cruise",
+                DeprecationWarning,
+                stacklevel=3,
+            )
+            object.__setattr__(self, "keep_to_cruise", bool(self.aia_cruise_cap))
         if not isinstance(self.horizon_steps, int) or self.horizon_steps < 2:
             raise ConfigError(f"MPCConfig.horizon_steps must be an integer >= 2, got {self.horizon_steps!r}")
         if self.deadline_ms is not None and not (
@@ -882,27 +897,25 @@ class MPCPlanner:
                 room.append(np.zeros_like(t_k))
             margins.append(margin)
         # references: follow the vehicle whose target position is the lowest at each step (the
-        # one that binds); cruise towards v_C when no vehicle calls for more than cruising
+        # one that binds), never beyond cruising's; cruise when no vehicle calls for more than cruising
+        v_cruise = cruise_speed_mps(obs, p)
         if active_vehicles:
-            aia = [sv.situation.state is DrivingState.AIA for sv in active_vehicles]
             if len(rears) == 1:  # the arithmetic of the one-vehicle planner, exactly
                 y_ref = rears[0] - p.d_f0_m
                 v_ref = np.clip(speeds[0], 0.0, p.v_max_mps)
-                capped = np.full(lay.n_steps, aia[0])
             else:
                 targets = np.stack(rears) - p.d_f0_m  # (n_vehicles, N)
                 binding = np.argmin(targets, axis=0)
                 cols = np.arange(lay.n_steps)
                 y_ref = targets[binding, cols]
                 v_ref = np.clip(np.stack(speeds)[binding, cols], 0.0, p.v_max_mps)
-                capped = np.asarray(aia)[binding]
-            if cfg.aia_cruise_cap and capped.any():
-                # yielding never means speeding up: no reference beyond cruising's
-                y_c, v_c = self._cruise_references(ego.v_mps)
-                y_ref = np.where(capped, np.minimum(y_ref, y_c), y_ref)
-                v_ref = np.where(capped, np.minimum(v_ref, v_c), v_ref)
+            if cfg.keep_to_cruise:
+                # following never means speeding beyond the cruise speed: no reference beyond cruising's
+                y_c, v_c = self._cruise_references(ego.v_mps, v_cruise)
+                y_ref = np.minimum(y_ref, y_c)
+                v_ref = np.minimum(v_ref, v_c)
         else:
-            y_ref, v_ref = self._cruise_references(ego.v_mps)
+            y_ref, v_ref = self._cruise_references(ego.v_mps, v_cruise)
         q = cost_vector(lay, cfg.weights, v_ref, y_ref)
         lower = np.full(lay.n_con, -BIG)
         upper = np.full(lay.n_con, BIG)
@@ -1011,14 +1024,13 @@ class MPCPlanner:
             no_safe_plan=no_safe_plan,
         )
 
-    def _cruise_references(self, v0_mps: float) -> tuple[np.ndarray, np.ndarray]:
-        """CRUISE's references ``(y_ref, v_ref)`` over the horizon: from ``v0_mps`` to v_C, first order."""
+    def _cruise_references(self, v0_mps: float, v_cruise: float) -> tuple[np.ndarray, np.ndarray]:
+        """CRUISE's references ``(y_ref, v_ref)``: from ``v0_mps`` to ``v_cruise``, first order."""
         cfg = self.config
-        p = cfg.strategy
         tc = cfg.cruise_time_constant_s
         decay = np.exp(-self._t_rel / tc)
-        v_ref = p.v_cruise_mps + (v0_mps - p.v_cruise_mps) * decay
-        s_ref = p.v_cruise_mps * self._t_rel + (v0_mps - p.v_cruise_mps) * tc * (1 - decay)
+        v_ref = v_cruise + (v0_mps - v_cruise) * decay
+        s_ref = v_cruise * self._t_rel + (v0_mps - v_cruise) * tc * (1 - decay)
         return s_ref + cfg.weights.tau_s * v_ref, v_ref
 
     def _future(self, sv: SceneVehicle, t_k: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -15,7 +15,14 @@ from mpcmerge.planning.base import (
     SurroundingVehicle,
 )
 from mpcmerge.planning.params import StrategyParams
-from mpcmerge.planning.scene import Scene, assess_scene, checked_once, future_on, predictions_by_id
+from mpcmerge.planning.scene import (
+    Scene,
+    assess_scene,
+    checked_once,
+    cruise_speed_mps,
+    future_on,
+    predictions_by_id,
+)
 from mpcmerge.planning.situation import Situation
 from mpcmerge.prediction.base import Prediction
 
@@ -31,6 +38,12 @@ class RuleBasedPlanner:
         Strategy parameters (Table 4 and the choices of :class:`StrategyParams`).
     dt_s
         Control interval [s]; the jerk limits act over it.
+    keep_to_cruise
+        The reference never exceeds the cruise speed (``v_C``, or the lane's limit where the road
+        gives a lower one, :func:`~mpcmerge.planning.scene.cruise_speed_mps`), in every state. With
+        the library defaults the follow law alone followed a departing leader up to 21 m/s
+        (v_C 13.72) and then braked at 3 m/s² for a second with nothing within 150 m. ``False``:
+        the paper's laws uncapped (eq. 17 has no cap; the stored golden sequences were made so).
 
     Notes
     -----
@@ -46,7 +59,8 @@ class RuleBasedPlanner:
       integrate up to the predicted merge, ``T = min(t_p, max(t_merge − t, 1 s))``, so that the
       distance is reached when the HDV arrives rather than t_p later.
 
-    The command is ``a = k (v_ref − v)``, limited to ``[−a_d, a_max]`` in RTA and
+    With ``keep_to_cruise`` every reference is capped at the cruise speed. The command is
+    ``a = k (v_ref − v)``, limited to ``[−a_d, a_max]`` in RTA and
     ``[−a_comfort, a_max]`` otherwise, and to the jerk limits over one interval.
 
     **Scenes** (:mod:`mpcmerge.planning.scene`): the state is the scene's (the most severe over
@@ -68,9 +82,12 @@ class RuleBasedPlanner:
 
     name = "rule"
 
-    def __init__(self, params: StrategyParams | None = None, *, dt_s: float = 0.1) -> None:
+    def __init__(
+        self, params: StrategyParams | None = None, *, dt_s: float = 0.1, keep_to_cruise: bool = True
+    ) -> None:
         self.params = params or StrategyParams()
         self.dt_s = float(dt_s)
+        self.keep_to_cruise = bool(keep_to_cruise)
         self._state: DrivingState | None = None
         self._vehicle_states: dict[int, DrivingState] = {}
         self._rta_start: tuple[float, float] | None = None  # (t0, v0)
@@ -102,7 +119,7 @@ class RuleBasedPlanner:
         v = obs.ego.v_mps
         hdv = obs.hdv if vehicle is None else vehicle
         if sit.state is DrivingState.CRUISE or hdv is None:
-            return p.v_cruise_mps
+            return cruise_speed_mps(obs, p) if self.keep_to_cruise else p.v_cruise_mps
         if sit.state is DrivingState.FOLLOW:
             return hdv.state.v_mps + p.delta_per_s * (sit.gap_m - p.d_f(v))
         if sit.state is DrivingState.RTA:
@@ -123,12 +140,15 @@ class RuleBasedPlanner:
     def scene_reference_speed(self, obs: Observation, scene: Scene) -> float:
         """The most restrictive reference of a scene [m/s].
 
-        The lowest over the vehicles whose own state is not CRUISE (``v_C`` when there is none).
+        The lowest over the vehicles whose own state is not CRUISE (the cruise speed when there
+        is none), at most the cruise speed with ``keep_to_cruise``.
         """
         active = scene.active
+        cruise = cruise_speed_mps(obs, self.params) if self.keep_to_cruise else self.params.v_cruise_mps
         if not active:
-            return self.params.v_cruise_mps
-        return min(self.reference_speed(obs, sv.prediction, sv.situation, sv.vehicle) for sv in active)
+            return cruise
+        v_ref = min(self.reference_speed(obs, sv.prediction, sv.situation, sv.vehicle) for sv in active)
+        return min(v_ref, cruise) if self.keep_to_cruise else v_ref
 
     def plan(self, observation: Observation, prediction: Predictions) -> PlanResult:
         """Plan one step (see the class notes).

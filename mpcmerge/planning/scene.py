@@ -79,6 +79,7 @@ __all__ = [
     "assess_scene",
     "check_observation",
     "checked_once",
+    "cruise_speed_mps",
     "future_on",
     "occupies_lane",
     "predictions_by_id",
@@ -190,6 +191,16 @@ class Scene:
     def active(self) -> tuple[SceneVehicle, ...]:
         """The relevant vehicles the plan reacts to: those whose own state is not CRUISE."""
         return tuple(sv for sv in self.relevant if sv.situation.state is not DrivingState.CRUISE)
+
+
+def cruise_speed_mps(observation: Observation, params: StrategyParams) -> float:
+    """The speed the ADS keeps to: ``v_C``, or its lane's lower speed limit with a road [m/s]."""
+    v = params.v_cruise_mps
+    if observation.road is not None and observation.ego_lane_id is not None:
+        lane_ids = observation.road.lane_ids
+        if observation.ego_lane_id in lane_ids:
+            v = min(v, observation.road.lane(observation.ego_lane_id).speed_limit_mps)
+    return v
 
 
 def occupies_lane(observation: Observation, vehicle: SurroundingVehicle) -> bool:

@@ -201,11 +201,9 @@ def _cached_style(path: str) -> StyleClassifier:
 
 
 def _seat_cruise_mps(task: EpisodeTask, human: np.ndarray | None) -> float | None:
-    """The cruise speed of an ADS in a human's seat.
+    """An ADS in a human's seat cruises at its lane's speed limit, else at the seat's starting speed.
 
-    Its lane's speed limit where the data folder has a road, else the seat's recorded speed at the
-    episode start (the paper's 13.72 m/s belongs to its two-body placement, not to a seat in
-    traffic that drives at another speed).
+    (The paper's 13.72 m/s belongs to its two-body placement, not to a seat in faster traffic.)
     """
     road = _cached_road(str(task.data_folder)) if task.data_folder is not None else None
     lane = int(task.event.features["target_lane"])

@@ -42,15 +42,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.prediction.base import Prediction
-
-if TYPE_CHECKING:
-    from mpcmerge.sim.traffic import Traffic
 
 __all__ = ["FOLLOWER_MODES", "FollowerParams", "ReactiveFollowers"]
 
@@ -84,6 +81,23 @@ class FollowerParams:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
                 raise ConfigError(f"FollowerParams.{name} must be positive and finite, got {value!r}")
+
+
+class Traffic(Protocol):
+    """What the followers read of :class:`~mpcmerge.sim.traffic.Traffic` (which imports this module)."""
+
+    @property
+    def s_m(self) -> np.ndarray: ...
+    @property
+    def v_mps(self) -> np.ndarray: ...
+    @property
+    def d_m(self) -> np.ndarray: ...
+    @property
+    def length_m(self) -> np.ndarray: ...
+    @property
+    def width_m(self) -> np.ndarray | None: ...
+
+    def occupancy(self, s_m: np.ndarray, d_m: np.ndarray, default_width_m: float) -> np.ndarray: ...
 
 
 Ego = tuple[float, float, float, float, float]

@@ -63,8 +63,10 @@ def test_a_cold_step_goes_to_the_bounded_solver_and_the_next_is_warm_osqp():
 
 def test_an_osqp_solve_stopped_at_its_budget_is_replaced_by_the_bounded_solvers():
     planner = MPCPlanner(MPCConfig(osqp_budget_iter=1))  # every OSQP solve stops at its budget
-    planner.plan(leader_obs(30.0, 14.0, 12.0), None)
-    res = planner.plan(leader_obs(30.0 - 0.2, 14.0, 12.0, t=0.1, s_ego=1.4), None)
+    # (below the cruise speed: from 14 m/s, capped at v_C 13.72, one warm-started OSQP iteration
+    # happens to end "solved inaccurate", which is kept)
+    planner.plan(leader_obs(30.0, 12.0, 10.0), None)
+    res = planner.plan(leader_obs(30.0 - 0.2, 12.0, 10.0, t=0.1, s_ego=1.2), None)
     assert res.solver == "piqp" and res.status is PlanStatus.OK
 
 

@@ -84,7 +84,8 @@ def test_ttc_constraint_holds_when_active(headway_row):
     # closing on a slower HDV while still accelerating: the QP (no TTC constraint) plans a TTC
     # below T* = 5 s; the reference keeps TTC >= T* on every active step without slack
     t_star = 5.0
-    mpc_cfg = MPCConfig(ttc_time_s=t_star, horizon_steps=60)
+    # (the follow references alone: above v_C the cruise cap would slow the QP's plan by itself)
+    mpc_cfg = MPCConfig(ttc_time_s=t_star, horizon_steps=60, keep_to_cruise=False)
     obs = obs_with_hdv(gap=40.0, v_ego=14.0, v_hdv=8.0, a_ego=1.0)
     ref = NMPCReference(NMPCConfig(mpc=mpc_cfg, headway_row=headway_row))
     data = ref.qp_data(obs, None)
@@ -103,7 +104,7 @@ def test_ttc_constraint_holds_when_active(headway_row):
     ttc_plan = gap[closing > 1e-3] / closing[closing > 1e-3]
     assert len(ttc_plan) > 0 and ttc_plan.min() >= t_star - 1e-3  # eq. 24 itself
     # the QP alone violates it, so the constraint is what changed the plan
-    qp = MPCPlanner(MPCConfig(ttc_time_s=t_star, horizon_steps=60, **TIGHT))
+    qp = MPCPlanner(MPCConfig(ttc_time_s=t_star, horizon_steps=60, keep_to_cruise=False, **TIGHT))
     z_qp, _, _ = qp._solve(qp.qp_data(obs, None))
     assert z_qp is not None and ref.ttc_residual(z_qp, ttc).min() < -1.0
     assert sol.cost > float(0.5 * z_qp @ (ref._p_full @ z_qp) + data.q @ z_qp)  # a smaller feasible set

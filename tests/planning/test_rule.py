@@ -33,7 +33,7 @@ def test_states_switch_exactly_at_dc_and_ds(gap, state):
 
 
 def test_follow_reference_is_eq17_and_zero_at_df():
-    planner = RuleBasedPlanner()
+    planner = RuleBasedPlanner(keep_to_cruise=False)  # the paper's law
     at_df = planner.plan(obs_with_hdv(gap=P.d_f(V), v_ego=V, v_hdv=V), None)
     assert at_df.v_ref_mps == pytest.approx(V)  # on D_f the reference is the lead's speed
     assert at_df.accel_mps2 == pytest.approx(0.0)
@@ -42,7 +42,7 @@ def test_follow_reference_is_eq17_and_zero_at_df():
 
 
 def test_rta_reference_decreases_at_ad_from_entry_speed():
-    planner = RuleBasedPlanner()
+    planner = RuleBasedPlanner(keep_to_cruise=False)  # the paper's law
     first = planner.plan(obs_with_hdv(gap=2.0, v_ego=V, v_hdv=10.0, t=10.0), None)
     later = planner.plan(obs_with_hdv(gap=2.0, v_ego=V - 1, v_hdv=10.0, t=10.5), None)
     assert first.state is later.state is DrivingState.RTA

@@ -30,6 +30,8 @@ from tests.planning.golden.make_qp_digest import digest, qp_vectors, step_inputs
 from tests.planning.golden.make_qp_digest import sequences as qp_sequences
 
 UNCLOCKED = MPCConfig(wall_clock_guard=False)
+UNCAPPED = MPCConfig(wall_clock_guard=False, keep_to_cruise=False)
+"""The follow references alone: the scene tests below run the ADS above v_C (13.72 m/s)."""
 """The default MPC deciding by its iteration budgets alone: these tests are about decisions, and a
 loaded machine must not make a step fall back (test_deadline.py tests the clock)."""
 
@@ -81,9 +83,10 @@ def test_one_vehicle_scenes_give_the_stored_qp_data():
 
     ``tests/planning/golden/make_qp_digest.py``; a direct computation, so it holds on any CPU.
     Those planners had no ``yield_gap_m`` (it changes the steps with a slow merger: below) and no
-    ``aia_cruise_cap`` (it changes AIA steps whose follow references lie beyond cruising's)."""
+    cruise cap (``keep_to_cruise``: it changes the steps whose follow references lie beyond
+    cruising's)."""
     z = np.load(QP_DIGEST)
-    planner = MPCPlanner(MPCConfig(yield_gap_m=0.0, aia_cruise_cap=False))
+    planner = MPCPlanner(MPCConfig(yield_gap_m=0.0, keep_to_cruise=False))
     n_steps = 0
     for k, seq in enumerate(qp_sequences()):
         proj, norm = digest(qp_vectors(planner, seq))
@@ -97,8 +100,8 @@ def test_one_vehicle_scenes_give_the_stored_qp_data():
 def test_the_yield_gap_changes_only_the_steps_with_a_slow_merger():
     """The default MPCPlanner (yield_gap_m = 4 m) on the stored steps: where it keeps no extra
     room its QP data are those without the yield gap; 32 of the 1200 steps keep some."""
-    default = MPCPlanner(MPCConfig(aia_cruise_cap=False))
-    plain = MPCPlanner(MPCConfig(yield_gap_m=0.0, aia_cruise_cap=False))
+    default = MPCPlanner(MPCConfig(keep_to_cruise=False))
+    plain = MPCPlanner(MPCConfig(yield_gap_m=0.0, keep_to_cruise=False))
     n_room = 0
     for seq in qp_sequences():
         for i in range(len(seq["t"])):
@@ -143,7 +146,7 @@ def test_one_vehicle_scenes_give_the_stored_decisions():
     assert kinds == {"oracle", "cv", "none"}
     settings = {
         "shift_warm_start": False,
-        "aia_cruise_cap": False,
+        "keep_to_cruise": False,
         "bounded_solver": None,
         "deadline_ms": None,
         "emergency_shortcut": False,
@@ -174,7 +177,7 @@ def test_a_braking_leader_is_taken_to_brake_until_it_stops():
     """MPCConfig.braking_leaders: the headway bound follows the leader's braking path, not CV."""
     braking = SurroundingVehicle(1, VehicleState(30.0, 12.0, -2.0), d_m=1.75, length_m=L, in_ego_lane=True)
     steady = car(1, 30.0, 12.0)
-    planner = MPCPlanner(UNCLOCKED)
+    planner = MPCPlanner(UNCAPPED)
     t = planner._t_rel
     t_stop = np.minimum(t, 6.0)
     s_brake = 30.0 + 12.0 * t_stop - t_stop**2
@@ -240,7 +243,7 @@ def test_a_margin_never_puts_the_bound_behind_where_the_vehicle_is_or_was_bound_
 def test_two_leaders_the_lower_bound_binds_at_each_step():
     # B is nearer and faster, A farther and slower: B binds for t < 2.5 s, A after
     a, b = car(1, 30.0, 10.0), car(2, 20.0, 14.0)
-    planner = MPCPlanner(UNCLOCKED)
+    planner = MPCPlanner(UNCAPPED)
     obs = scene_obs(a, b)
     data = planner.qp_data(obs, None)
     lay = planner.layout
@@ -359,7 +362,7 @@ def test_scene_state_is_the_most_severe():
 
 def test_rule_planner_takes_the_most_restrictive_reference():
     a, b = car(1, 40.0, 12.0), car(2, 30.0, 13.0)  # both FOLLOW at v = 14
-    rule = RuleBasedPlanner()
+    rule = RuleBasedPlanner(keep_to_cruise=False)
     res = rule.plan(scene_obs(a, b), None)
     gap_a, gap_b = 40.0 - L, 30.0 - L
     ref = min(12.0 + P.delta_per_s * (gap_a - P.d_f(14.0)), 13.0 + P.delta_per_s * (gap_b - P.d_f(14.0)))
@@ -648,7 +651,7 @@ def test_the_conflict_probability_weighs_where_the_ads_is_when_the_vehicle_may_e
 
 
 def test_yielding_never_speeds_the_ads_up():
-    """MPCConfig.aia_cruise_cap: in AIA for a driver standing at the end of the acceleration lane
+    """MPCConfig.keep_to_cruise: in AIA for a driver standing at the end of the acceleration lane
     100 m ahead, the follow references alone pull the ADS (14 m/s) toward it faster than v_C; capped
     at cruising's, the plan never exceeds its own speed and slows down."""
     standing = car(7, 100.0, 0.0, d=-1.75, in_lane=False)
@@ -656,7 +659,7 @@ def test_yielding_never_speeds_the_ads_up():
     fc = replace(fc, p_merge=np.minimum(0.1 * fc.t_s, 1.0))
     obs = scene_obs(standing, v_ego=14.0)
     capped = MPCPlanner(UNCLOCKED).plan(obs, {7: fc})
-    free = MPCPlanner(MPCConfig(aia_cruise_cap=False)).plan(obs, {7: fc})
+    free = MPCPlanner(MPCConfig(keep_to_cruise=False)).plan(obs, {7: fc})
     assert capped.state is DrivingState.AIA and free.state is DrivingState.AIA
     assert np.max(free.planned_v_mps) > P.v_cruise_mps + 1.0
     assert np.max(capped.planned_v_mps) <= 14.0 + 0.05 and capped.accel_mps2 <= free.accel_mps2

@@ -88,9 +88,10 @@ class _Recorder:
 
 def replay(seq: dict[str, np.ndarray], mpc_config=None) -> dict[str, np.ndarray]:
     """Feed one stored sequence to a fresh MPC (of ``mpc_config``, default ``MPCConfig()``) and a
-    fresh rule planner; their commands and states."""
+    fresh rule planner (the paper's laws, uncapped, as the planners of the stored sequences); their
+    commands and states."""
     mpc = MPCPlanner() if mpc_config is None else MPCPlanner(mpc_config)
-    rule = RuleBasedPlanner()
+    rule = RuleBasedPlanner(keep_to_cruise=False)
     out: dict[str, list] = {k: [] for k in ("mpc_a", "mpc_state", "mpc_status", "rule_a", "rule_state")}
     for i in range(len(seq["t"])):
         obs, pred = step_inputs(seq, i)
