@@ -34,6 +34,7 @@ def make_planner(
     rear_guard: bool = True,
     wall_clock_guard: bool = False,
     v_cruise_mps: float | None = None,
+    paper_rule: bool = False,
 ) -> Planner:
     """A fresh planner with ``StrategyParams(prediction_horizon_s=horizon_s)``.
 
@@ -57,6 +58,9 @@ def make_planner(
         (the step times are measured all the same).
     v_cruise_mps
         The cruise speed ``v_C`` (``None``: :class:`StrategyParams`' default, the paper's 13.72 m/s).
+    paper_rule
+        The rule planner as the paper publishes it: its laws uncapped (``keep_to_cruise=False``;
+        eq. 17 follows a departing leader beyond v_C). The two-body replay's Table 3 runs it so.
 
     Raises
     ------
@@ -67,7 +71,7 @@ def make_planner(
     if v_cruise_mps is not None:
         params = dataclasses.replace(params, v_cruise_mps=float(v_cruise_mps))
     if name == "rule":
-        return RuleBasedPlanner(params, dt_s=dt_s)
+        return RuleBasedPlanner(params, dt_s=dt_s, keep_to_cruise=not paper_rule)
     if name == "mpc":
         return MPCPlanner(
             MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard, wall_clock_guard=wall_clock_guard)

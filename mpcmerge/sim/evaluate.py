@@ -5,10 +5,8 @@ predictor (from the registries of :mod:`mpcmerge.planning.registry` and
 :mod:`mpcmerge.prediction.registry`). :func:`run_grid` runs them (sequentially or on a process
 pool) and returns one tidy row of metrics per episode; :func:`~mpcmerge.sim.summary.summarise`
 aggregates the rows into the ``runs`` list and the paper's Table 3. Infinite values (an ADS that
-never closes on a vehicle has ``min TTC = inf``) are kept as ``inf`` in the rows.
-
-The summary's names (``summarise``, ``bootstrap_ci``, ``table3_markdown``, ``PAPER_TABLE3``,
-``TABLE3_HORIZONS_S``) are also importable from here.
+never closes on a vehicle has ``min TTC = inf``) are kept as ``inf`` in the rows. The summary's
+names (``summarise``, ``bootstrap_ci``, ``table3_markdown``, ...) are also importable from here.
 """
 
 from __future__ import annotations
@@ -71,8 +69,7 @@ __all__ = [
 ]
 
 EVAL_PLANNERS = (*PLANNERS, HUMAN)
-"""The planner rows of a grid: the planners, and ``human`` (the seat's recorded drive, recorded
-traffic only; :mod:`mpcmerge.sim.seat`)."""
+"""The planner rows of a grid: the planners, and ``human`` (the seat's drive, :mod:`mpcmerge.sim.seat`)."""
 
 METRIC_KEYS = (
     "collision",
@@ -139,24 +136,21 @@ class EpisodeTask:
     the model runs again for the HDV after this long, or at once when it leaves its forecast or
     its style estimate moves); ``None``: a new forecast every control step."""
     traffic: str = "hdv"
-    """``"hdv"``: the two-body replay (the paper's protocol); ``"recorded"``: every recorded vehicle
-    within sensor range replays its record (:mod:`mpcmerge.sim.traffic`)."""
+    """``"hdv"``: the two-body replay (the paper's protocol); ``"recorded"`` (:mod:`mpcmerge.sim.traffic`)."""
     data_folder: str | None = None
     """The data folder whose tracks recorded traffic replays (loaded once per process). In the
     two-body replay, an interaction-aware predictor's scene comes from its tracks too (the recorded
     vehicles around the HDV, :func:`~mpcmerge.sim.traffic.context_traffic`); without it (``None``)
     that scene holds the ADS alone."""
     traffic_config: TrafficConfig | None = None
-    """Sensor range of recorded traffic (``None``: the defaults)."""
+    """Sensor range and followers of recorded traffic (``None``: the defaults)."""
     rear_guard: bool = True
-    """The MPC's :attr:`~mpcmerge.planning.mpc.MPCConfig.rear_guard` (comfort braking for a close
-    follower when it keeps clear of the vehicles ahead)."""
+    """The MPC's :attr:`~mpcmerge.planning.mpc.MPCConfig.rear_guard`."""
     lane_left_d_m: float = math.inf
     """The two-body replay's left boundary of the ADS's lane, the event's target lane
     (:func:`build_tasks`; ``inf``: everything left of the merge boundary)."""
     seat: Seat | None = None
-    """Recorded traffic: the vehicle whose seat the ADS takes (:mod:`mpcmerge.sim.seat`; ``None``:
-    the paper's placement)."""
+    """Recorded traffic: the seat the ADS takes (:mod:`mpcmerge.sim.seat`; ``None``: the paper's rule)."""
 
     def __post_init__(self) -> None:
         dt = self.prediction_interval_s
@@ -226,8 +220,13 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     planner = (
         RecordedDriver(human, task.seat.d_at(times))
         if task.planner == HUMAN and human is not None and task.seat is not None
-        else make_planner(
-            task.planner, task.horizon_s, cfg.dt_s, rear_guard=task.rear_guard, v_cruise_mps=v_cruise
+        else make_planner(  # the paper's protocol (Table 3): the paper's rule planner as published
+            task.planner,
+            task.horizon_s,
+            cfg.dt_s,
+            rear_guard=task.rear_guard,
+            v_cruise_mps=v_cruise,
+            paper_rule=task.traffic == "hdv",
         )
     )
     if task.traffic == "recorded":

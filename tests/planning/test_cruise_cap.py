@@ -68,3 +68,11 @@ def test_the_old_aia_keyword_still_works_with_a_deprecation_warning():
         cfg = MPCConfig(aia_cruise_cap=False)
     assert cfg.keep_to_cruise is False
     assert MPCConfig().keep_to_cruise is True
+
+
+def test_the_paper_protocol_runs_the_rule_planner_as_published():
+    from mpcmerge.planning.registry import make_planner
+
+    assert make_planner("rule").keep_to_cruise is True
+    assert make_planner("rule", paper_rule=True).keep_to_cruise is False
+    assert make_planner("mpc", paper_rule=True).config.keep_to_cruise is True  # the MPC is ours
