@@ -22,10 +22,13 @@ its gap and approach speed to the vehicle now ahead of it (the ADS, or a followe
 before it), ``a_rec`` and ``v_rec`` its recorded acceleration and speed (away from any leader it
 drives its recorded speed profile). IDM's own free-road term is left out: the record is the desired
 speed. The vehicles behind a reacting one are checked against it in turn, so a chain of followers
-reacts. A reacting vehicle keeps its lane, at the lateral offset it had when it began to react: the
-lane changes of its record were made into gaps around its recorded position, which it has left (a
-follower that replayed them tens of metres behind its record changed back into the ADS's lane in
-front of it, into a queue it was not in). It leaves the road when its record ends.
+reacts. A reacting vehicle follows its recorded lateral motion while its body is in the ADS's lane;
+once its record has taken it out of that lane it keeps the offset it had then and never enters
+again: the lane changes of its record were made into gaps around its recorded position, which it
+has left (replaying them, a follower tens of metres behind its record changed back into the
+ADS's lane in front of it, into a queue it was not in; frozen half-way through its lane change,
+one straddled the lane line and passed the braking ADS beside it, a phantom leader for the
+vehicles ahead). It leaves the road when its record ends.
 
 **Exactness for the human row.** In the ``human`` row the ADS stands exactly where the seat's record
 does, so every vehicle's gap equals its recorded gap and nothing reacts: the row is the recording,
@@ -183,7 +186,7 @@ class ReactiveFollowers:
         self.reacting = np.zeros(n, dtype=bool)
         self.first_step = np.full(n, -1)
         self.d_kept = np.full(n, np.nan)
-        """The lateral offset each reacting vehicle keeps [m]."""
+        """The lateral offset a reacting vehicle keeps once out of the ADS's lane (``NaN``: in it) [m]."""
         self._ego_prev = (math.nan, math.nan, math.nan)
         self._recorded_lane: dict[int, np.ndarray] = {}
 
@@ -244,7 +247,10 @@ class ReactiveFollowers:
             v_new = max(float(v_p[i]) + a * dt, 0.0)
             s_all[i, k] = float(s_p[i]) + 0.5 * (float(v_p[i]) + v_new) * dt
             v_all[i, k] = v_new
-            self.traffic.d_m[i, k] = self.d_kept[i]
+            if math.isfinite(self.d_kept[i]):
+                self.traffic.d_m[i, k] = self.d_kept[i]
+            elif not self._lane(s_all[:, k], k)[i]:
+                self.d_kept[i] = self.traffic.d_m[i, k]  # its record took it out of the lane: it stays out
 
         for r in np.flatnonzero(self.reacting).tolist():
             advance(r)
@@ -257,7 +263,6 @@ class ReactiveFollowers:
             if gap < self._recorded_gap(i, k) - GAP_TOLERANCE_M:
                 self.reacting[i] = True
                 self.first_step[i] = k
-                self.d_kept[i] = self.traffic.d_m[i, prev]
                 advance(i)
                 lane_k[i] = bool(self._lane(s_all[:, k], k)[i])
 
@@ -271,16 +276,18 @@ class ReactiveFollowers:
             return prediction
         lead = ds + dv * (prediction.t_s - t_s)
         d = float(self.d_kept[i])
+        out = math.isfinite(d)
         modes = None
         if prediction.modes is not None:
             modes = prediction.modes.copy()
             modes[:, :, 0] += lead[None, :]
-            modes[:, :, 1] = d
             modes[:, :, 2] += dv
+            if out:
+                modes[:, :, 1] = d
         return replace(
             prediction,
             s_m=prediction.s_m + lead,
-            d_m=np.full_like(prediction.d_m, d),
+            d_m=np.full_like(prediction.d_m, d) if out else prediction.d_m,
             v_mps=prediction.v_mps + dv,
             modes=modes,
         )

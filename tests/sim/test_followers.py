@@ -186,14 +186,21 @@ def test_the_human_row_is_the_same_with_reactive_followers(data_dir):  # noqa: F
     }
 
 
-def test_a_reacting_vehicle_keeps_its_lane():
-    """Its record's lane change was made into a gap around its recorded position, which it left."""
+def test_a_reacting_vehicle_leaves_the_lane_as_recorded_and_never_enters_it_again():
+    """Its record's lane changes were made into gaps around its recorded position, which it left:
+    once out of the ADS's lane it keeps its offset (no re-entry in front of the ADS)."""
     traffic, seat = _queue(steps=100)
     d = traffic.d_m.copy()
-    d[0, 50:] = np.linspace(1.75, 5.25, 50)  # the record changes to the next lane from step 50
+    d[0, 30:60] = np.linspace(1.75, 5.25, 30)  # the record changes to the next lane ...
+    d[0, 60:80] = 5.25
+    d[0, 80:] = np.linspace(5.25, 1.75, 20)  # ... and back
     traffic = replace(traffic, d_m=d)
     ego_s, ego_v = _braking_ads(seat, 10.0, 4.0, from_k=10)
     f = _drive(traffic, ego_s, ego_v)
-    assert f.reacting[0] and f.first_step[0] < 50
-    np.testing.assert_array_equal(f.traffic.d_m[0], np.full(100, 1.75))
-    assert f.d_rec[0, -1] == pytest.approx(5.25)  # the recorded scene keeps the record
+    assert f.reacting[0] and f.first_step[0] < 30
+    out = f.traffic.d_m[0]
+    np.testing.assert_array_equal(out[:30], d[0, :30])  # in the lane: its recorded offsets
+    k_out = int(np.argmax(out >= 3.5))  # (no road: in the lane is the centre in [0, 3.5))
+    assert 30 < k_out < 60 and np.all(out[k_out:] == out[k_out])  # out of the lane, it stays out
+    np.testing.assert_array_equal(out[:k_out], d[0, :k_out])
+    assert f.d_rec[0, -1] == pytest.approx(1.75)  # the recorded scene keeps the record
