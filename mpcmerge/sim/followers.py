@@ -249,13 +249,12 @@ class ReactiveFollowers:
             v_all[i, k] = v_new
             if math.isfinite(self.d_kept[i]):
                 self.traffic.d_m[i, k] = self.d_kept[i]
-            elif not self._lane(s_all[:, k], k)[i]:
-                self.d_kept[i] = self.traffic.d_m[i, k]  # its record took it out of the lane: it stays out
 
         for r in np.flatnonzero(self.reacting).tolist():
             advance(r)
         # the others keep their record unless it comes closer than the recorded gap: front to back
         lane_k = self._lane(s_all[:, k], k)
+        self._keep_out(lane_k, k)
         ego_k = (float(ego_s_m), self.ego_length, float(ego_v_mps), float(ego_d_m), self.ego_width)
         candidates = np.flatnonzero(lane_k & ~self.reacting)
         for i in candidates[np.argsort(-s_all[candidates, k], kind="stable")].tolist():
@@ -265,6 +264,12 @@ class ReactiveFollowers:
                 self.first_step[i] = k
                 advance(i)
                 lane_k[i] = bool(self._lane(s_all[:, k], k)[i])
+                self._keep_out(lane_k, k)
+
+    def _keep_out(self, lane: np.ndarray, k: int) -> None:
+        """A reacting vehicle that its record has taken out of the ADS's lane stays out (its offset now)."""
+        newly = self.reacting & ~np.isfinite(self.d_kept) & ~lane & np.isfinite(self.traffic.s_m[:, k])
+        self.d_kept[newly] = self.traffic.d_m[newly, k]
 
     def shift(self, i: int, k: int, prediction: Prediction, t_s: float) -> Prediction:
         """A reacting vehicle's forecast from its recorded history, moved to where it is at step ``k``."""
