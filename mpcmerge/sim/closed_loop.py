@@ -414,9 +414,7 @@ def run_episode(
     hdv_id = int(traffic.ids[0])
     hdv_s, hdv_v, hdv_d = traffic.s_m[0], traffic.v_mps[0], traffic.d_m[0]
     lengths = traffic.length_m
-    widths = np.full(len(lengths), DEFAULT_WIDTH_M)
-    if traffic.width_m is not None:
-        widths = np.where(np.isfinite(traffic.width_m), traffic.width_m, DEFAULT_WIDTH_M)
+    widths = traffic.widths(DEFAULT_WIDTH_M)
     half_ego = 0.5 * cfg.ego_length_m
     left = traffic.left_d_m
     road = traffic.road if traffic.ego_lane_id is not None else None

@@ -97,8 +97,8 @@ class Traffic(Protocol):
     def d_m(self) -> np.ndarray: ...
     @property
     def length_m(self) -> np.ndarray: ...
-    @property
-    def width_m(self) -> np.ndarray | None: ...
+
+    def widths(self, default_width_m: float) -> np.ndarray: ...
 
     def occupancy(self, s_m: np.ndarray, d_m: np.ndarray, default_width_m: float) -> np.ndarray: ...
 
@@ -179,10 +179,7 @@ class ReactiveFollowers:
         self.ego_length = float(ego_length_m)
         self.ego_width = float(ego_width_m)
         self.default_width = float(default_width_m)
-        widths = np.full(n, float(default_width_m))
-        if traffic.width_m is not None:
-            widths = np.where(np.isfinite(traffic.width_m), traffic.width_m, widths)
-        self.widths = widths
+        self.widths = traffic.widths(default_width_m)
         self.reacting = np.zeros(n, dtype=bool)
         self.first_step = np.full(n, -1)
         self.d_kept = np.full(n, np.nan)

@@ -165,6 +165,12 @@ class Traffic:
     follower_params: FollowerParams | None = field(default=None, repr=False)
     """The reacting vehicles' model (``None``: :class:`~mpcmerge.sim.followers.FollowerParams`)."""
 
+    def widths(self, default_width_m: float) -> np.ndarray:
+        """The vehicles' widths ``(n,)``, ``default_width_m`` where unknown [m]."""
+        if self.width_m is None:
+            return np.full(len(self.length_m), float(default_width_m))
+        return np.where(np.isfinite(self.width_m), self.width_m, float(default_width_m))
+
     def occupancy(self, s_m: np.ndarray, d_m: np.ndarray, default_width_m: float) -> np.ndarray:
         """Whether the vehicles are in the ADS's lane at stations ``s_m`` and offsets ``d_m``.
 
@@ -174,9 +180,7 @@ class Traffic:
         """
         if self.road is None or self.ego_lane_id is None:
             return self.in_lane(d_m)
-        widths = np.full(len(self.length_m), default_width_m)
-        if self.width_m is not None:
-            widths = np.where(np.isfinite(self.width_m), self.width_m, default_width_m)
+        widths = self.widths(default_width_m)
         shape = (-1,) + (1,) * (np.ndim(s_m) - 1)
         reach = self.road.overlap_array(
             self.ego_lane_id, s_m, d_m, self.length_m.reshape(shape), widths.reshape(shape)
