@@ -58,7 +58,7 @@ from mpcmerge.planning.situation import (
     Situation,
     assess_entry,
     assess_vehicle,
-    entry_index,
+    entry_window,
     gap_m,
     lane_mask,
     probable_entry,
@@ -414,9 +414,10 @@ def _entry_steps(
     params: StrategyParams,
     *,
     p_star: float | None,
-) -> list[int]:
-    """For each vehicle outside the lane, the first forecast step within t_p in the lane (-1: none).
+) -> list[tuple[int, int]]:
+    """For each vehicle outside the lane, the steps within t_p at which it may enter ((-1, -1): none).
 
+    :func:`~mpcmerge.planning.situation.entry_window`. Without a road, the forecast's
     :func:`~mpcmerge.planning.situation.merge_index` for all of them at once: forecasts with as
     many steps within t_p are stacked, so a scene costs a few array operations, not a few per
     vehicle.
@@ -424,7 +425,7 @@ def _entry_steps(
     right, left = observation.lane_boundary_d_m, observation.lane_left_boundary_d_m
     if len(outside) == 1 or observation.road is not None:  # the road's lane: vehicle by vehicle
         return [
-            entry_index(observation, vehicle, pred, params.prediction_horizon_s, p_star)
+            entry_window(observation, vehicle, pred, params.prediction_horizon_s, p_star)
             for _, vehicle, pred in outside
         ]
     limit = observation.t_s + params.prediction_horizon_s + 1e-9
@@ -432,7 +433,7 @@ def _entry_steps(
     for _, _, pred in outside:
         t = pred.t_s
         counts.append(len(t) if t[-1] <= limit else int(np.searchsorted(t, limit, side="right")))
-    out = [-1] * len(outside)
+    out = [(-1, -1)] * len(outside)
     groups: dict[int, list[int]] = {}
     for i, n in enumerate(counts):
         if n > 0:
@@ -445,7 +446,8 @@ def _entry_steps(
         first = inside.argmax(axis=1)
         hit = inside[np.arange(len(members)), first]
         for i, f, h in zip(members, first.tolist(), hit.tolist(), strict=True):
-            out[i] = probable_entry(outside[i][2], n, f if h else -1, p_star)
+            index = probable_entry(outside[i][2], n, f if h else -1, p_star)
+            out[i] = (index, index)
     return out
 
 
@@ -516,7 +518,7 @@ def assess_scene(
     entries = _entry_steps(
         observation, outside, params, p_star=None if mass else params.merge_probability_threshold
     )
-    for (pos, vehicle, pred), index in zip(outside, entries, strict=True):
+    for (pos, vehicle, pred), (index, last) in zip(outside, entries, strict=True):
         if index < 0 and not (mass and pred.p_merge is not None):
             continue
         vid = vehicle.vehicle_id
@@ -530,6 +532,7 @@ def assess_scene(
             yield_gap_m=yield_gap_m,
             go_first=go_first,
             conflict_probability=conflict_probability,
+            last=last,
         )
         if sit.t_merge_s == float("inf"):
             continue  # neither its mean nor its merge probability enters within t_p

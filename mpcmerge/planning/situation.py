@@ -10,9 +10,10 @@ import numpy as np
 from mpcmerge.planning.base import DrivingState, Observation, SurroundingVehicle
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.prediction.base import Prediction
-from mpcmerge.road import ENCROACHMENT_M
+from mpcmerge.road import ENCROACHMENT_M, Lane
 
 __all__ = [
+    "ADJACENT_M",
     "Situation",
     "assess",
     "assess_entry",
@@ -20,12 +21,20 @@ __all__ = [
     "can_yield",
     "conflict_entry",
     "entry_index",
+    "entry_window",
     "gap_m",
     "lane_mask",
     "merge_index",
+    "merging_lane",
     "predicted_merge_time",
     "probable_entry",
 ]
+
+
+ADJACENT_M = 0.5
+"""Two lanes whose strips are at most this far apart at a station lie beside each other there [m]
+(:func:`entry_window`: where a vehicle can change from one to the other; lanes of a map abut
+exactly, 0.5 m allows for their digitisation)."""
 
 
 @dataclass(frozen=True)
@@ -122,13 +131,75 @@ def entry_index(
     horizon_s: float,
     p_threshold: float | None = None,
 ) -> int:
-    """:func:`merge_index` in the observation's lane (:func:`lane_mask`: the road's, or the band)."""
+    """The first step of :func:`entry_window` (-1: the vehicle does not enter within ``horizon_s``)."""
+    return entry_window(obs, vehicle, prediction, horizon_s, p_threshold)[0]
+
+
+def entry_window(
+    obs: Observation,
+    vehicle: SurroundingVehicle,
+    prediction: Prediction,
+    horizon_s: float,
+    p_threshold: float | None = None,
+) -> tuple[int, int]:
+    """The forecast steps ``(first, last)`` within ``horizon_s`` at which the vehicle may enter the lane.
+
+    Without a road, or for a vehicle whose lane does not end into the ADS's: the forecast's own
+    entry, :func:`merge_index` in the observation's lane (:func:`lane_mask`: the road's, or the
+    band), as ``(i, i)`` (``(-1, -1)``: none). A vehicle in a lane that ends and merges into the
+    ADS's lane (:func:`merging_lane`) must enter by the step its front reaches the lane's end
+    (the horizon's last step if that lies beyond it), and can from the first step at which its
+    lane lies beside the ADS's (their strips within :data:`ADJACENT_M` at its forecast station:
+    not on a converging ramp still apart from the main road). A forecast that enters by its
+    latest step is kept, ``(i, i)``. One that does not contradicts the road, and its timing says
+    nothing: the vehicle may enter at any step from the first it can to its latest (a
+    constant-velocity forecast of a vehicle driving straight along an acceleration lane). So does
+    a forecast that carries ``extra["latest_entry_t_s"]``: it enters where the road makes it, not
+    when the vehicle will (``lane_cv``,
+    :class:`~mpcmerge.prediction.models.lane.LaneConstantVelocityPredictor`).
+    """
     n = steps_within(prediction, obs.t_s, horizon_s)
     if n == 0:
-        return -1
+        return -1, -1
     inside = lane_mask(obs, vehicle, prediction.s_m[:n], prediction.d_m[:n])
     i = int(inside.argmax())
-    return probable_entry(prediction, n, i if inside[i] else -1, p_threshold)
+    index = probable_entry(prediction, n, i if inside[i] else -1, p_threshold)
+    lane = merging_lane(obs, vehicle)
+    if lane is None:
+        return index, index
+    s = prediction.s_m[:n]
+    reached = s + 0.5 * vehicle.length_m >= lane.end_s
+    latest = int(reached.argmax()) if reached.any() else n - 1
+    if 0 <= index < latest and "latest_entry_t_s" not in prediction.extra:
+        return index, index
+    assert obs.road is not None  # merging_lane found one
+    assert obs.ego_lane_id is not None
+    ego_lane = obs.road.lane(obs.ego_lane_id)
+    apart = np.maximum(lane.right(s) - ego_lane.left(s), ego_lane.right(s) - lane.left(s))
+    beside = apart[: latest + 1] <= ADJACENT_M
+    if not beside.any():
+        return index, index
+    return int(beside.argmax()), n - 1
+
+
+def merging_lane(obs: Observation, vehicle: SurroundingVehicle) -> Lane | None:
+    """The lane of a vehicle outside the ADS's lane, if that lane ends and merges into the ADS's.
+
+    The vehicle's lane is its ``lane_id``, else the road's lane at its centre
+    (:meth:`~mpcmerge.road.Road.lane_at`). ``None`` without a road, for a vehicle on no lane or in
+    the ADS's own lane, and for a lane that does not end into the ADS's
+    (:attr:`~mpcmerge.road.Lane.merges_into`).
+    """
+    road = obs.road
+    if road is None or obs.ego_lane_id is None:
+        return None
+    lane_id = vehicle.lane_id
+    if lane_id is None or lane_id not in road.lane_ids:
+        lane_id = road.lane_at(vehicle.state.s_m, vehicle.d_m)
+    if lane_id is None or lane_id == obs.ego_lane_id:
+        return None
+    lane = road.lane(lane_id)
+    return lane if lane.merges_into == obs.ego_lane_id else None
 
 
 def probable_entry(prediction: Prediction, n: int, index: int, p_threshold: float | None) -> int:
@@ -202,8 +273,9 @@ def assess_vehicle(
         return Situation(state, gap, True, obs.t_s, gap)
     if prediction is None:
         return Situation(DrivingState.CRUISE, gap, False, inf, inf)
-    i = entry_index(obs, hdv, prediction, params.prediction_horizon_s, params.merge_probability_threshold)
-    return assess_entry(obs, hdv, prediction, i, params, previous)
+    p_star = params.merge_probability_threshold
+    i, last = entry_window(obs, hdv, prediction, params.prediction_horizon_s, p_star)
+    return assess_entry(obs, hdv, prediction, i, params, previous, last=last)
 
 
 def assess_entry(
@@ -217,11 +289,15 @@ def assess_entry(
     yield_gap_m: float = 0.0,
     go_first: bool = False,
     conflict_probability: float | None = None,
+    last: int | None = None,
 ) -> Situation:
     """The decision for a vehicle outside the lane whose forecast enters it at step ``index``.
 
     ``index`` is :func:`merge_index` of the forecast (-1: it does not enter within t_p: CRUISE);
-    the rest as :func:`assess_vehicle`. With ``yield_gap_m`` (the MPC's
+    the rest as :func:`assess_vehicle`. With ``last`` (:func:`entry_window`) the vehicle may
+    enter at any step from ``index`` to ``last``: the merge is a conflict at the first of them at
+    which the gap would be one (the ADS keeping its speed), and is predicted at ``last`` if none
+    is. With ``yield_gap_m`` (the MPC's
     :attr:`~mpcmerge.planning.mpc.MPCConfig.yield_gap_m`) a merge is a conflict also when the
     predicted gap is below ``yield_gap_m − ∂ v̂`` (``v̂`` the forecast speed at the merge): a slow
     merger needs more room than ``D_S`` in front of the ADS; 0 (the rule planner): ``D_S`` alone.
@@ -255,7 +331,27 @@ def assess_entry(
         return gap_m(float(prediction.s_m[i]), s_ego_m, hdv.length_m, obs.ego_length_m)
 
     candidates: list[int] = []
-    if index >= 0:
+    if index >= 0 and last is not None and last > index:
+        # an entry at any step of the window: the first step of it with a conflicting gap; a
+        # vehicle that has not entered by its lane's end waits there; one alongside the ADS
+        # (its rear not ahead of the ADS's front) does not enter into its side
+        steps = np.arange(index, last + 1)
+        s_hat = prediction.s_m[steps]
+        lane = merging_lane(obs, hdv)
+        if lane is not None:
+            s_hat = np.minimum(s_hat, lane.end_s - 0.5 * hdv.length_m)
+        s_ego_m = obs.ego.s_m + v * (prediction.t_s[steps] - obs.t_s)
+        gaps = gap_m(s_hat, s_ego_m, hdv.length_m, obs.ego_length_m)
+        thr = np.full(len(steps), base)
+        if yield_gap_m > 0:
+            thr = np.maximum(thr, yield_gap_m - params.ds_coef_s * prediction.v_mps[steps])
+        hit = (gaps > 0.0) & (gaps < thr)
+        j = int(hit.argmax())
+        if hit[j]:
+            candidates.append(int(steps[j]))
+        else:
+            index = last
+    elif index >= 0:
         threshold = base
         if yield_gap_m > 0:
             threshold = max(threshold, yield_gap_m - params.ds_coef_s * float(prediction.v_mps[index]))

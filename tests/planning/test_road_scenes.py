@@ -18,9 +18,10 @@ W = 3.5
 L = 4.6
 
 
-def converging_road(ramp_end_s=900.0):
+def converging_road(ramp_end_s=900.0, merges_into=1):
     """Lanes 1 (ADS, d 0..3.5) and 2; ramp lane 0, its centre 9 m right of d = 0, converging over
-    s = 0..150 m, then parallel beside lane 1 until it ends into lane 1 at ``ramp_end_s``."""
+    s = 0..150 m, then parallel beside lane 1 until it ends into lane 1 at ``ramp_end_s``
+    (``merges_into=None``: a lane that goes on, no merge)."""
     main = [
         Lane(k, LaneRole.MAINLINE, [-500.0, 3000.0], [(k - 1) * W] * 2, [k * W] * 2, 33.0) for k in (1, 2)
     ]
@@ -31,7 +32,7 @@ def converging_road(ramp_end_s=900.0):
         right_d=[-9.0 + W / 2 - W] * 2 + [-W, -W],
         left_d=[-9.0 + W / 2] * 2 + [0.0, 0.0],
         speed_limit_mps=33.0,
-        merges_into=1,
+        merges_into=merges_into,
     )
     return Road((ramp, *main), source="test")
 
@@ -87,24 +88,38 @@ def _closed_loop(planner, predictor, road, seconds=6.0, dt=0.1):
     return np.array(commands), states
 
 
+def _make(name, params):
+    if name == "rule":
+        return RuleBasedPlanner(params)
+    return MPCPlanner(MPCConfig(strategy=params, wall_clock_guard=False))
+
+
 @pytest.mark.parametrize("name", ["rule", "mpc"])
-def test_a_vehicle_on_a_converging_ramp_causes_no_braking_with_lane_cv(name):
-    """The phantom case: a ramp vehicle 9 m to the right on a lane that converges, moving laterally
-    at exactly the convergence rate, the ADS at 29 m/s. lane_cv predicts no entry before the
-    lane's end (beyond the horizon), and the planners command nothing below -1 m/s^2; plain CV
-    extrapolates the drift into the ADS's lane: avoidance in advance for a vehicle that never comes."""
+def test_a_vehicle_on_a_converging_lane_causes_no_braking_with_lane_cv(name):
+    """The phantom case: a vehicle 9 m to the right on a lane that converges and goes on beside
+    the ADS's (it does not end into it), moving laterally at exactly the convergence rate, the
+    ADS at 29 m/s. lane_cv predicts no entry, and the planners cruise; plain CV extrapolates the
+    drift into the ADS's lane: avoidance in advance for a vehicle that never comes."""
+    road = converging_road(merges_into=None)
+    params = StrategyParams(v_cruise_mps=29.0)
+    lane_cmds, lane_states = _closed_loop(_make(name, params), LaneConstantVelocityPredictor(road), road)
+    assert np.min(lane_cmds) >= -1.0 and set(lane_states) == {DrivingState.CRUISE}
+    cv_cmds, cv_states = _closed_loop(_make(name, params), ConstantVelocityPredictor(), road)
+    assert DrivingState.AIA in cv_states and np.min(cv_cmds) < np.min(lane_cmds)  # the phantom
+
+
+@pytest.mark.parametrize("name", ["rule", "mpc"])
+def test_a_vehicle_on_a_converging_ramp_that_ends_causes_no_hard_braking(name):
+    """The same vehicle on a ramp that ends into the ADS's lane 900 m on: once its lane lies
+    beside the ADS's (from s = 140 m, 4 s on) it may enter at any step, 15 m ahead at the ADS's
+    speed, inside D_S (21 m at 29 m/s): both forecasts give avoidance in advance, and the
+    planners make room at comfort levels (no command below -1 m/s^2), never RTA."""
     road = converging_road()
     params = StrategyParams(v_cruise_mps=29.0)
-
-    def make():
-        if name == "rule":
-            return RuleBasedPlanner(params)
-        return MPCPlanner(MPCConfig(strategy=params, wall_clock_guard=False))
-
-    lane_cmds, lane_states = _closed_loop(make(), LaneConstantVelocityPredictor(road), road)
-    assert np.min(lane_cmds) >= -1.0 and set(lane_states) == {DrivingState.CRUISE}
-    cv_cmds, cv_states = _closed_loop(make(), ConstantVelocityPredictor(), road)
-    assert DrivingState.AIA in cv_states and np.min(cv_cmds) < np.min(lane_cmds)  # the phantom
+    for predictor in (LaneConstantVelocityPredictor(road), ConstantVelocityPredictor()):
+        cmds, states = _closed_loop(_make(name, params), predictor, road)
+        assert np.min(cmds) >= -1.0 and DrivingState.RTA not in states
+        assert DrivingState.AIA in states
 
 
 def test_with_a_road_a_body_in_the_lane_is_a_leader_from_either_side():
