@@ -254,7 +254,16 @@ class ContingencyMPCPlanner(MPCPlanner):
         return True
 
     def _slack_needed(self, z_b: np.ndarray) -> float:
-        return float(np.max(z_b[self.layout.slacks]))
+        """How far a branch's plan falls short of the headway row as the braking law judges it.
+
+        :attr:`MPCConfig.braking` ``"as_needed"``: the slack beyond the row's ``∂ v`` term (how
+        far inside the standstill distance); ``"maximum"``: the slack itself.
+        """
+        lay = self.layout
+        slack = z_b[lay.slacks]
+        if self.config.braking == "as_needed":
+            slack = slack - self.config.strategy.ds_coef_s * z_b[lay.v(self._k)]
+        return float(np.max(slack))
 
     def _plan_branched(
         self, obs: Observation, preds: Predictions, nominal: QPData, branches: list[Branch], t0: float

@@ -37,6 +37,7 @@ from mpcmerge.planning.scene import (
 from mpcmerge.planning.situation import Situation
 
 __all__ = [
+    "BRAKING_LAWS",
     "Clock",
     "MPCConfig",
     "MPCPlanner",
@@ -56,6 +57,10 @@ DEFAULT_CLOCK: Clock | None = None
 """The deadline clock of a planner made without ``clock=`` (``None``: the wall clock,
 ``time.perf_counter``). A test suite may set it to a clock of its own, so that no result depends
 on how busy the machine is."""
+
+
+BRAKING_LAWS = ("as_needed", "maximum")
+"""The values of :attr:`MPCConfig.braking`."""
 
 
 def _clock(clock: Clock | None) -> tuple[Clock, bool]:
@@ -152,6 +157,19 @@ class MPCConfig:
     was close (docs/planning.md). 0.2 rather than 0.1: both gave no two-body collision on seed 42,
     and 0.1 jammed the co-simulation (yielding to drivers who did not go). ``None``: the p* rule,
     as the rule planner."""
+    braking: str = "as_needed"
+    """How hard RTA and an escalation brake (:data:`BRAKING_LAWS`). ``"as_needed"``: the least
+    deceleration, in steps of 0.5 m/s² from the comfort limit up to ``a_d``, whose jerk-limited
+    braking path (the QP's own model) keeps the ADS behind every bound of the headway row taken
+    without its ``∂ v`` term, that is at least the standstill distance behind each forecast; a
+    plan inside D_S but clear of that brakes at the comfort limits and uses the soft row's slack.
+    Escalation (:attr:`escalate_slack_m`) and "no safe plan" are judged on that distance too.
+    ``"maximum"``: the paper's RTA, ``a_d`` whenever the state is RTA or comfort braking cannot
+    keep the whole headway row (D_S) (:meth:`paper`). Why: braking at ``a_d`` to restore D_S after
+    a cut-in 7 m ahead closing at 2 m/s, or behind a seat placed inside D_S, reached 6 m/s² in 22
+    of 227 recorded-traffic episodes (MPC + CV, seed 42) where the human it replaced braked at
+    most 4.8 m/s² (p95); as needed, 15 (the oracle's 49 → 4), no contact at fault
+    (docs/planning.md)."""
     escalate_slack_m: float = 0.5
     """When the plan at comfort braking (CRUISE, FOLLOW, AIA) violates the headway row by more than
     this anywhere on the horizon (its slack), or that solve fails, the step is solved again with
@@ -261,6 +279,19 @@ class MPCConfig:
     traded against slack the path cannot remove anyway; with the shortcut every MPC episode
     without a forecast reached 6 m/s² (mean maximum deceleration 4.67 before)."""
 
+    @classmethod
+    def paper(cls, **overrides: Any) -> MPCConfig:
+        """The preset of the paper's protocol (the two-body replay's Table 3 and Scenarios 1–4).
+
+        The paper's laws where ours differ: RTA and escalations brake at ``a_d``
+        (``braking="maximum"``) and the follow references are not capped at the cruise speed
+        (``keep_to_cruise=False``, the paper's eq. 17). Every other field is the default;
+        ``overrides`` set any field.
+        """
+        fields: dict[str, Any] = {"braking": "maximum", "keep_to_cruise": False}
+        fields.update(overrides)
+        return cls(**fields)
+
     @property
     def clocked(self) -> bool:
         """Whether the step watches the clock (a deadline and :attr:`wall_clock_guard`)."""
@@ -275,6 +306,8 @@ class MPCConfig:
                 stacklevel=3,
             )
             object.__setattr__(self, "keep_to_cruise", bool(self.aia_cruise_cap))
+        if self.braking not in BRAKING_LAWS:
+            raise ConfigError(f"MPCConfig.braking must be one of {BRAKING_LAWS}, got {self.braking!r}")
         if not isinstance(self.horizon_steps, int) or self.horizon_steps < 2:
             raise ConfigError(f"MPCConfig.horizon_steps must be an integer >= 2, got {self.horizon_steps!r}")
         if self.deadline_ms is not None and not (
@@ -931,6 +964,9 @@ class MPCPlanner:
         upper[st + 1 : st + 3 * lay.n_steps : 3] = p.v_max_mps
         lower[lay.rows_eps] = 0.0
         forced = emergency
+        need = p.a_d_mps2  # the deceleration RTA and an escalation allow
+        as_needed = cfg.braking == "as_needed"
+        term = 0.0 if as_needed else p.ds_coef_s  # the ∂ v term a safe plan must keep
         rear_limited = False
         headway_room = None
         if active_vehicles:
@@ -952,10 +988,18 @@ class MPCPlanner:
                 speed_a = speeds[0] if one else np.stack(speeds)
                 ttc_bound = np.where(active_a, rear_a + cfg.ttc_time_s * speed_a - margin_a, BIG)
                 upper[lay.rows_ttc] = ttc_bound if one else ttc_bound.min(axis=0)
-            # escalation before the solve: if even braking at the comfort limits from now on
-            # cannot keep the headway rows, plan with the maximum-braking bounds at once
+            # braking harder than comfort only as far as needed: the least deceleration whose
+            # braking path keeps the ADS behind every bound of the headway row without its ∂ v
+            # term (the standstill distance behind the forecast); inside D_S but clear of that,
+            # comfort braking and the soft row's slack
+            # (MPCConfig.braking "maximum": the maximum-braking bounds as soon as comfort braking
+            # cannot keep the whole row, ∂ v included)
             comfort_path = None
-            if not emergency and sit.state is not DrivingState.RTA and np.isfinite(cfg.escalate_slack_m):
+            if not emergency and np.isfinite(cfg.escalate_slack_m) and as_needed:
+                steps_on = np.asarray(active, dtype=bool)
+                need = self._needed_braking(ego.v_mps, ego.a_mps2, upper[lay.rows_headway], steps_on, j_hi)
+                emergency = need > p.a_comfort_mps2 and sit.state is not DrivingState.RTA
+            elif not emergency and sit.state is not DrivingState.RTA and np.isfinite(cfg.escalate_slack_m):
                 comfort_path = self._braking_path(
                     ego.v_mps, ego.a_mps2, -p.a_comfort_mps2, -p.jerk_max_mps3, j_hi
                 )
@@ -980,7 +1024,7 @@ class MPCPlanner:
                 if np.all(comfort_path[0] <= contact - cfg.headway_buffer_m):
                     rear_limited, emergency = True, False
         rta = (sit.state is DrivingState.RTA and not rear_limited) or emergency
-        a_lo = -(p.a_d_mps2 if rta else p.a_comfort_mps2)
+        a_lo = -(p.a_d_mps2 if forced else need if rta else p.a_comfort_mps2)
         j_lo = -(p.jerk_emergency_mps3 if rta else p.jerk_max_mps3)
         # reachability guard: bounds the jerk limits cannot reach from a_0 in k steps are relaxed
         lower[st + 2 : st + 3 * lay.n_steps : 3] = np.minimum(a_lo, ego.a_mps2 + j_hi * self._t_rel - 1e-3)
@@ -998,7 +1042,7 @@ class MPCPlanner:
         no_safe_plan = False
         if active_vehicles:
             braking_path = self._braking_path(ego.v_mps, ego.a_mps2, a_lo, j_lo, j_hi)
-            excess = braking_path[0] + p.ds_coef_s * braking_path[1] - upper[lay.rows_headway]
+            excess = braking_path[0] + term * braking_path[1] - upper[lay.rows_headway]
             no_safe_plan = bool(np.any(active & (excess > cfg.escalate_slack_m)))
         braking_accel = self._first_braking_accel(ego.a_mps2, a_lo, j_lo, j_hi)
         bad = lower > upper
@@ -1091,6 +1135,26 @@ class MPCPlanner:
         v = np.minimum.accumulate(v) if a0 <= 0.0 else v  # once stopped, it stays
         s = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
         return s[1:], v[1:]
+
+    def _needed_braking(
+        self, v0: float, a0: float, bound: np.ndarray, active: np.ndarray, j_hi: float
+    ) -> float:
+        """The least deceleration of :data:`BRAKING_LEVELS` whose braking path keeps ``s_k ≤ bound_k``.
+
+        ``bound`` is the headway row's bound (the forecast rear less the standstill distance and
+        margins), checked at the ``active`` steps within :attr:`MPCConfig.escalate_slack_m`. The
+        comfort level brakes at the comfort jerk, the others at the emergency jerk (the QP's own
+        jerk-limited model, :meth:`_braking_path`). ``a_d`` when none keeps it.
+        """
+        p = self.config.strategy
+        slack = self.config.escalate_slack_m
+        levels = np.unique(np.clip(np.arange(p.a_comfort_mps2, p.a_d_mps2 + 1e-9, 0.5), 0.0, p.a_d_mps2))
+        for i, level in enumerate(levels):
+            jerk = p.jerk_max_mps3 if i == 0 else p.jerk_emergency_mps3
+            s_b, _ = self._braking_path(v0, a0, -float(level), -jerk, j_hi)
+            if not np.any(active & (s_b - bound > slack)):
+                return float(level)
+        return float(p.a_d_mps2)
 
     def _min_speed_path(self, v0: float, a0: float, j_hi: float) -> np.ndarray:
         """Lowest speeds reachable on steps 1..N when the acceleration rises at ``j_hi`` until 0."""
@@ -1301,7 +1365,14 @@ class MPCPlanner:
         solve_s = self.clock() - t_solve
         escalated = data.emergency_braking
         lay = self.layout
-        needs_slack = not feasible or z is None or float(np.max(z[lay.slacks])) > cfg.escalate_slack_m
+        # the plan keeps too little of the row (MPCConfig.braking): as needed, its slack exceeds
+        # the row's ∂ v term (it comes within the standstill distance); maximum, any slack
+        term = cfg.strategy.ds_coef_s if cfg.braking == "as_needed" else 0.0
+        needs_slack = (
+            not feasible
+            or z is None
+            or bool(np.any(z[lay.slacks] - term * z[lay.v(self._k)] > cfg.escalate_slack_m))
+        )
         if (
             not data.max_braking
             and np.isfinite(cfg.escalate_slack_m)

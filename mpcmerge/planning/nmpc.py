@@ -493,6 +493,19 @@ class NMPCReference:
             return bool(np.all(residual[ttc.active] >= -(0.05 + smooth_gap)))
         return True
 
+    def _short_of_row(self, sol: NMPCSolution) -> float:
+        """How far the plan falls short of the headway row as :attr:`MPCConfig.braking` judges it.
+
+        ``"as_needed"``: the slack beyond the row's ``∂ v`` term; ``"maximum"``: the slack (NaN
+        without a solution).
+        """
+        mpc = self.config.mpc
+        if sol.z is None or mpc.braking != "as_needed":
+            return sol.max_slack_m
+        lay = self.layout
+        short = sol.z[lay.eps(self._k)] - mpc.strategy.ds_coef_s * sol.z[lay.v(self._k)]
+        return float(np.max(short))
+
     def plan(self, observation: Observation, prediction: Predictions) -> PlanResult:
         """Plan one step as :meth:`MPCPlanner.plan` does, with IPOPT on the reference problem.
 
@@ -508,7 +521,7 @@ class NMPCReference:
         sol = self.solve(data, ttc, warm=self._last)
         solve_s, iters = sol.solve_time_s, sol.iterations
         escalated = data.emergency_braking  # escalated before the solve (comfort braking cannot hold)
-        needs_slack = sol.max_slack_m > mpc.escalate_slack_m and not data.rear_limited
+        needs_slack = self._short_of_row(sol) > mpc.escalate_slack_m and not data.rear_limited
         if not data.max_braking and np.isfinite(mpc.escalate_slack_m) and (sol.z is None or needs_slack):
             hard = self.qp_data(observation, prediction, emergency=True)
             ttc_hard = self.ttc_data(observation, prediction, hard)

@@ -34,7 +34,7 @@ def make_planner(
     rear_guard: bool = True,
     wall_clock_guard: bool = False,
     v_cruise_mps: float | None = None,
-    paper_rule: bool = False,
+    paper: bool = False,
 ) -> Planner:
     """A fresh planner with ``StrategyParams(prediction_horizon_s=horizon_s)``.
 
@@ -58,9 +58,10 @@ def make_planner(
         (the step times are measured all the same).
     v_cruise_mps
         The cruise speed ``v_C`` (``None``: :class:`StrategyParams`' default, the paper's 13.72 m/s).
-    paper_rule
-        The rule planner as the paper publishes it: its laws uncapped (``keep_to_cruise=False``;
-        eq. 17 follows a departing leader beyond v_C). The two-body replay's Table 3 runs it so.
+    paper
+        The paper's laws, for its protocol (the two-body replay's Table 3): the rule planner
+        uncapped (``keep_to_cruise=False``; eq. 17 follows a departing leader beyond v_C), the
+        MPCs on :meth:`MPCConfig.paper` (RTA at ``a_d``, uncapped references). IDM has no preset.
 
     Raises
     ------
@@ -71,17 +72,15 @@ def make_planner(
     if v_cruise_mps is not None:
         params = dataclasses.replace(params, v_cruise_mps=float(v_cruise_mps))
     if name == "rule":
-        return RuleBasedPlanner(params, dt_s=dt_s, keep_to_cruise=not paper_rule)
+        return RuleBasedPlanner(params, dt_s=dt_s, keep_to_cruise=not paper)
+    preset = MPCConfig.paper if paper else MPCConfig
+    config = preset(strategy=params, dt_s=dt_s, rear_guard=rear_guard, wall_clock_guard=wall_clock_guard)
     if name == "mpc":
-        return MPCPlanner(
-            MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard, wall_clock_guard=wall_clock_guard)
-        )
+        return MPCPlanner(config)
     if name == "cmpc":
         from mpcmerge.planning.contingency import ContingencyMPCPlanner
 
-        return ContingencyMPCPlanner(
-            MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard, wall_clock_guard=wall_clock_guard)
-        )
+        return ContingencyMPCPlanner(config)
     if name == "idm":
         from mpcmerge.planning.idm import IDMPlanner
 

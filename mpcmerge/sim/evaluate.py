@@ -220,13 +220,13 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     planner = (
         RecordedDriver(human, task.seat.d_at(times))
         if task.planner == HUMAN and human is not None and task.seat is not None
-        else make_planner(  # the paper's protocol (Table 3): the paper's rule planner as published
+        else make_planner(  # the paper's protocol (Table 3): the paper's laws (make_planner(paper=))
             task.planner,
             task.horizon_s,
             cfg.dt_s,
             rear_guard=task.rear_guard,
             v_cruise_mps=v_cruise,
-            paper_rule=task.traffic == "hdv",
+            paper=task.traffic == "hdv",
         )
     )
     if task.traffic == "recorded":

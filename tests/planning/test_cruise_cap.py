@@ -74,5 +74,7 @@ def test_the_paper_protocol_runs_the_rule_planner_as_published():
     from mpcmerge.planning.registry import make_planner
 
     assert make_planner("rule").keep_to_cruise is True
-    assert make_planner("rule", paper_rule=True).keep_to_cruise is False
-    assert make_planner("mpc", paper_rule=True).config.keep_to_cruise is True  # the MPC is ours
+    assert make_planner("rule", paper=True).keep_to_cruise is False
+    paper = make_planner("mpc", paper=True).config
+    assert paper.keep_to_cruise is False and paper.braking == "maximum"  # MPCConfig.paper()
+    assert make_planner("mpc").config.keep_to_cruise is True

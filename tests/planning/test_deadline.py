@@ -289,7 +289,7 @@ def test_no_safe_plan_is_recognised_before_solving():
     assert res.emergency and res.iterations <= planner.config.bounded_max_iter
     assert res.status is PlanStatus.FALLBACK and res.fallback == "maximum braking"
     # a milder one: the bounded solver's plan is the QP's optimum
-    mild = leader_obs(12.0, 18.0, 8.0)
+    mild = leader_obs(8.0, 18.0, 8.0)
     assert planner.qp_data(mild, None).no_safe_plan
     planner.reset()
     solved = planner.plan(mild, None)

@@ -130,11 +130,22 @@ def test_modes_change_only_vectors(obs, pred, state):
     assert np.all(data.lower <= data.upper)
 
 
-def test_rta_is_maximum_braking_and_aia_bound_starts_at_the_merge():
+def test_rta_brakes_as_needed_or_at_the_maximum_and_aia_bound_starts_at_the_merge():
     planner = MPCPlanner(UNCLOCKED)
     lay = planner.layout
+    a_lo = lay.rows_state.start + 2
+    # 2 m behind a vehicle at its speed: RTA, and comfort braking keeps the standstill distance
     rta = planner.qp_data(obs_with_hdv(gap=2.0), None)
-    assert rta.lower[lay.rows_state.start + 2] == pytest.approx(-6.0)
+    assert rta.situation.state is DrivingState.RTA and rta.max_braking
+    assert rta.lower[a_lo] == pytest.approx(-3.0)
+    # 6 m behind one 5 m/s slower: comfort braking (its jerk 2.5 m/s³) would come within the
+    # standstill distance; 3.5 m/s² at the emergency jerk keeps clear
+    closing = planner.qp_data(obs_with_hdv(gap=6.0, v_hdv=9.0), None)
+    assert closing.situation.state is DrivingState.RTA
+    assert closing.lower[a_lo] == pytest.approx(-3.5)
+    # the paper's RTA brakes at a_d
+    paper = MPCPlanner(MPCConfig.paper(wall_clock_guard=False)).qp_data(obs_with_hdv(gap=2.0), None)
+    assert paper.lower[a_lo] == pytest.approx(-6.0)
     follow = planner.qp_data(obs_with_hdv(gap=30.0), None)
     assert follow.lower[lay.rows_state.start + 2] == pytest.approx(-3.0)
     pred = straight_prediction(0.0, 9.6, 14.0, -1.0, 0.5)  # crosses d = 0 at t = 2 s

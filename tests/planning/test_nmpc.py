@@ -46,10 +46,11 @@ CASES = {
         straight_prediction(0.0, 12.6, 14.0, -1.0, 0.5),
         DrivingState.AIA,
     ),
-    # comfort braking needs 2.3 m of slack: both escalate to the maximum-braking bounds
+    # a merger 3 m ahead, 3 m/s slower: comfort braking would come within the standstill
+    # distance of it, so both escalate (MPCConfig.braking "as_needed")
     "aia_escalated": (
-        obs_with_hdv(gap=3.0, in_lane=False, v_hdv=14.0),
-        straight_prediction(0.0, 7.6, 14.0, -1.0, 0.5),
+        obs_with_hdv(gap=3.0, in_lane=False, v_hdv=11.0),
+        straight_prediction(0.0, 7.6, 11.0, -1.0, 0.5),
         DrivingState.AIA,
     ),
 }

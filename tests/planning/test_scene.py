@@ -82,11 +82,12 @@ def test_one_vehicle_scenes_give_the_stored_qp_data():
     """Every step of the 10 sequences: the QP (q, l, u) equals that of the planners of c63de1f.
 
     ``tests/planning/golden/make_qp_digest.py``; a direct computation, so it holds on any CPU.
-    Those planners had no ``yield_gap_m`` (it changes the steps with a slow merger: below) and no
+    Those planners had no ``yield_gap_m`` (it changes the steps with a slow merger: below), no
     cruise cap (``keep_to_cruise``: it changes the steps whose follow references lie beyond
-    cruising's)."""
+    cruising's) and braked at ``a_d`` in RTA (``braking="maximum"``): the paper's preset,
+    :meth:`MPCConfig.paper`."""
     z = np.load(QP_DIGEST)
-    planner = MPCPlanner(MPCConfig(yield_gap_m=0.0, keep_to_cruise=False))
+    planner = MPCPlanner(MPCConfig.paper(yield_gap_m=0.0))
     n_steps = 0
     for k, seq in enumerate(qp_sequences()):
         proj, norm = digest(qp_vectors(planner, seq))
@@ -100,8 +101,8 @@ def test_one_vehicle_scenes_give_the_stored_qp_data():
 def test_the_yield_gap_changes_only_the_steps_with_a_slow_merger():
     """The default MPCPlanner (yield_gap_m = 4 m) on the stored steps: where it keeps no extra
     room its QP data are those without the yield gap; 32 of the 1200 steps keep some."""
-    default = MPCPlanner(MPCConfig(keep_to_cruise=False))
-    plain = MPCPlanner(MPCConfig(yield_gap_m=0.0, keep_to_cruise=False))
+    default = MPCPlanner(MPCConfig.paper())
+    plain = MPCPlanner(MPCConfig.paper(yield_gap_m=0.0))
     n_room = 0
     for seq in qp_sequences():
         for i in range(len(seq["t"])):
@@ -147,6 +148,7 @@ def test_one_vehicle_scenes_give_the_stored_decisions():
     settings = {
         "shift_warm_start": False,
         "keep_to_cruise": False,
+        "braking": "maximum",
         "bounded_solver": None,
         "deadline_ms": None,
         "emergency_shortcut": False,
@@ -564,7 +566,10 @@ def test_a_slow_merger_gets_the_yield_gap_and_a_fast_one_the_plain_bound():
     # the plan stops with the yield gap left in front of the ADS; the rule planner's logic does not yield
     res = planner.plan(obs, fc)
     assert res.status is PlanStatus.OK and res.state is DrivingState.AIA
-    assert res.planned_s_m[-1] <= 10.0 - HALF - cfg.yield_gap_m + 0.05
+    # (braking as needed keeps the bound within escalate_slack_m; the paper's law to 0.05 m)
+    assert res.planned_s_m[-1] <= 10.0 - HALF - cfg.yield_gap_m + cfg.escalate_slack_m
+    paper = MPCPlanner(MPCConfig.paper(wall_clock_guard=False)).plan(obs, fc)
+    assert paper.planned_s_m[-1] <= 10.0 - HALF - cfg.yield_gap_m + 0.05
     assert RuleBasedPlanner().plan(obs, fc).state is DrivingState.CRUISE
     # a vehicle merging at speed, and a stopped leader in the lane, keep the plain bound
     fast = car(2, 12.0, 12.0, d=-1.6, in_lane=False)
