@@ -1139,12 +1139,13 @@ class MPCPlanner:
     def _needed_braking(
         self, v0: float, a0: float, bound: np.ndarray, active: np.ndarray, j_hi: float
     ) -> float:
-        """The least deceleration of :data:`BRAKING_LEVELS` whose braking path keeps ``s_k ≤ bound_k``.
+        """The least deceleration whose braking path keeps ``s_k ≤ bound_k`` (:attr:`MPCConfig.braking`).
 
-        ``bound`` is the headway row's bound (the forecast rear less the standstill distance and
-        margins), checked at the ``active`` steps within :attr:`MPCConfig.escalate_slack_m`. The
-        comfort level brakes at the comfort jerk, the others at the emergency jerk (the QP's own
-        jerk-limited model, :meth:`_braking_path`). ``a_d`` when none keeps it.
+        The levels run from the comfort limit to ``a_d`` in steps of 0.5 m/s². ``bound`` is the
+        headway row's bound (the forecast rear less the standstill distance and margins), checked
+        at the ``active`` steps within :attr:`MPCConfig.escalate_slack_m`. The comfort level brakes
+        at the comfort jerk, the others at the emergency jerk (the QP's own jerk-limited model,
+        :meth:`_braking_path`). ``a_d`` when none keeps it.
         """
         p = self.config.strategy
         slack = self.config.escalate_slack_m
