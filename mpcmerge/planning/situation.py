@@ -153,10 +153,10 @@ def entry_window(
     not on a converging ramp still apart from the main road). A forecast that enters by its
     latest step is kept, ``(i, i)``. One that does not contradicts the road, and its timing says
     nothing: the vehicle may enter at any step from the first it can to its latest (a
-    constant-velocity forecast of a vehicle driving straight along an acceleration lane). So does
-    a forecast that carries ``extra["latest_entry_t_s"]``: it enters where the road makes it, not
-    when the vehicle will (``lane_cv``,
-    :class:`~mpcmerge.prediction.models.lane.LaneConstantVelocityPredictor`).
+    constant-velocity forecast of a vehicle driving straight along an acceleration lane, or
+    ``lane_cv``'s of one whose lane ends beyond the horizon). The road-following forecast
+    ``lane_cv`` enters by the lane's end and keeps its entry: read as "any time", it made the MPC
+    crawl at 2 m/s behind the ramp's vehicles in the co-simulation on the taper network.
     """
     n = steps_within(prediction, obs.t_s, horizon_s)
     if n == 0:
@@ -170,7 +170,7 @@ def entry_window(
     s = prediction.s_m[:n]
     reached = s + 0.5 * vehicle.length_m >= lane.end_s
     latest = int(reached.argmax()) if reached.any() else n - 1
-    if 0 <= index < latest and "latest_entry_t_s" not in prediction.extra:
+    if 0 <= index < latest:
         return index, index
     assert obs.road is not None  # merging_lane found one
     assert obs.ego_lane_id is not None

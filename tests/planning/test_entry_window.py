@@ -94,9 +94,9 @@ def test_a_forecast_that_enters_by_the_lane_end_keeps_its_own_entry():
     turning = Prediction(**{**pred.__dict__, "d_m": np.linspace(-1.75, 1.75, 100)})
     i, j = entry_window(_obs(road, 480.0, 22.0, ramp), ramp, turning, 10.0)
     assert i == j and 0 < i < 99
-    # lane_cv's forecast enters where the road makes it, at its latest: the window again
+    # lane_cv's forecast, which enters by the lane's end, keeps its entry too
     placed = Prediction(**{**turning.__dict__, "extra": {"latest_entry_t_s": np.array([16.0])}})
-    assert entry_window(_obs(road, 480.0, 22.0, ramp), ramp, placed, 10.0) == (0, 99)
+    assert entry_window(_obs(road, 480.0, 22.0, ramp), ramp, placed, 10.0) == (i, j)
 
 
 def test_no_window_without_a_road_or_for_a_lane_that_does_not_end_into_the_ads_lane():
