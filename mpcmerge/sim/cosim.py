@@ -31,6 +31,7 @@ import contextlib
 import math
 import re
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,8 +43,9 @@ from mpcmerge.data.sumo.road import road_from_net
 from mpcmerge.data.sumo.runner import lane_table, sumo_command
 from mpcmerge.data.sumo.scenario import NETWORKS, ScenarioConfig, build_network, write_routes
 from mpcmerge.exceptions import ConfigError, MpcMergeError, SimulationError
-from mpcmerge.planning.base import Observation, Planner, SurroundingVehicle, VehicleState
+from mpcmerge.planning.base import Observation, Planner, PlanStatus, SurroundingVehicle, VehicleState
 from mpcmerge.planning.model import actuator_lag_model
+from mpcmerge.planning.mpc import SolverFallbackWarning
 from mpcmerge.prediction.base import Prediction, Predictor
 from mpcmerge.prediction.context import SEARCH_RANGE_M, SceneContext
 from mpcmerge.road import Road
@@ -574,6 +576,7 @@ def _encounter_step(
     state = ""
     critical = -1
     branches = 1
+    fallback = False
     reused_ms = 0.0  # forecasts another ADS computed this step: counted at their cost
     t0 = time.perf_counter()
     if planner is not None:
@@ -625,7 +628,11 @@ def _encounter_step(
                 pred, cost_ms = forecasts[(i, horizon_s)]
                 predictions[i] = pred
                 reused_ms += cost_ms if i not in todo else 0.0
-        res = planner.plan(obs, predictions)
+        with warnings.catch_warnings():
+            # a failed QP solve is counted (the encounter's fallbacks), not raised: as in the closed loops
+            warnings.simplefilter("ignore", SolverFallbackWarning)
+            res = planner.plan(obs, predictions)
+        fallback = res.status is not PlanStatus.OK
         a_cmd = res.accel_mps2
         state = res.state.value
         critical = -1 if res.critical_vehicle_id is None else int(res.critical_vehicle_id)
@@ -645,6 +652,7 @@ def _encounter_step(
             "branches": branches,
             "length_m": ego_len,
             "critical_id": critical,
+            "fallback": fallback,
         }
     )
     st["k"] += 1

@@ -111,6 +111,7 @@ def encounter_row(enc: Encounter, cfg: CosimConfig, planner: str, predictor: str
         "merges_ahead": merges.count("ahead"),
         "n_vehicles_seen": len(ids),
         "branched_steps": sum(1 for r in enc.rows if r.get("branches", 1) > 1),
+        "fallbacks": sum(1 for r in enc.rows if r.get("fallback", False)),
         **{f"time_{st.lower()}_s": v for st, v in state_s.items()},
     }
 
@@ -151,6 +152,7 @@ def run_entry(rows: pd.DataFrame, step_ms: list[float]) -> dict[str, Any]:
         "n_encounters_with_merge": int(np.count_nonzero(n_merge > 0)),
         "collisions": int(rows["collision"].sum()),
         "collisions_at_fault": int(rows["collision_at_fault"].sum()),
+        "fallbacks": int(rows["fallbacks"].sum()) if "fallbacks" in rows else 0,
         "min_ttc_s": {"p10": _q(ttc, 0.1), "median": _q(ttc, 0.5)},
         "tet_s": {"mean": round(float(rows["tet_s"].mean()), 4)},
         "max_decel_mps2": {"p95": round(float(np.percentile(rows["max_decel_mps2"], 95)), 4)},

@@ -298,7 +298,11 @@ def test_idm_and_lane_cv_drive_on_the_taper_network_with_the_road(tmp_path):
         assert set(entry) == {"count", "per_100_encounters", "hard_braking", "episodes"}
         assert entry["per_100_encounters"] == pytest.approx(100.0 * entry["count"] / r["n_encounters"])
     rows = pd.read_parquet(tmp_path / "t" / "encounters.parquet")
-    assert {"hard_braking", "unwarranted_hard_braking"} <= set(rows.columns)
+    assert {"hard_braking", "unwarranted_hard_braking", "fallbacks"} <= set(rows.columns)
+    # a step without a plan is counted (its fallback), not raised: as in the closed loops
+    for (planner, predictor), r in runs.items():
+        mine = rows[(rows.planner == planner) & (rows.predictor == predictor)]
+        assert r["fallbacks"] == int(mine["fallbacks"].sum())
     with pytest.raises(ConfigError, match="v_cruise_mps"):
         CosimConfig(v_cruise_mps=-1.0)
     with pytest.raises(ConfigError, match="network must be one of"):
