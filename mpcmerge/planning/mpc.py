@@ -405,6 +405,10 @@ class QPData:
     allow (``None`` without a headway bound)."""
     braking_accel_mps2: float = 0.0
     """The acceleration after one step of :attr:`braking_path` [m/s²]."""
+    brake_limit_mps2: float = float("inf")
+    """The step's maximum braking [m/s²]: ``a_d``, or with braking as needed and only vehicles
+    not in the lane yet, :attr:`~mpcmerge.planning.params.StrategyParams.a_advance_mps2`; the
+    maximum-braking fallback brakes at it (``inf``: ``a_d``)."""
     no_safe_plan: bool = False
     """Even :attr:`braking_path` violates the headway row by more than
     :attr:`MPCConfig.escalate_slack_m` (:attr:`MPCConfig.emergency_shortcut`)."""
@@ -965,6 +969,7 @@ class MPCPlanner:
         lower[lay.rows_eps] = 0.0
         forced = emergency
         need = p.a_d_mps2  # the deceleration RTA and an escalation allow
+        brake_limit = p.a_d_mps2  # the most the step may brake (its maximum braking)
         as_needed = cfg.braking == "as_needed"
         term = 0.0 if as_needed else p.ds_coef_s  # the ∂ v term a safe plan must keep
         rear_limited = False
@@ -981,6 +986,30 @@ class MPCPlanner:
             bound = np.where(active_a, rear_a - standstill - room_a - margin_a, BIG)
             active = active_a if one else active_a.any(axis=0)
             upper[lay.rows_headway] = bound if one else bound.min(axis=0)
+            # a vehicle not in the lane yet (AIA) is a forecast: braking as needed brakes for it
+            # up to a_advance, for one in the lane up to a_d (StrategyParams.a_advance_mps2)
+            # (in_lane_rows: the rows a safe plan must keep; the forecasts' rows beyond a_advance
+            # are soft by design: their slack is no "no safe plan")
+            ahead = np.array([sv.situation.state is DrivingState.AIA for sv in active_vehicles])
+            in_lane_rows = upper[lay.rows_headway]
+            if as_needed and np.isfinite(cfg.escalate_slack_m):
+                a_adv = p.a_advance_limit_mps2
+                rows_of = (lambda g: bound) if one else (lambda g: bound[g].min(axis=0))
+                on_of = (lambda g: active_a) if one else (lambda g: active_a[g].any(axis=0))
+                need_lane = need_ahead = 0.0
+                if (~ahead).any():
+                    in_lane_rows = rows_of(~ahead)
+                    need_lane = self._needed_braking(
+                        ego.v_mps, ego.a_mps2, in_lane_rows, on_of(~ahead), j_hi, p.a_d_mps2, standstill
+                    )
+                else:
+                    in_lane_rows = np.full(lay.n_steps, BIG)
+                if ahead.any():
+                    need_ahead = self._needed_braking(
+                        ego.v_mps, ego.a_mps2, rows_of(ahead), on_of(ahead), j_hi, a_adv, standstill
+                    )
+                brake_limit = p.a_d_mps2 if need_lane > a_adv else a_adv
+                need = brake_limit if forced else max(need_lane, need_ahead)
             if np.any(room_a > 0):
                 headway_room = room_a if one else room_a[bound.argmin(axis=0), np.arange(lay.n_steps)]
                 headway_room = np.where(active, headway_room, 0.0)
@@ -996,8 +1025,6 @@ class MPCPlanner:
             # cannot keep the whole row, ∂ v included)
             comfort_path = None
             if not emergency and np.isfinite(cfg.escalate_slack_m) and as_needed:
-                steps_on = np.asarray(active, dtype=bool)
-                need = self._needed_braking(ego.v_mps, ego.a_mps2, upper[lay.rows_headway], steps_on, j_hi)
                 emergency = need > p.a_comfort_mps2 and sit.state is not DrivingState.RTA
             elif not emergency and sit.state is not DrivingState.RTA and np.isfinite(cfg.escalate_slack_m):
                 comfort_path = self._braking_path(
@@ -1024,7 +1051,7 @@ class MPCPlanner:
                 if np.all(comfort_path[0] <= contact - cfg.headway_buffer_m):
                     rear_limited, emergency = True, False
         rta = (sit.state is DrivingState.RTA and not rear_limited) or emergency
-        a_lo = -(p.a_d_mps2 if forced else need if rta else p.a_comfort_mps2)
+        a_lo = -(brake_limit if forced else need if rta else p.a_comfort_mps2)
         j_lo = -(p.jerk_emergency_mps3 if rta else p.jerk_max_mps3)
         # reachability guard: bounds the jerk limits cannot reach from a_0 in k steps are relaxed
         lower[st + 2 : st + 3 * lay.n_steps : 3] = np.minimum(a_lo, ego.a_mps2 + j_hi * self._t_rel - 1e-3)
@@ -1042,7 +1069,7 @@ class MPCPlanner:
         no_safe_plan = False
         if active_vehicles:
             braking_path = self._braking_path(ego.v_mps, ego.a_mps2, a_lo, j_lo, j_hi)
-            excess = braking_path[0] + term * braking_path[1] - upper[lay.rows_headway]
+            excess = braking_path[0] + term * braking_path[1] - in_lane_rows
             no_safe_plan = bool(np.any(active & (excess > cfg.escalate_slack_m)))
         braking_accel = self._first_braking_accel(ego.a_mps2, a_lo, j_lo, j_hi)
         bad = lower > upper
@@ -1064,6 +1091,7 @@ class MPCPlanner:
             y_ref=y_ref,
             v_ref=v_ref,
             braking_path=braking_path,
+            brake_limit_mps2=brake_limit,
             braking_accel_mps2=braking_accel,
             no_safe_plan=no_safe_plan,
         )
@@ -1137,25 +1165,40 @@ class MPCPlanner:
         return s[1:], v[1:]
 
     def _needed_braking(
-        self, v0: float, a0: float, bound: np.ndarray, active: np.ndarray, j_hi: float
+        self,
+        v0: float,
+        a0: float,
+        bound: np.ndarray,
+        active: np.ndarray,
+        j_hi: float,
+        limit: float,
+        standstill_m: float,
     ) -> float:
         """The least deceleration whose braking path keeps ``s_k ≤ bound_k`` (:attr:`MPCConfig.braking`).
 
-        The levels run from the comfort limit to ``a_d`` in steps of 0.5 m/s². ``bound`` is the
-        headway row's bound (the forecast rear less the standstill distance and margins), checked
-        at the ``active`` steps within :attr:`MPCConfig.escalate_slack_m`. The comfort level brakes
-        at the comfort jerk, the others at the emergency jerk (the QP's own jerk-limited model,
-        :meth:`_braking_path`). ``a_d`` when none keeps it.
+        The levels run from the comfort limit to ``limit`` (``a_d`` for a vehicle in the lane,
+        :attr:`~mpcmerge.planning.params.StrategyParams.a_advance_mps2` for one that is not) in
+        steps of 0.5 m/s². ``bound`` is the headway row's bound (the forecast rear less the
+        standstill distance and margins), checked at the ``active`` steps within
+        :attr:`MPCConfig.escalate_slack_m`. The comfort level brakes at the comfort jerk, the
+        others at the emergency jerk (the QP's own jerk-limited model, :meth:`_braking_path`).
+        ``limit`` when none keeps it.
         """
         p = self.config.strategy
         slack = self.config.escalate_slack_m
-        levels = np.unique(np.clip(np.arange(p.a_comfort_mps2, p.a_d_mps2 + 1e-9, 0.5), 0.0, p.a_d_mps2))
+        levels = np.unique(np.clip(np.arange(p.a_comfort_mps2, limit + 1e-9, 0.5), 0.0, limit))
+        # a step that braking at the limit cannot keep either asks only for what the limit keeps
+        # there, short of contact (the bound plus the standstill distance): braking harder does
+        # not help where a vehicle that came in too close pulls away
+        s_lim, _ = self._braking_path(v0, a0, -float(levels[-1]), -p.jerk_emergency_mps3, j_hi)
+        kept = s_lim - bound <= slack
+        allowed = np.where(kept, bound + slack, np.minimum(s_lim + slack, bound + standstill_m))
         for i, level in enumerate(levels):
             jerk = p.jerk_max_mps3 if i == 0 else p.jerk_emergency_mps3
             s_b, _ = self._braking_path(v0, a0, -float(level), -jerk, j_hi)
-            if not np.any(active & (s_b - bound > slack)):
+            if not np.any(active & (s_b > allowed)):
                 return float(level)
-        return float(p.a_d_mps2)
+        return float(limit)
 
     def _min_speed_path(self, v0: float, a0: float, j_hi: float) -> np.ndarray:
         """Lowest speeds reachable on steps 1..N when the acceleration rises at ``j_hi`` until 0."""
@@ -1178,11 +1221,18 @@ class MPCPlanner:
         return np.where(t < t_zero, falling, v_at_zero)
 
     # -- solving ---------------------------------------------------------------------------------
-    def _fallback_accel(self, obs: Observation) -> float:
+    def _fallback_accel(self, obs: Observation, limit: float | None = None) -> float:
+        """One step of braking towards ``-limit`` (default ``a_d``) at the emergency jerk.
+
+        From an acceleration already below ``-limit`` it rises at the jerk limit, no faster.
+        """
         p = self.config.strategy
         if obs.ego.v_mps <= 0.0:
             return 0.0
-        return float(max(-p.a_d_mps2, obs.ego.a_mps2 - p.jerk_emergency_mps3 * self.config.dt_s))
+        limit = p.a_d_mps2 if limit is None else limit
+        a0, dt = obs.ego.a_mps2, self.config.dt_s
+        lo = -limit if a0 >= -limit else min(-limit, a0 + p.jerk_max_mps3 * dt)
+        return float(max(lo, a0 - p.jerk_emergency_mps3 * dt))
 
     def _solve(self, data: QPData) -> tuple[np.ndarray | None, str, int]:
         cfg = self.config
@@ -1300,10 +1350,9 @@ class MPCPlanner:
         if np.all(excess <= 0.0):
             a = self._first_braking_accel(ego.a_mps2, -p.a_comfort_mps2, -p.jerk_max_mps3, p.jerk_max_mps3)
             return a, s_c + data.origin_s_m, v_c, "comfort braking"
-        s_m, v_m = self._braking_path(
-            ego.v_mps, ego.a_mps2, -p.a_d_mps2, -p.jerk_emergency_mps3, p.jerk_max_mps3
-        )
-        return self._fallback_accel(obs), s_m + data.origin_s_m, v_m, "maximum braking"
+        limit = min(p.a_d_mps2, data.brake_limit_mps2)
+        s_m, v_m = self._braking_path(ego.v_mps, ego.a_mps2, -limit, -p.jerk_emergency_mps3, p.jerk_max_mps3)
+        return self._fallback_accel(obs, limit), s_m + data.origin_s_m, v_m, "maximum braking"
 
     def _first_braking_accel(self, a0: float, a_lo: float, j_lo: float, j_hi: float) -> float:
         """The acceleration after one step of :meth:`_braking_path`."""

@@ -65,6 +65,14 @@ class StrategyParams:
     earlier than where its mean trajectory enters (:func:`~mpcmerge.planning.situation.merge_index`).
     Below one half because a missed merge costs a collision and a false alarm a gentle braking;
     forecasts without ``p_merge`` are unaffected."""
+    a_advance_mps2: float = 4.5
+    """Largest deceleration for a vehicle that is not in the lane yet [m/s^2]: the MPC's avoidance
+    in advance with braking as needed (:attr:`~mpcmerge.planning.mpc.MPCConfig.braking`) brakes
+    harder than comfort for a forecast entry up to this (clipped into ``[a_comfort, a_d]``), and up
+    to ``a_d`` only for a vehicle in the lane. A forecast entry is uncertain; a merger that accepts
+    a gap expects the follower's normal braking (SUMO's lane-change model checks a follower against
+    its ``decel``, 4.5 m/s² for a passenger car); if it enters closer, it is in the lane and
+    real-time avoidance has ``a_d``."""
 
     def __post_init__(self) -> None:
         for name, value in vars(self).items():
@@ -89,6 +97,11 @@ class StrategyParams:
                 f"StrategyParams.a_comfort_mps2 ({self.a_comfort_mps2}) must not exceed "
                 f"a_d_mps2 ({self.a_d_mps2})"
             )
+
+    @property
+    def a_advance_limit_mps2(self) -> float:
+        """:attr:`a_advance_mps2` clipped into ``[a_comfort_mps2, a_d_mps2]``."""
+        return min(max(self.a_advance_mps2, self.a_comfort_mps2), self.a_d_mps2)
 
     def d_c(self, v_mps: float) -> float:
         """Cruising distance D_C = D_c0 + α v (eq. 13) [m]."""

@@ -143,6 +143,18 @@ def test_rta_brakes_as_needed_or_at_the_maximum_and_aia_bound_starts_at_the_merg
     closing = planner.qp_data(obs_with_hdv(gap=6.0, v_hdv=9.0), None)
     assert closing.situation.state is DrivingState.RTA
     assert closing.lower[a_lo] == pytest.approx(-3.5)
+    # 0.3 m behind one that came in 3 m/s faster: no braking keeps the standstill distance over
+    # the first steps, and braking harder than comfort keeps no more of it there (the vehicle
+    # pulls away): comfort, not a_d
+    away = planner.qp_data(obs_with_hdv(gap=0.3, v_ego=16.0, v_hdv=19.0), None)
+    assert away.situation.state is DrivingState.RTA and away.no_safe_plan
+    assert away.lower[a_lo] == pytest.approx(-3.0)
+    # as close, closing at 4 m/s: short of a_d the ADS would touch it (the forecast rear less
+    # its margin); closing at 2 m/s, 5.5 m/s² keeps as clear as a_d within escalate_slack_m
+    near = planner.qp_data(obs_with_hdv(gap=1.0, v_ego=16.0, v_hdv=12.0), None)
+    assert near.lower[a_lo] == pytest.approx(-6.0)
+    slower = planner.qp_data(obs_with_hdv(gap=1.0, v_ego=16.0, v_hdv=14.0), None)
+    assert slower.lower[a_lo] == pytest.approx(-5.5)
     # the paper's RTA brakes at a_d
     paper = MPCPlanner(MPCConfig.paper(wall_clock_guard=False)).qp_data(obs_with_hdv(gap=2.0), None)
     assert paper.lower[a_lo] == pytest.approx(-6.0)
@@ -255,7 +267,12 @@ def test_comfort_braking_escalates_when_it_cannot_keep_the_headway():
     assert res.state is DrivingState.AIA and res.status is PlanStatus.OK
     assert res.braking_escalated and res.accel_mps2 < -0.5
     hard = planner.qp_data(obs, pred, emergency=True)
-    assert hard.lower[planner.layout.rows_state.start + 2] == pytest.approx(-6.0)
+    # a vehicle not in the lane yet: braking as needed brakes for it up to a_advance (4.5 m/s²),
+    # the paper's law (braking "maximum") up to a_d
+    assert hard.lower[planner.layout.rows_state.start + 2] == pytest.approx(-4.5)
+    assert hard.brake_limit_mps2 == pytest.approx(StrategyParams().a_advance_mps2)
+    paper = MPCPlanner(MPCConfig.paper(wall_clock_guard=False))
+    assert paper.qp_data(obs, pred, emergency=True).lower[paper.layout.rows_state.start + 2] == pytest.approx(-6.0)
     # far enough for comfort braking: no escalation
     far = straight_prediction(0.0, 70.0 + 4.6, 10.0, -1.5, 0.5)
     relaxed = MPCPlanner(UNCLOCKED).plan(obs_with_hdv(gap=70.0, v_ego=15.0, v_hdv=10.0, in_lane=False), far)
