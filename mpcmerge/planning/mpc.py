@@ -20,7 +20,7 @@ from mpcmerge.planning.base import (
     Predictions,
 )
 from mpcmerge.planning.bounded import PIQPProblem
-from mpcmerge.planning.model import jerk_integrator
+from mpcmerge.planning.model import jerk_integrator, jerk_limited_path
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.qp import BIG, QPLayout, QPWeights, build_matrices, cost_vector
 from mpcmerge.planning.scene import (
@@ -1156,13 +1156,7 @@ class MPCPlanner:
         ``j_hi`` to it: the reachability guard), the speed stops at 0; positions by the trapezoid
         rule on the horizon's steps (relative to now).
         """
-        t = np.concatenate([[0.0], self._t_rel])
-        a = np.maximum(np.minimum(a_lo, a0 + j_hi * t), a0 + j_lo * t)
-        dt = np.diff(t)
-        v = np.maximum(v0 + np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * dt)]), 0.0)
-        v = np.minimum.accumulate(v) if a0 <= 0.0 else v  # once stopped, it stays
-        s = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * dt)])
-        return s[1:], v[1:]
+        return jerk_limited_path(self._t_rel, v0, a0, a_lo, j_lo, j_hi)
 
     def _needed_braking(
         self,

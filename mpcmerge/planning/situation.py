@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from mpcmerge.planning.base import DrivingState, Observation, SurroundingVehicle
+from mpcmerge.planning.model import jerk_limited_path
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.prediction.base import Prediction
 from mpcmerge.road import ENCROACHMENT_M, Lane
@@ -30,6 +31,9 @@ __all__ = [
     "probable_entry",
 ]
 
+
+YIELD_STEP_S = 0.1
+"""The step of :func:`can_yield`'s kinematic paths [s] (the QP's)."""
 
 ADJACENT_M = 0.5
 """Two lanes whose strips are at most this far apart at a station lie beside each other there [m]
@@ -416,18 +420,6 @@ def conflict_entry(
     return int(at.argmax())
 
 
-def _travel_m(v0: float, accel: float, v_end: float, dt: float) -> float:
-    """Distance in ``dt`` from speed ``v0`` at constant ``accel`` until speed ``v_end``, then at ``v_end``."""
-    if dt <= 0:
-        return 0.0
-    if accel == 0 or (accel > 0 and v0 >= v_end) or (accel < 0 and v0 <= v_end):
-        return v0 * dt
-    t_reach = (v_end - v0) / accel
-    if t_reach >= dt:
-        return v0 * dt + 0.5 * accel * dt * dt
-    return 0.5 * (v0 + v_end) * t_reach + v_end * (dt - t_reach)
-
-
 def can_yield(
     obs: Observation, hdv: SurroundingVehicle, s_hdv_m: float, t_m: float, params: StrategyParams
 ) -> bool:
@@ -436,12 +428,20 @@ def can_yield(
     ``True`` when braking at ``a_d`` from now (down to a stop) puts the ADS's front behind the
     vehicle's rear at ``t_m``, or when going first is impossible too: accelerating at ``a_max`` up
     to ``max(v, v_C)`` does not put the vehicle wholly behind the ADS by then (then yielding, as
-    far as it goes, is still the better of the two). :func:`assess_entry` with ``go_first``.
+    far as it goes, is still the better of the two). Both on the QP's own kinematic model
+    (:func:`~mpcmerge.planning.model.jerk_limited_path`: from the ADS's acceleration now, braking
+    at the emergency jerk, accelerating at the comfort jerk), on 0.1 s steps.
+    :func:`assess_entry` with ``go_first``.
     """
-    v = obs.ego.v_mps
+    v, a0 = obs.ego.v_mps, obs.ego.a_mps2
     dt = t_m - obs.t_s
-    s_brake = obs.ego.s_m + _travel_m(v, -params.a_d_mps2, 0.0, dt)
-    if gap_m(s_hdv_m, s_brake, hdv.length_m, obs.ego_length_m) > 0:
+    if dt <= 0:
+        return gap_m(s_hdv_m, obs.ego.s_m, hdv.length_m, obs.ego_length_m) > 0
+    t = np.linspace(0.0, dt, max(int(np.ceil(dt / YIELD_STEP_S - 1e-9)), 1) + 1)[1:]
+    j_e, j_c = params.jerk_emergency_mps3, params.jerk_max_mps3
+    s_b, _ = jerk_limited_path(t, v, a0, -params.a_d_mps2, -j_e, j_c)
+    if gap_m(s_hdv_m, obs.ego.s_m + float(s_b[-1]), hdv.length_m, obs.ego_length_m) > 0:
         return True
-    s_go = obs.ego.s_m + _travel_m(v, params.a_max_mps2, max(v, params.v_cruise_mps), dt)
+    s_g, _ = jerk_limited_path(t, v, a0, params.a_max_mps2, -j_e, j_c, v_cap=max(v, params.v_cruise_mps))
+    s_go = obs.ego.s_m + float(s_g[-1])
     return gap_m(s_hdv_m, s_go, hdv.length_m, obs.ego_length_m) > -(hdv.length_m + obs.ego_length_m)
