@@ -127,7 +127,8 @@ class MPCConfig:
     planner keeps the paper's ``D_S``). 0: the plain ``D_s0 + buffer`` and ``D_S``."""
     go_first: bool = True
     """A merge the ADS cannot yield to is left to the merger: no AIA for a vehicle whose predicted
-    merge the ADS could not get behind even braking at ``a_d`` from now, when accelerating would
+    merge the ADS could not get behind even braking at ``a_d`` from now (at the emergency jerk,
+    :func:`~mpcmerge.planning.model.jerk_limited_path`), when accelerating would
     put the vehicle wholly behind it by then (:func:`~mpcmerge.planning.situation.can_yield`).
     Without it an ADS that came to a stop beside a driver stopped half-way through its lane change
     stood until SUMO removed it, the driver waiting for the place the ADS occupied (docs/cosim.md).

@@ -308,7 +308,8 @@ def assess_entry(
 
     With ``go_first`` (the MPC's :attr:`~mpcmerge.planning.mpc.MPCConfig.go_first`) a conflict the
     ADS cannot yield to is left to the merger: when even braking at ``a_d`` from now the ADS's
-    front would not be behind the vehicle's rear at the predicted merge (:func:`can_yield`), and
+    front would not be behind the vehicle's rear at the predicted merge (:func:`can_yield`, on the
+    QP's jerk-limited kinematic model), and
     accelerating at ``a_max`` up to ``max(v, v_C)`` would put the vehicle wholly behind it by then,
     the state is CRUISE (the ADS goes first; the merger enters behind it). Yielding then only
     blocks both: a merger stopped beside a standing ADS waits for room the ADS cannot give
