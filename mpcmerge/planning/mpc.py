@@ -995,19 +995,29 @@ class MPCPlanner:
             in_lane_rows = upper[lay.rows_headway]
             if as_needed and np.isfinite(cfg.escalate_slack_m):
                 a_adv = p.a_advance_limit_mps2
-                rows_of = (lambda g: bound) if one else (lambda g: bound[g].min(axis=0))
-                on_of = (lambda g: active_a) if one else (lambda g: active_a[g].any(axis=0))
+                bounds, on = np.atleast_2d(bound), np.atleast_2d(active_a)  # (vehicles, N)
                 need_lane = need_ahead = 0.0
+                in_lane_rows = np.full(lay.n_steps, BIG)
                 if (~ahead).any():
-                    in_lane_rows = rows_of(~ahead)
+                    in_lane_rows = bounds[~ahead].min(axis=0)
                     need_lane = self._needed_braking(
-                        ego.v_mps, ego.a_mps2, in_lane_rows, on_of(~ahead), j_hi, p.a_d_mps2, standstill
+                        ego.v_mps,
+                        ego.a_mps2,
+                        in_lane_rows,
+                        on[~ahead].any(axis=0),
+                        j_hi,
+                        p.a_d_mps2,
+                        standstill,
                     )
-                else:
-                    in_lane_rows = np.full(lay.n_steps, BIG)
                 if ahead.any():
                     need_ahead = self._needed_braking(
-                        ego.v_mps, ego.a_mps2, rows_of(ahead), on_of(ahead), j_hi, a_adv, standstill
+                        ego.v_mps,
+                        ego.a_mps2,
+                        bounds[ahead].min(axis=0),
+                        on[ahead].any(axis=0),
+                        j_hi,
+                        a_adv,
+                        standstill,
                     )
                 brake_limit = p.a_d_mps2 if need_lane > a_adv else a_adv
                 need = brake_limit if forced else max(need_lane, need_ahead)
