@@ -272,7 +272,8 @@ def test_comfort_braking_escalates_when_it_cannot_keep_the_headway():
     assert hard.lower[planner.layout.rows_state.start + 2] == pytest.approx(-4.5)
     assert hard.brake_limit_mps2 == pytest.approx(StrategyParams().a_advance_mps2)
     paper = MPCPlanner(MPCConfig.paper(wall_clock_guard=False))
-    assert paper.qp_data(obs, pred, emergency=True).lower[paper.layout.rows_state.start + 2] == pytest.approx(-6.0)
+    paper_hard = paper.qp_data(obs, pred, emergency=True)
+    assert paper_hard.lower[paper.layout.rows_state.start + 2] == pytest.approx(-6.0)
     # far enough for comfort braking: no escalation
     far = straight_prediction(0.0, 70.0 + 4.6, 10.0, -1.5, 0.5)
     relaxed = MPCPlanner(UNCLOCKED).plan(obs_with_hdv(gap=70.0, v_ego=15.0, v_hdv=10.0, in_lane=False), far)
