@@ -991,9 +991,10 @@ class MPCPlanner:
             # up to a_advance, for one in the lane up to a_d (StrategyParams.a_advance_mps2)
             # (in_lane_rows: the rows a safe plan must keep; the forecasts' rows beyond a_advance
             # are soft by design: their slack is no "no safe plan")
-            ahead = np.array([sv.situation.state is DrivingState.AIA for sv in active_vehicles])
             in_lane_rows = upper[lay.rows_headway]
             if as_needed and np.isfinite(cfg.escalate_slack_m):
+                ahead = np.array([sv.situation.state is DrivingState.AIA for sv in active_vehicles])
+                paths: dict[tuple[float, float], np.ndarray] = {}  # the two groups share their levels
                 a_adv = p.a_advance_limit_mps2
                 bounds, on = np.atleast_2d(bound), np.atleast_2d(active_a)  # (vehicles, N)
                 need_lane = need_ahead = 0.0
@@ -1008,6 +1009,7 @@ class MPCPlanner:
                         j_hi,
                         p.a_d_mps2,
                         standstill,
+                        paths,
                     )
                 if ahead.any():
                     need_ahead = self._needed_braking(
@@ -1018,6 +1020,7 @@ class MPCPlanner:
                         j_hi,
                         a_adv,
                         standstill,
+                        paths,
                     )
                 brake_limit = p.a_d_mps2 if need_lane > a_adv else a_adv
                 need = brake_limit if forced else max(need_lane, need_ahead)
@@ -1178,6 +1181,7 @@ class MPCPlanner:
         j_hi: float,
         limit: float,
         standstill_m: float,
+        paths: dict[tuple[float, float], np.ndarray] | None = None,
     ) -> float:
         """The least deceleration whose braking path keeps ``s_k ≤ bound_k`` (:attr:`MPCConfig.braking`).
 
@@ -1187,21 +1191,30 @@ class MPCPlanner:
         standstill distance and margins), checked at the ``active`` steps within
         :attr:`MPCConfig.escalate_slack_m`. The comfort level brakes at the comfort jerk, the
         others at the emergency jerk (the QP's own jerk-limited model, :meth:`_braking_path`).
-        ``limit`` when none keeps it.
+        At a step that even braking at ``limit`` cannot keep, a level need only keep as far back
+        as ``limit`` does there (within the slack) and short of contact (``bound`` plus
+        ``standstill_m``). ``limit`` when none keeps it. ``paths``: the step's braking stations by
+        (level, jerk) already computed, filled in (the groups of :meth:`qp_data` share them).
         """
         p = self.config.strategy
         slack = self.config.escalate_slack_m
+        paths = {} if paths is None else paths
+
+        def path(level: float, jerk: float) -> np.ndarray:
+            if (level, jerk) not in paths:
+                paths[level, jerk] = self._braking_path(v0, a0, -level, -jerk, j_hi)[0]
+            return paths[level, jerk]
+
         levels = np.unique(np.clip(np.arange(p.a_comfort_mps2, limit + 1e-9, 0.5), 0.0, limit))
         # a step that braking at the limit cannot keep either asks only for what the limit keeps
         # there, short of contact (the bound plus the standstill distance): braking harder does
         # not help where a vehicle that came in too close pulls away
-        s_lim, _ = self._braking_path(v0, a0, -float(levels[-1]), -p.jerk_emergency_mps3, j_hi)
+        s_lim = path(float(levels[-1]), p.jerk_emergency_mps3)
         kept = s_lim - bound <= slack
         allowed = np.where(kept, bound + slack, np.minimum(s_lim + slack, bound + standstill_m))
         for i, level in enumerate(levels):
             jerk = p.jerk_max_mps3 if i == 0 else p.jerk_emergency_mps3
-            s_b, _ = self._braking_path(v0, a0, -float(level), -jerk, j_hi)
-            if not np.any(active & (s_b > allowed)):
+            if not np.any(active & (path(float(level), jerk) > allowed)):
                 return float(level)
         return float(limit)
 
