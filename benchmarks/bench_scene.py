@@ -15,8 +15,8 @@ little more than one vehicle. Measured on recorded scenes:
    then identical, so the difference is the scene's own cost (roles, states, the minimum).
 4. Steps 2 and 3 with the default ``MPCConfig()`` (its shifted warm start: each step starts from
    the previous step's solution shifted by one step) and again with
-   ``MPCConfig(shift_warm_start=False)`` (the unshifted warm start of before), with the OSQP
-   iterations.
+   a planner that does not shift (:class:`UnshiftedMPC`, the unshifted warm start of before: OSQP
+   continues from the previous step's solution), with the OSQP iterations.
 
     python -m benchmarks.bench_scene --data DATA [--events 12] [--vehicles 20] [--out benchmarks/results]
 
@@ -40,7 +40,7 @@ from benchmarks._machine import machine_info
 from mpcmerge.data.dataset import load_dataset
 from mpcmerge.data.io import atomic_open, write_json
 from mpcmerge.planning.base import Observation, PlanResult
-from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
+from mpcmerge.planning.mpc import MPCPlanner, SolverFallbackWarning
 from mpcmerge.prediction.base import Prediction
 from mpcmerge.prediction.models.kinematic import OraclePredictor
 from mpcmerge.sim.closed_loop import make_scenario, run_episode
@@ -114,15 +114,23 @@ def _far(obs: Observation, preds: dict[int, Prediction], keep: int) -> tuple[Obs
     return dataclasses.replace(obs, others=moved), shifted
 
 
+class UnshiftedMPC(MPCPlanner):
+    """The MPC with the unshifted warm start (OSQP continues from the previous step's solution)."""
+
+    def _shift_iterate(self, obs: Observation) -> bool:
+        return False
+
+
 def replay(
-    episodes: list[list[tuple[Observation, dict]]], mode: str, config: MPCConfig | None = None
+    episodes: list[list[tuple[Observation, dict]]], mode: str, shifted: bool = True
 ) -> dict[str, np.ndarray]:
     """Step and solve times of the whole scenes against one vehicle, interleaved step by step."""
     keys = ("scene_step", "one_step", "scene_solve", "one_solve", "scene_iter", "one_iter")
     times: dict[str, list[float]] = {k: [] for k in keys}
     same_state = []
     for steps in episodes:
-        scene_planner, one_planner = MPCPlanner(config), MPCPlanner(config)
+        cls = MPCPlanner if shifted else UnshiftedMPC
+        scene_planner, one_planner = cls(), cls()
         for obs, preds in steps:
             probe = scene_planner.qp_data(obs, preds).scene
             assert probe is not None
@@ -183,16 +191,15 @@ def main() -> None:
     t0 = time.perf_counter()
     episodes = record_scenes(args.data, args.events, args.vehicles)
     recorded_s = time.perf_counter() - t0
-    unshifted = MPCConfig(shift_warm_start=False)
     results = {}
-    for name, mode, config in (
-        ("recorded", "recorded", None),
-        ("irrelevant", "irrelevant", None),
-        ("recorded_unshifted", "recorded", unshifted),
-        ("irrelevant_unshifted", "irrelevant", unshifted),
+    for name, mode, shifted in (
+        ("recorded", "recorded", True),
+        ("irrelevant", "irrelevant", True),
+        ("recorded_unshifted", "recorded", False),
+        ("irrelevant_unshifted", "irrelevant", False),
     ):
         print(f"replaying: {name}", flush=True)
-        results[name] = _stats(replay(episodes, mode, config))
+        results[name] = _stats(replay(episodes, mode, shifted))
     doc = {
         "benchmark": "bench_scene",
         "machine": machine_info(),

@@ -42,6 +42,7 @@ import numpy as np
 from benchmarks._machine import machine_info
 from mpcmerge.data.dataset import load_dataset
 from mpcmerge.data.io import atomic_open, jsonable, write_json
+from mpcmerge.planning.config import SafetyConfig, SolverConfig
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, QPData, SolverFallbackWarning
 from mpcmerge.planning.nmpc import NMPCConfig, NMPCReference, NMPCSolution
 from mpcmerge.planning.params import StrategyParams
@@ -157,7 +158,7 @@ def time_osqp(
 ) -> dict:
     import osqp
 
-    cfg = planner.config
+    cfg = planner.config.solver
     settings = {
         "verbose": False,
         "eps_abs": cfg.eps_abs,
@@ -200,7 +201,9 @@ def time_osqp(
 
 
 def time_qpsolvers(planner: MPCPlanner, sequences: list[list[QPData]], name: str) -> dict:
-    solver = MPCPlanner(MPCConfig(horizon_steps=planner.config.horizon_steps, backend=name))
+    solver = MPCPlanner(
+        MPCConfig(horizon_steps=planner.config.horizon_steps, solver=SolverConfig(backend=name))
+    )
     times, failed = [], 0
     for seq in sequences:
         for d in seq:
@@ -244,7 +247,7 @@ def time_nmpc(
     stats["settings"] = {
         "tol": nmpc.config.tol,
         "ttc_constraint": ttc_constraint,
-        "ttc_time_s": planner.config.ttc_time_s,
+        "ttc_time_s": planner.config.safety.ttc_time_s,
         "warm_start": nmpc.config.warm_start,
         "linear_solver": nmpc.config.linear_solver,
     }
@@ -309,7 +312,9 @@ def closed_loop_gap(ds, events: list, horizon_steps: int) -> dict:
     mpc_cfg = MPCConfig(horizon_steps=horizon_steps)
     planners = {
         "mpc": lambda: MPCPlanner(mpc_cfg),
-        "mpc_ttc_row": lambda: MPCPlanner(MPCConfig(horizon_steps=horizon_steps, ttc_row=True)),
+        "mpc_ttc_row": lambda: MPCPlanner(
+            MPCConfig(horizon_steps=horizon_steps, safety=SafetyConfig(ttc_row=True))
+        ),
         "nmpc": lambda: NMPCReference(NMPCConfig(mpc=mpc_cfg)),
     }
     episodes: dict[str, list[dict]] = {name: [] for name in planners}
@@ -402,9 +407,9 @@ def time_contingency(ds, n_events: int, model: str, style_model: str | None, n_b
 
     original = ev.make_planner
 
-    def make(name, horizon_s=10.0, dt_s=0.1, *, rear_guard=True):
+    def make(name, horizon_s=10.0, dt_s=0.1, **_options):
         params = StrategyParams(prediction_horizon_s=float(horizon_s))
-        cfg = MPCConfig(strategy=params, dt_s=dt_s, rear_guard=rear_guard)
+        cfg = MPCConfig(strategy=params, dt_s=dt_s)
         planner = ContingencyMPCPlanner(cfg, ContingencyConfig(n_branches=n_branches))
         shadow = MPCPlanner(cfg)
         plan, reset, update = planner.plan, planner.reset, planner._bqp.solver.update
@@ -523,7 +528,11 @@ def main() -> None:
             planner, sequences, warm=True, reference=reference, **OSQP_PREVIOUS
         ),
         "osqp_warm_dualgap_flipped": time_osqp(
-            planner, sequences, warm=True, reference=reference, check_dualgap=not planner.config.check_dualgap
+            planner,
+            sequences,
+            warm=True,
+            reference=reference,
+            check_dualgap=not planner.config.solver.check_dualgap,
         ),
         "osqp_cold": time_osqp(planner, sequences, warm=False, reference=reference),
     }
@@ -596,8 +605,8 @@ def main() -> None:
         "(OSQP from scratch, eps 1e-7, polished). Settings of each OSQP row are in the JSON; "
         "`osqp_warm_previous_settings` is eps 1e-4 with OSQP's default termination checks "
         "(every 25 iterations) and rho updates; `osqp_warm_dualgap_flipped` the planner's settings with "
-        f"OSQP's duality-gap stopping test {'off' if planner.config.check_dualgap else 'on'} (the planner: "
-        f"{'on' if planner.config.check_dualgap else 'off'}).",
+        f"OSQP's duality-gap stopping test {'off' if planner.config.solver.check_dualgap else 'on'} "
+        f"(the planner: {'on' if planner.config.solver.check_dualgap else 'off'}).",
         "",
         f"Warm-started OSQP is {out['warm_over_cold_median_speedup']}x faster than building anew (median).",
     ]
@@ -611,7 +620,7 @@ def main() -> None:
             "`ipopt_same_qp` is the QP itself "
             "(`NMPCReference` without the TTC constraint); `nmpc_ipopt_ttc` the reference problem: the "
             "QP plus the exact TTC constraint gap ≥ T*·max(0, v − v̂) (T* = "
-            f"{planner.config.ttc_time_s:g} s, soft with the QP's slack). Its TTC rows are active in "
+            f"{planner.config.safety.ttc_time_s:g} s, soft with the QP's slack). Its TTC rows are active in "
             f"{ttc_row.get('qps_with_active_ttc_rows', 0)} QPs and binding in "
             f"{ttc_row.get('qps_with_binding_ttc', 0)}; its a_1 differs from the tight QP's by "
             f"{diff.get('median', float('nan')):.2e} (median), "

@@ -39,6 +39,7 @@ from tqdm import tqdm
 from benchmarks._machine import machine_info
 from mpcmerge.data.io import atomic_open, write_json
 from mpcmerge.planning.base import Observation, PlanStatus, SurroundingVehicle, VehicleState
+from mpcmerge.planning.config import RealTimeConfig, SolverConfig
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
 from mpcmerge.prediction.base import Prediction
 
@@ -53,7 +54,7 @@ CONFIGS: dict[str, dict] = {
     "shortcut": {"emergency_shortcut": True},
     "osqp-shortcut": {"deadline_ms": None, "bounded_solver": None, "emergency_shortcut": True},
 }
-"""``MPCConfig`` overrides of each configuration measured."""
+"""``RealTimeConfig`` overrides of each configuration measured."""
 
 
 def cold_start_states(n: int, seed: int = 0) -> list[tuple[Observation, Prediction]]:
@@ -101,12 +102,17 @@ class TightReference:
     """
 
     def __init__(self) -> None:
-        self.planner = MPCPlanner(MPCConfig(backend="clarabel", emergency_shortcut=False, deadline_ms=None))
+        self.planner = MPCPlanner(
+            MPCConfig(
+                solver=SolverConfig(backend="clarabel"),
+                realtime=RealTimeConfig(emergency_shortcut=False, deadline_ms=None),
+            )
+        )
 
     def __call__(self, obs: Observation, pred: Prediction | None) -> tuple[float | None, bool]:
         pl = self.planner
         pl.reset()
-        lay, thr = pl.layout, pl.config.escalate_slack_m
+        lay, thr = pl.layout, pl.config.safety.escalate_slack_m
         data = pl.qp_data(obs, pred)
         z, _, _ = pl._solve(data)
         if not data.max_braking and (z is None or float(np.max(z[lay.slacks])) > thr):
@@ -147,7 +153,7 @@ def bench_cold(states: list, references: list[tuple[float | None, bool]]) -> dic
     """Each configuration on the cold-start set."""
     out = {}
     for name, overrides in CONFIGS.items():
-        planner = MPCPlanner(MPCConfig(**overrides))
+        planner = MPCPlanner(MPCConfig(realtime=RealTimeConfig(**overrides)))
         times, results, errors, unsafe = [], [], [], 0
         for (obs, pred), (a_ref, safe) in tqdm(
             list(zip(states, references, strict=True)), desc=f"cold {name}", unit="state", leave=False
@@ -181,7 +187,7 @@ def bench_recorded(data_dir: str, n_events: int) -> dict[str, dict]:
     reference = TightReference()
     out = {}
     for name, overrides in CONFIGS.items():
-        planner = MPCPlanner(MPCConfig(**overrides))
+        planner = MPCPlanner(MPCConfig(realtime=RealTimeConfig(**overrides)))
         times, results, errors, unsafe = [], [], [], 0
         original = planner.plan
 

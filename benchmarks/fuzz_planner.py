@@ -595,7 +595,7 @@ def main(argv: list[str] | None = None) -> None:
     params = StrategyParams()
     planners = make_planners()
     deadlines = {
-        n: (p.config.deadline_ms if isinstance(p, MPCPlanner) else None) for n, p in planners.items()
+        n: (p.config.realtime.deadline_ms if isinstance(p, MPCPlanner) else None) for n, p in planners.items()
     }
     tallies = {n: Tally() for n in planners}
     started = time.perf_counter()

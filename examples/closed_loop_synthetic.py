@@ -18,6 +18,7 @@ import pandas as pd
 from mpcmerge.data.events import EventConfig, iter_events
 from mpcmerge.data.schema import validate_tracks
 from mpcmerge.planning import MPCConfig, MPCPlanner, RuleBasedPlanner
+from mpcmerge.planning.config import RealTimeConfig
 from mpcmerge.prediction import OraclePredictor
 from mpcmerge.sim import ScenarioConfig, make_scenario, run_episode
 
@@ -65,8 +66,8 @@ def main() -> None:
         (RuleBasedPlanner(), oracle),
         # iteration budgets alone, as the closed loops' planners (mpcmerge.planning.make_planner):
         # the same episode on a busy machine; MPCConfig's default also watches the wall clock
-        (MPCPlanner(MPCConfig(horizon_steps=100, wall_clock_guard=False)), None),
-        (MPCPlanner(MPCConfig(horizon_steps=100, wall_clock_guard=False)), oracle),
+        (MPCPlanner(MPCConfig(horizon_steps=100, realtime=RealTimeConfig(wall_clock_guard=False))), None),
+        (MPCPlanner(MPCConfig(horizon_steps=100, realtime=RealTimeConfig(wall_clock_guard=False))), oracle),
     ):
         ep = run_episode(scenario, planner, predictor)
         m = ep.metrics

@@ -20,6 +20,7 @@ from mpcmerge.planning import (
     SurroundingVehicle,
     VehicleState,
 )
+from mpcmerge.planning.config import RealTimeConfig
 from mpcmerge.prediction import Prediction
 
 
@@ -58,7 +59,10 @@ def main() -> None:
 
     # wall_clock_guard=False: the deadline by iteration budgets alone, the same output on any machine
     # (the default also stops a step on the wall clock, as on a vehicle)
-    for planner in (MPCPlanner(MPCConfig(horizon_steps=100, wall_clock_guard=False)), RuleBasedPlanner()):
+    for planner in (
+        MPCPlanner(MPCConfig(horizon_steps=100, realtime=RealTimeConfig(wall_clock_guard=False))),
+        RuleBasedPlanner(),
+    ):
         for label, obs, pred in (
             ("before the merge, with prediction", before, prediction),
             ("before the merge, no prediction  ", before, None),

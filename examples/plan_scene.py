@@ -27,6 +27,7 @@ from mpcmerge.planning import (
     SurroundingVehicle,
     VehicleState,
 )
+from mpcmerge.planning.config import RealTimeConfig
 from mpcmerge.prediction import Prediction
 
 L = 4.6  # every vehicle's length [m]
@@ -74,7 +75,7 @@ def main() -> None:
     }  # the follower has none: it moves at constant speed
     # iteration budgets alone (the same output on a busy machine); MPCPlanner() also watches the
     # wall clock for its 10 ms deadline (real time)
-    mpc = MPCPlanner(MPCConfig(wall_clock_guard=False))
+    mpc = MPCPlanner(MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False)))
     data = mpc.qp_data(scene, predictions)
     assert data.scene is not None
     print("roles:", {vid: role.value for vid, role in data.scene.roles.items()})

@@ -29,6 +29,7 @@ from mpcmerge.planning import (
     SurroundingVehicle,
     VehicleState,
 )
+from mpcmerge.planning.config import RealTimeConfig
 from mpcmerge.prediction import Prediction
 
 L = 4.6  # both vehicles' length [m]
@@ -58,7 +59,7 @@ def main() -> None:
     )
     # wall_clock_guard=False: the 10 ms deadline by iteration budgets alone, so this prints the same
     # on a busy machine; the default MPCConfig() also stops a step on the wall clock (real time)
-    unclocked = MPCConfig(wall_clock_guard=False)
+    unclocked = MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False))
     single = MPCPlanner(unclocked).plan(obs, prediction)
     planner = ContingencyMPCPlanner(unclocked, ContingencyConfig(n_branches=2, p_min=0.1))
     branched = planner.plan(obs, prediction)

@@ -12,7 +12,11 @@ __version__ = "0.1.0"
 
 # the planner API, imported on first use (``from mpcmerge import MPCPlanner`` loads OSQP then)
 _LAZY = {
-    "MPCConfig": "mpcmerge.planning.mpc",
+    "MPCConfig": "mpcmerge.planning.config",
+    "SolverConfig": "mpcmerge.planning.config",
+    "RealTimeConfig": "mpcmerge.planning.config",
+    "DecisionConfig": "mpcmerge.planning.config",
+    "SafetyConfig": "mpcmerge.planning.config",
     "MPCPlanner": "mpcmerge.planning.mpc",
     "ContingencyMPCPlanner": "mpcmerge.planning.contingency",
     "ContingencyConfig": "mpcmerge.planning.branches",
@@ -34,6 +38,7 @@ __all__ = [
     "ContingencyConfig",
     "ContingencyMPCPlanner",
     "DataFormatError",
+    "DecisionConfig",
     "DrivingState",
     "LaneRole",
     "MPCConfig",
@@ -45,8 +50,11 @@ __all__ = [
     "Population",
     "Prediction",
     "Predictor",
+    "RealTimeConfig",
     "RuleBasedPlanner",
+    "SafetyConfig",
     "SimulationError",
+    "SolverConfig",
     "StrategyParams",
     "SurroundingVehicle",
     "VehicleState",

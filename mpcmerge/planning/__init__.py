@@ -11,6 +11,7 @@ from mpcmerge.planning.base import (
     VehicleState,
 )
 from mpcmerge.planning.branches import ContingencyConfig
+from mpcmerge.planning.config import DecisionConfig, RealTimeConfig, SafetyConfig, SolverConfig
 from mpcmerge.planning.contingency import ContingencyMPCPlanner
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
 from mpcmerge.planning.nmpc import NMPCReference
@@ -22,6 +23,7 @@ __all__ = [
     "ClampedInputWarning",
     "ContingencyConfig",
     "ContingencyMPCPlanner",
+    "DecisionConfig",
     "DrivingState",
     "MPCConfig",
     "MPCPlanner",
@@ -31,7 +33,10 @@ __all__ = [
     "PlanStatus",
     "Planner",
     "QPWeights",
+    "RealTimeConfig",
     "RuleBasedPlanner",
+    "SafetyConfig",
+    "SolverConfig",
     "SolverFallbackWarning",
     "StrategyParams",
     "SurroundingVehicle",

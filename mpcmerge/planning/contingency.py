@@ -68,9 +68,10 @@ class ContingencyMPCPlanner(MPCPlanner):
     ) -> None:
         super().__init__(config, clock=clock)
         cfg = self.config
-        if cfg.backend != "osqp":
+        if cfg.solver.backend != "osqp":
             raise ConfigError(
-                f"ContingencyMPCPlanner solves its branched QP with OSQP; MPCConfig.backend={cfg.backend!r}"
+                "ContingencyMPCPlanner solves its branched QP with OSQP; "
+                f"SolverConfig.backend={cfg.solver.backend!r}"
             )
         self.contingency = ccfg = contingency or ContingencyConfig()
         if ccfg.shared_steps >= cfg.horizon_steps:
@@ -86,7 +87,7 @@ class ContingencyMPCPlanner(MPCPlanner):
             cfg.weights,
             np.ones(ccfg.n_branches),
             ds_coef_s=cfg.strategy.ds_coef_s,
-            ttc_time_s=cfg.ttc_time_s,
+            ttc_time_s=cfg.safety.ttc_time_s,
         )
         # P(w).data = unit.data * factor: each stored entry belongs to one branch's tracking terms
         # (times that branch's weight) or to a slack term (times 1)
@@ -117,17 +118,17 @@ class ContingencyMPCPlanner(MPCPlanner):
         lower[lay.rows_coupling] = upper[lay.rows_coupling] = 0.0
         self._weights = branch_weights([], self.contingency)
         self.branch_P = self._p_values(self._weights)
-        self._bqp = OSQPProblem(self.branch_P, self.branch_A, cfg, lower, upper, clock=self._clock_arg)
+        self._bqp = OSQPProblem(self.branch_P, self.branch_A, cfg, lower, upper, clock=self.clock)
         self._bbounded = (
             PIQPProblem(
                 self.branch_P,
                 self.branch_A,
                 lay,
-                eps=cfg.bounded_eps,
-                max_iter=cfg.bounded_max_iter,
+                eps=cfg.realtime.bounded_eps,
+                max_iter=cfg.realtime.bounded_max_iter,
                 clock=None if self._wall else self.clock,
             )
-            if cfg.bounded_solver == "piqp" and cfg.backend == "osqp"
+            if cfg.realtime.bounded_solver == "piqp" and cfg.solver.backend == "osqp"
             else None
         )
         self._branched_since_setup = False
@@ -171,8 +172,8 @@ class ContingencyMPCPlanner(MPCPlanner):
             nominal.scene,
             cfg.strategy,
             self.contingency,
-            yield_gap_m=cfg.yield_gap_m,
-            go_first=cfg.go_first,
+            yield_gap_m=cfg.decision.yield_gap_m,
+            go_first=True,
         )
         if not branches:
             self._branch_states = [{} for _ in self._branch_states]
@@ -256,12 +257,12 @@ class ContingencyMPCPlanner(MPCPlanner):
     def _slack_needed(self, z_b: np.ndarray) -> float:
         """How far a branch's plan falls short of the headway row as the braking law judges it.
 
-        :attr:`MPCConfig.braking` ``"as_needed"``: the slack beyond the row's ``∂ v`` term (how
-        far inside the standstill distance); ``"maximum"``: the slack itself.
+        :attr:`~mpcmerge.planning.config.SafetyConfig.braking` ``"as_needed"``: the slack beyond the
+        row's ``∂ v`` term (how far inside the standstill distance); ``"maximum"``: the slack itself.
         """
         lay = self.layout
         slack = z_b[lay.slacks]
-        if self.config.braking == "as_needed":
+        if self.config.safety.braking == "as_needed":
             slack = slack - self.config.strategy.ds_coef_s * z_b[lay.v(self._k)]
         return float(np.max(slack))
 
@@ -289,15 +290,15 @@ class ContingencyMPCPlanner(MPCPlanner):
         if not np.array_equal(weights, self._weights):
             self._bqp.solver.update(Px=self._p_values(weights).data)
             self._weights = weights
-        warm = cfg.shift_warm_start and cfg.warm_start and self._warm_start_branched(obs)
-        cold = cfg.warm_start and not warm
-        share = cfg.osqp_share if self._bbounded is not None else 1.0
+        warm = cfg.solver.warm_start and self._warm_start_branched(obs)
+        cold = cfg.solver.warm_start and not warm
+        share = cfg.realtime.osqp_share if self._bbounded is not None else 1.0
         # the branched solve gets most of the step's deadline; the single-forecast MPC's step,
         # which follows when it fails, the rest
         until = (
             None
-            if cfg.deadline_ms is None or not cfg.clocked
-            else t0 + BRANCHED_SHARE * 1e-3 * cfg.deadline_ms
+            if cfg.realtime.deadline_ms is None or not cfg.clocked
+            else t0 + BRANCHED_SHARE * 1e-3 * cfg.realtime.deadline_ms
         )
         q, lower, upper = self._stack(datas, weights)
         z, status, iters, feasible, solver = solve_in_time(
@@ -305,7 +306,7 @@ class ContingencyMPCPlanner(MPCPlanner):
         )
         solve_s = self.clock() - t_solve
         solution = self._bqp.last_xy  # (x, y) of z, kept if a harder re-solve is not taken
-        escalate = np.isfinite(cfg.escalate_slack_m)
+        escalate = np.isfinite(cfg.safety.escalate_slack_m)
         hard_nominal: QPData | None = None  # the nominal's maximum-braking data, once built
         if escalate:
             # a branch that needs headway slack at comfort braking (or a failed solve): that branch
@@ -318,7 +319,7 @@ class ContingencyMPCPlanner(MPCPlanner):
                     not feasible
                     or z is None
                     or (
-                        self._slack_needed(z[blay.var(b)]) > cfg.escalate_slack_m
+                        self._slack_needed(z[blay.var(b)]) > cfg.safety.escalate_slack_m
                         and not datas[b].rear_limited
                     )
                 )

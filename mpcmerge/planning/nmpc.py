@@ -47,10 +47,10 @@ solution shifted by one step (its slacks raised to what the new rows need) and i
 (unshifted), with IPOPT's warm-start options; the first step, and a retry after a failed warm
 solve, start cold (the acceleration brought to 0 within the jerk bounds, slacks feasible).
 
-:meth:`NMPCReference.plan` takes the QP planner's decisions as they are: its driving state (with
-the same hysteresis), and its escalation: when the plan outside RTA needs more slack than
-:attr:`MPCConfig.escalate_slack_m` (or fails), the step is solved again with the bounds of maximum
-braking (``qp_data(..., emergency=True)``) and that plan is used if it solves.
+:meth:`NMPCReference.plan` takes the QP planner's decisions as they are: its driving state (with the same
+hysteresis), and its escalation: when the plan outside RTA needs more slack than
+:attr:`~mpcmerge.planning.config.SafetyConfig.escalate_slack_m` (or fails), the step is solved again with the
+bounds of maximum braking (``qp_data(..., emergency=True)``) and that plan is used if it solves.
 
 Every step returns a finite command within the actuator limits: if IPOPT does not return a
 solution that passes the planner's own constraint check (the QP planner's, plus the TTC rows),
@@ -257,7 +257,7 @@ class NMPCReference:
             s_k, v_k, e_k = z[lay.s(self._k)], z[lay.v(self._k)], z[lay.eps(self._k)]
             closing = v_k - v_hat
             smax = 0.5 * (closing + ca.sqrt(closing**2 + cfg.smooth_mps**2))
-            g_parts.append(gap - s_k - cfg.mpc.ttc_time_s * smax + e_k)
+            g_parts.append(gap - s_k - cfg.mpc.safety.ttc_time_s * smax + e_k)
         self._nlp = nlp = {"x": z, "p": ca.vertcat(q, gap, v_hat), "f": cost, "g": ca.vertcat(*g_parts)}
         base: dict[str, Any] = {
             "print_time": False,
@@ -339,7 +339,7 @@ class NMPCReference:
         ub = data.upper[lay.rows_headway]
         active = ub < _INF_BOUND
         room = data.headway_room_m if data.headway_room_m is not None else 0.0
-        gap = np.where(active, ub + cfg.strategy.d_s0_m + cfg.headway_buffer_m + room, 0.0)
+        gap = np.where(active, ub + cfg.strategy.d_s0_m + cfg.safety.headway_buffer_m + room, 0.0)
         # the speed of the vehicle that decided the state (a scene's critical vehicle; this
         # reference has one TTC row, so other vehicles enter through the headway bound only)
         critical = data.scene.critical if data.scene is not None else None
@@ -355,7 +355,7 @@ class NMPCReference:
         """``gap_k − T*·max(0, v_k − v̂_k)`` on every step (no slack; ≥ 0 where the constraint holds) [m]."""
         lay = self.layout
         closing = np.maximum(0.0, z[lay.v(self._k)] - ttc.v_hdv_mps)
-        return np.asarray(ttc.gap_m - z[lay.s(self._k)] - self.config.mpc.ttc_time_s * closing)
+        return np.asarray(ttc.gap_m - z[lay.s(self._k)] - self.config.mpc.safety.ttc_time_s * closing)
 
     # -- solving ---------------------------------------------------------------------------------
     def _bounds(self, data: QPData, ttc: TTCData) -> dict[str, np.ndarray]:
@@ -488,7 +488,7 @@ class NMPCReference:
             return False
         if self.config.ttc_constraint and ttc.active.any():
             eps = z[lay.eps(self._k)]
-            smooth_gap = self.config.mpc.ttc_time_s * self.config.smooth_mps
+            smooth_gap = self.config.mpc.safety.ttc_time_s * self.config.smooth_mps
             residual = self.ttc_residual(z, ttc) + eps
             return bool(np.all(residual[ttc.active] >= -(0.05 + smooth_gap)))
         return True
@@ -500,7 +500,7 @@ class NMPCReference:
         without a solution).
         """
         mpc = self.config.mpc
-        if sol.z is None or mpc.braking != "as_needed":
+        if sol.z is None or mpc.safety.braking != "as_needed":
             return sol.max_slack_m
         lay = self.layout
         short = sol.z[lay.eps(self._k)] - mpc.strategy.ds_coef_s * sol.z[lay.v(self._k)]
@@ -509,9 +509,9 @@ class NMPCReference:
     def plan(self, observation: Observation, prediction: Predictions) -> PlanResult:
         """Plan one step as :meth:`MPCPlanner.plan` does, with IPOPT on the reference problem.
 
-        The same decision, the same escalation to the maximum-braking bounds when the plan needs
-        more slack than :attr:`MPCConfig.escalate_slack_m` (or fails) outside RTA, the same command
-        ``a_1`` clipped to the actuator limits, the same fallback.
+        The same decision, the same escalation to the maximum-braking bounds when the plan needs more slack
+        than :attr:`~mpcmerge.planning.config.SafetyConfig.escalate_slack_m` (or fails) outside RTA, the same
+        command ``a_1`` clipped to the actuator limits, the same fallback.
         """
         t0 = time.perf_counter()
         mpc = self.config.mpc
@@ -521,8 +521,12 @@ class NMPCReference:
         sol = self.solve(data, ttc, warm=self._last)
         solve_s, iters = sol.solve_time_s, sol.iterations
         escalated = data.emergency_braking  # escalated before the solve (comfort braking cannot hold)
-        needs_slack = self._short_of_row(sol) > mpc.escalate_slack_m and not data.rear_limited
-        if not data.max_braking and np.isfinite(mpc.escalate_slack_m) and (sol.z is None or needs_slack):
+        needs_slack = self._short_of_row(sol) > mpc.safety.escalate_slack_m and not data.rear_limited
+        if (
+            not data.max_braking
+            and np.isfinite(mpc.safety.escalate_slack_m)
+            and (sol.z is None or needs_slack)
+        ):
             hard = self.qp_data(observation, prediction, emergency=True)
             ttc_hard = self.ttc_data(observation, prediction, hard)
             sol_hard = self.solve(hard, ttc_hard, warm=self._last)
@@ -546,7 +550,7 @@ class NMPCReference:
             planned_s = z[lay.s(self._k)] + data.origin_s_m
             planned_v = z[lay.v(self._k)]
         else:
-            a_cmd = self.qp._fallback_accel(observation)
+            a_cmd = self.qp.model.fallback_accel(observation)
             status = PlanStatus.FALLBACK
             planned_s = planned_v = np.zeros(0)
             self.n_fallbacks += 1

@@ -10,6 +10,7 @@ import dataclasses
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import Planner
+from mpcmerge.planning.config import RealTimeConfig, retired_keyword
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.rule import RuleBasedPlanner
@@ -31,7 +32,7 @@ def make_planner(
     horizon_s: float = DEFAULT_HORIZON_S,
     dt_s: float = 0.1,
     *,
-    rear_guard: bool = True,
+    rear_guard: bool | None = None,
     wall_clock_guard: bool = False,
     v_cruise_mps: float | None = None,
     paper: bool = False,
@@ -51,10 +52,11 @@ def make_planner(
     dt_s
         Control interval [s].
     rear_guard
-        :attr:`MPCConfig.rear_guard` (the rule planner has none).
+        Deprecated: no longer a switch (the MPC's close-follower rule,
+        :mod:`mpcmerge.planning.decision`, always holds); ``True`` warns, ``False`` is refused.
     wall_clock_guard
-        :attr:`MPCConfig.wall_clock_guard`. Off here: the closed loops decide by the MPC's
-        iteration budgets alone, so that their runs repeat exactly whatever the machine's load
+        :attr:`~mpcmerge.planning.config.RealTimeConfig.wall_clock_guard`. Off here: the closed loops decide
+        by the MPC's iteration budgets alone, so that their runs repeat exactly whatever the machine's load
         (the step times are measured all the same).
     v_cruise_mps
         The cruise speed ``v_C`` (``None``: :class:`StrategyParams`' default, the paper's 13.72 m/s).
@@ -68,13 +70,15 @@ def make_planner(
     ConfigError
         For an unknown name (the message lists the known ones).
     """
+    if rear_guard is not None:
+        retired_keyword("rear_guard", rear_guard, "make_planner", stacklevel=3)
     params = StrategyParams(prediction_horizon_s=float(horizon_s))
     if v_cruise_mps is not None:
         params = dataclasses.replace(params, v_cruise_mps=float(v_cruise_mps))
     if name == "rule":
         return RuleBasedPlanner(params, dt_s=dt_s, keep_to_cruise=not paper)
     preset = MPCConfig.paper if paper else MPCConfig
-    config = preset(strategy=params, dt_s=dt_s, rear_guard=rear_guard, wall_clock_guard=wall_clock_guard)
+    config = preset(strategy=params, dt_s=dt_s, realtime=RealTimeConfig(wall_clock_guard=wall_clock_guard))
     if name == "mpc":
         return MPCPlanner(config)
     if name == "cmpc":

@@ -13,6 +13,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from mpcmerge.exceptions import ConfigError
 from mpcmerge.options import (
     existing_file,
     nonnegative_float,
@@ -55,6 +56,11 @@ def _spec(args: argparse.Namespace, **kw: Any) -> Any:
     """The :class:`~mpcmerge.sim.outputs.GridSpec` of the parsed options."""
     from mpcmerge.sim.outputs import GridSpec
 
+    if args.no_rear_guard:
+        raise ConfigError(
+            "--no-rear-guard was removed: the MPC's close-follower rule (brake harder than comfort "
+            "only when comfort braking would run into a vehicle ahead) is part of its model"
+        )
     return GridSpec(
         events=args.events,
         model=args.model,
@@ -62,7 +68,6 @@ def _spec(args: argparse.Namespace, **kw: Any) -> Any:
         prediction_interval_s=args.prediction_interval,
         traffic=args.traffic,
         sensor_range_m=args.sensor_range,
-        rear_guard=not args.no_rear_guard,
         bounded_lane=not args.unbounded_lane,
         seat=args.seat,
         followers=args.followers,
@@ -232,8 +237,7 @@ def add_commands(groups: Any) -> None:
         p.add_argument(
             "--no-rear-guard",
             action="store_true",
-            help="MPC: brake as hard as RTA allows even with a follower close behind (default: comfort "
-            "braking when it keeps clear of the vehicles ahead)",
+            help=argparse.SUPPRESS,  # removed: the close-follower rule is part of the MPC's model
         )
         p.add_argument(
             "--unbounded-lane",

@@ -27,6 +27,7 @@ from mpcmerge.data.dataset import Dataset
 from mpcmerge.data.events import MergeEvent
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState
+from mpcmerge.planning.config import retired_keyword
 from mpcmerge.planning.mpc import SolverFallbackWarning
 from mpcmerge.planning.registry import DEFAULT_HORIZON_S, DEFAULT_PLANNERS, PLANNERS, make_planner
 from mpcmerge.prediction.base import Predictor
@@ -144,8 +145,6 @@ class EpisodeTask:
     that scene holds the ADS alone."""
     traffic_config: TrafficConfig | None = None
     """Sensor range and followers of recorded traffic (``None``: the defaults)."""
-    rear_guard: bool = True
-    """The MPC's :attr:`~mpcmerge.planning.mpc.MPCConfig.rear_guard`."""
     lane_left_d_m: float = math.inf
     """The two-body replay's left boundary of the ADS's lane, the event's target lane
     (:func:`build_tasks`; ``inf``: everything left of the merge boundary)."""
@@ -224,7 +223,6 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
             task.planner,
             task.horizon_s,
             cfg.dt_s,
-            rear_guard=task.rear_guard,
             v_cruise_mps=v_cruise,
             paper=task.traffic == "hdv",
         )
@@ -293,8 +291,6 @@ def run_task(task: EpisodeTask) -> tuple[dict[str, Any], Episode | None]:
     row["human_distance_m"] = human_m
     row["progress_ratio"] = episode.metrics["distance_m"] / human_m if human_m > 0.1 else math.nan
     stats = getattr(predictor, "stats", None)
-    if not task.rear_guard:
-        row["rear_guard"] = False
     if stats is not None:  # a RefreshingPredictor: how often the model ran
         row["prediction_interval_s"] = task.prediction_interval_s
         row["prediction_model_share"] = round(stats.model_share, 4)
@@ -350,7 +346,6 @@ def build_tasks(
     prediction_interval_s: float | None = None,
     traffic: str = "hdv",
     traffic_config: TrafficConfig | None = None,
-    rear_guard: bool = True,
     bounded_lane: bool = True,
     seat: str = "follower",
     unseated: list[int] | None = None,
@@ -416,7 +411,6 @@ def build_tasks(
             traffic=traffic,
             data_folder=str(dataset.folder),  # the two-body replay's scene context reads it too
             traffic_config=traffic_config,
-            rear_guard=rear_guard,
             lane_left_d_m=left[int(e.features["event_id"])],
             seat=seats[int(e.features["event_id"])],
         )
@@ -525,7 +519,7 @@ def run_grid(
     prediction_interval_s: float | None = None,
     traffic: str = "hdv",
     traffic_config: TrafficConfig | None = None,
-    rear_guard: bool = True,
+    rear_guard: bool | None = None,
     bounded_lane: bool = True,
     seat: str = "follower",
 ) -> pd.DataFrame:
@@ -564,7 +558,8 @@ def run_grid(
     traffic_config
         Sensor range of recorded traffic.
     rear_guard
-        The MPC's rear guard (:attr:`~mpcmerge.planning.mpc.MPCConfig.rear_guard`).
+        Deprecated: no longer a switch (the MPC's close-follower rule always holds); ``True``
+        warns, ``False`` is refused.
     bounded_lane
         The two-body replay's ADS lane has the target lane's left boundary (:func:`build_tasks`).
     seat
@@ -578,6 +573,8 @@ def run_grid(
         :func:`mpcmerge.sim.closed_loop.episode_metrics` (``time_<state>_s`` for the time per state),
         in grid order (planner, predictor, horizon, event id).
     """
+    if rear_guard is not None:
+        retired_keyword("rear_guard", rear_guard, "run_grid", stacklevel=3)
     tasks = build_tasks(
         dataset,
         planners,
@@ -591,7 +588,6 @@ def run_grid(
         prediction_interval_s=prediction_interval_s,
         traffic=traffic,
         traffic_config=traffic_config,
-        rear_guard=rear_guard,
         bounded_lane=bounded_lane,
         seat=seat,
     )

@@ -54,8 +54,6 @@ class GridSpec:
     """``"hdv"`` (the two-body replay) or ``"recorded"``."""
     sensor_range_m: float = 150.0
     """Recorded traffic's perception range [m]."""
-    rear_guard: bool = True
-    """The MPC's rear guard."""
     bounded_lane: bool = True
     """The two-body replay's ADS lane ends at the target lane's left boundary
     (:func:`~mpcmerge.sim.evaluate.build_tasks`; ``False``: everything left of the merge boundary)."""
@@ -106,7 +104,6 @@ class GridSpec:
             prediction_interval_s=self.prediction_interval_s,
             traffic=self.traffic,
             traffic_config=TrafficConfig(sensor_range_m=self.sensor_range_m, followers=self.followers),
-            rear_guard=self.rear_guard,
             bounded_lane=self.bounded_lane,
             seat=self.seat,
             unseated=unseated,

@@ -14,6 +14,7 @@ from mpcmerge.planning.branches import (
     contingency_branches,
     mode_prediction,
 )
+from mpcmerge.planning.config import RealTimeConfig, SolverConfig
 from mpcmerge.planning.contingency import ContingencyMPCPlanner
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner
 from mpcmerge.planning.params import StrategyParams
@@ -21,7 +22,7 @@ from mpcmerge.planning.registry import make_planner
 from mpcmerge.planning.scene import assess_scene, predictions_by_id
 from mpcmerge.prediction.base import Prediction
 
-UNCLOCKED = MPCConfig(wall_clock_guard=False)
+UNCLOCKED = MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False))
 """The default MPC deciding by its iteration budgets alone: these tests are about decisions, and a
 loaded machine must not make a step fall back (test_deadline.py tests the clock)."""
 
@@ -58,7 +59,8 @@ def two_mode_prediction(obs, p_merge_mode, *, enter_rate=1.0, horizon=10.0, dt=0
 
 def test_branch_structure_shares_the_first_input():
     planner = ContingencyMPCPlanner(
-        MPCConfig(horizon_steps=40, wall_clock_guard=False), ContingencyConfig(n_branches=3, shared_steps=2)
+        MPCConfig(horizon_steps=40, realtime=RealTimeConfig(wall_clock_guard=False)),
+        ContingencyConfig(n_branches=3, shared_steps=2),
     )
     lay, one = planner.branch_layout, planner.layout
     assert lay.n_var == 3 * one.n_var
@@ -94,7 +96,9 @@ def test_branch_weights_floor_normalise_and_round():
 
 
 def test_new_weights_change_only_the_values_of_p():
-    planner = ContingencyMPCPlanner(MPCConfig(horizon_steps=30, wall_clock_guard=False))
+    planner = ContingencyMPCPlanner(
+        MPCConfig(horizon_steps=30, realtime=RealTimeConfig(wall_clock_guard=False))
+    )
     p_a = planner._p_values(np.array([0.7, 0.3]))
     p_b = planner._p_values(np.array([0.9, 0.1]))
     assert (p_a.indices == p_b.indices).all() and (p_a.indptr == p_b.indptr).all()
@@ -109,7 +113,7 @@ def test_new_weights_change_only_the_values_of_p():
 
 def test_without_modes_every_command_is_the_mpcs():
     # the clock decides nothing (MPCConfig.wall_clock_guard): the two compare exactly on a loaded machine
-    cfg = MPCConfig(wall_clock_guard=False)
+    cfg = MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False))
     mpc, cmpc = MPCPlanner(cfg), ContingencyMPCPlanner(cfg)
     x = np.array([0.0, 14.0, 0.0])
     s_hdv, v_hdv = 30.0, 11.0
@@ -144,7 +148,7 @@ def test_a_single_mode_or_unlikely_modes_are_the_mpc():
     one = Prediction(**{**pred.__dict__, "modes": pred.modes[:1], "mode_probs": np.array([1.0])})
     unlikely = two_mode_prediction(obs, 0.05)  # below p_min
     for p in (one, unlikely):
-        cfg = MPCConfig(wall_clock_guard=False)
+        cfg = MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False))
         a, b = MPCPlanner(cfg).plan(obs, p), ContingencyMPCPlanner(cfg).plan(obs, p)
         assert a.accel_mps2 == b.accel_mps2 and b.branches == 1 and b.binding_branch == 0
 
@@ -202,7 +206,7 @@ def test_config_validation_and_registry():
     with pytest.raises(ConfigError, match="weight_floor"):
         ContingencyConfig(n_branches=3, weight_floor=0.5)
     with pytest.raises(ConfigError, match="OSQP"):
-        ContingencyMPCPlanner(MPCConfig(backend="clarabel"))
+        ContingencyMPCPlanner(MPCConfig(solver=SolverConfig(backend="clarabel")))
     with pytest.raises(ConfigError, match="shared_steps"):
         ContingencyMPCPlanner(MPCConfig(horizon_steps=5), ContingencyConfig(shared_steps=5))
     planner = make_planner("cmpc")
@@ -287,7 +291,9 @@ def test_the_step_after_a_branched_one_warm_starts_from_its_nominal_branch():
 def test_a_failed_escalation_keeps_the_first_branched_solution(monkeypatch):
     obs = ramp_obs()
     pred = two_mode_prediction(obs, 0.3)
-    planner = ContingencyMPCPlanner(MPCConfig(bounded_solver=None, deadline_ms=None))  # OSQP's own solves
+    planner = ContingencyMPCPlanner(
+        MPCConfig(realtime=RealTimeConfig(bounded_solver=None, deadline_ms=None))
+    )  # OSQP's own solves
     real = planner._bqp.solve_checked
     calls = []
 
@@ -309,13 +315,15 @@ def test_a_failed_escalation_keeps_the_first_branched_solution(monkeypatch):
 def test_no_branched_solution_gives_the_mpcs_step(monkeypatch):
     obs = ramp_obs()
     pred = two_mode_prediction(obs, 0.3)
-    planner = ContingencyMPCPlanner(MPCConfig(bounded_solver=None, deadline_ms=None))
+    planner = ContingencyMPCPlanner(MPCConfig(realtime=RealTimeConfig(bounded_solver=None, deadline_ms=None)))
 
     def fails(q, lower, upper, **kw):
         return None, "primal infeasible", 10, False
 
     monkeypatch.setattr(planner._bqp, "solve_checked", fails)
     res = planner.plan(obs, pred)
-    expected = MPCPlanner(MPCConfig(bounded_solver=None, deadline_ms=None)).plan(obs, pred)
+    expected = MPCPlanner(MPCConfig(realtime=RealTimeConfig(bounded_solver=None, deadline_ms=None))).plan(
+        obs, pred
+    )
     assert res.accel_mps2 == expected.accel_mps2 and res.status is expected.status
     assert res.branches == 2 and res.binding_branch == 0 and planner.n_fallbacks == 0

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mpcmerge.planning.base import DrivingState, Observation, SurroundingVehicle, VehicleState
+from mpcmerge.planning.config import DecisionConfig, RealTimeConfig
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.rule import RuleBasedPlanner
@@ -54,20 +55,26 @@ def test_the_rule_planner_follows_a_departing_leader_no_faster_than_cruising():
 
 def test_the_mpc_follows_a_departing_leader_no_faster_than_cruising():
     obs = _departing()
-    capped = MPCPlanner(MPCConfig(wall_clock_guard=False)).plan(obs, None)
-    free = MPCPlanner(MPCConfig(wall_clock_guard=False, keep_to_cruise=False)).plan(obs, None)
+    capped = MPCPlanner(MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False))).plan(obs, None)
+    free = MPCPlanner(
+        MPCConfig(
+            realtime=RealTimeConfig(wall_clock_guard=False), decision=DecisionConfig(keep_to_cruise=False)
+        )
+    ).plan(obs, None)
     assert capped.state is free.state is DrivingState.FOLLOW
     assert np.max(free.planned_v_mps) > P.v_cruise_mps + 1.0
     assert np.max(capped.planned_v_mps) <= P.v_cruise_mps + 0.05
-    low = MPCPlanner(MPCConfig(wall_clock_guard=False)).plan(_departing(v_ego=11.0, road=_road(12.0)), None)
+    low = MPCPlanner(MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False))).plan(
+        _departing(v_ego=11.0, road=_road(12.0)), None
+    )
     assert np.max(low.planned_v_mps) <= 12.0 + 0.05
 
 
 def test_the_old_aia_keyword_still_works_with_a_deprecation_warning():
     with pytest.warns(DeprecationWarning, match="keep_to_cruise"):
         cfg = MPCConfig(aia_cruise_cap=False)
-    assert cfg.keep_to_cruise is False
-    assert MPCConfig().keep_to_cruise is True
+    assert cfg.decision.keep_to_cruise is False
+    assert MPCConfig().decision.keep_to_cruise is True
 
 
 def test_the_paper_protocol_runs_the_rule_planner_as_published():
@@ -76,5 +83,5 @@ def test_the_paper_protocol_runs_the_rule_planner_as_published():
     assert make_planner("rule").keep_to_cruise is True
     assert make_planner("rule", paper=True).keep_to_cruise is False
     paper = make_planner("mpc", paper=True).config
-    assert paper.keep_to_cruise is False and paper.braking == "maximum"  # MPCConfig.paper()
-    assert make_planner("mpc").config.keep_to_cruise is True
+    assert paper.decision.keep_to_cruise is False and paper.safety.braking == "maximum"  # MPCConfig.paper()
+    assert make_planner("mpc").config.decision.keep_to_cruise is True

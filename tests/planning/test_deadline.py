@@ -12,6 +12,7 @@ from benchmarks.bench_worst_case import main as bench_main
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import Observation, PlanStatus, SurroundingVehicle, VehicleState
 from mpcmerge.planning.bounded import PIQPProblem
+from mpcmerge.planning.config import RealTimeConfig, SolverConfig
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
 from tests.conftest import TickClock
 
@@ -54,7 +55,7 @@ def test_a_cold_step_goes_to_the_bounded_solver_and_the_next_is_warm_osqp():
     planner.reset()
     assert planner.plan(leader_obs(30.0, 14.0, 12.0), None).solver == "piqp"
     # OSQP alone, as before
-    alone = MPCPlanner(MPCConfig(bounded_solver=None, deadline_ms=None)).plan(
+    alone = MPCPlanner(MPCConfig(realtime=RealTimeConfig(bounded_solver=None, deadline_ms=None))).plan(
         leader_obs(30.0, 14.0, 12.0), None
     )
     assert alone.solver == "osqp"
@@ -62,7 +63,9 @@ def test_a_cold_step_goes_to_the_bounded_solver_and_the_next_is_warm_osqp():
 
 
 def test_an_osqp_solve_stopped_at_its_budget_is_replaced_by_the_bounded_solvers():
-    planner = MPCPlanner(MPCConfig(osqp_budget_iter=1))  # every OSQP solve stops at its budget
+    planner = MPCPlanner(
+        MPCConfig(realtime=RealTimeConfig(osqp_budget_iter=1))
+    )  # every OSQP solve stops at its budget
     # (below the cruise speed: from 14 m/s, capped at v_C 13.72, one warm-started OSQP iteration
     # happens to end "solved inaccurate", which is kept)
     planner.plan(leader_obs(30.0, 12.0, 10.0), None)
@@ -182,7 +185,7 @@ def test_an_escalation_builds_its_data_only_when_the_time_left_holds_the_build(m
     assert sum(builds) == built
     assert res.status is PlanStatus.FALLBACK and np.isfinite(res.accel_mps2)
     # unclocked the step decides by its iteration budgets alone: the build always happens
-    unclocked = MPCPlanner(MPCConfig(wall_clock_guard=False))
+    unclocked = MPCPlanner(MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False)))
     builds = _emergency_builds(unclocked, monkeypatch, 1.0)
     _failing(unclocked, monkeypatch)
     with warnings.catch_warnings():
@@ -199,7 +202,7 @@ def test_the_contingency_mpcs_fallback_step_reuses_the_escalations_data(monkeypa
 
     obs = ramp_obs()
     pred = two_mode_prediction(obs, 0.3)
-    planner = ContingencyMPCPlanner(MPCConfig(wall_clock_guard=False))
+    planner = ContingencyMPCPlanner(MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False)))
     builds = _emergency_builds(planner, monkeypatch)
 
     def fails(q, lower, upper, **kw):
@@ -231,11 +234,11 @@ def test_a_fresh_bounded_solvers_iteration_time_is_calibrated_to_its_problem():
         iters = bounded.solver.result.info.iter  # the calibration's (no solve since)
         assert 1 <= iters <= CALIBRATION_ITERS
         assert bounded.iter_s == pytest.approx(CALIBRATION_FACTOR * 3e-3 / iters)
-        assert bounded.solver.settings.max_iter == MPCConfig().bounded_max_iter  # restored after it
+        assert bounded.solver.settings.max_iter == MPCConfig().realtime.bounded_max_iter  # restored after it
 
 
 def test_a_step_out_of_time_falls_back_at_once():
-    planner = MPCPlanner(MPCConfig(deadline_ms=1e-3))  # no time for any solve
+    planner = MPCPlanner(MPCConfig(realtime=RealTimeConfig(deadline_ms=1e-3)))  # no time for any solve
     with pytest.warns(SolverFallbackWarning, match="comfort braking fallback"):
         res = planner.plan(leader_obs(30.0, 14.0, 12.0), None)
     assert res.status is PlanStatus.FALLBACK and res.fallback == "comfort braking"
@@ -260,19 +263,19 @@ def test_a_fallbacks_warning_names_its_cause(monkeypatch):
     assert res.fallback_cause.startswith("deadline reached after ")
     assert re.search(r"deadline reached after \d+ iterations", message)
     # an infeasible QP, as both solvers report it
-    planner = MPCPlanner(MPCConfig(wall_clock_guard=False))
+    planner = MPCPlanner(MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False)))
     _failing(planner, monkeypatch)
     res, _ = _fallback(planner, obs)
     assert res.fallback_cause.startswith("the QP is infeasible")
     assert "'primal infeasible'" in res.fallback_cause
     # solved, but the planner's own check refuses every solution
-    planner = MPCPlanner(MPCConfig(wall_clock_guard=False))
+    planner = MPCPlanner(MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False)))
     monkeypatch.setattr(planner._qp, "feasible", lambda *a: False)
     res, _ = _fallback(planner, obs)
     assert res.fallback_cause.startswith("no solution passed the constraint check")
     assert "failed the constraint check" in res.fallback_cause.split("(", 1)[1]
     # a step with a solution has no cause
-    ok = MPCPlanner(MPCConfig(wall_clock_guard=False)).plan(obs, None)
+    ok = MPCPlanner(MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False))).plan(obs, None)
     assert ok.status is PlanStatus.OK and ok.fallback_cause == ""
 
 
@@ -286,18 +289,18 @@ def test_no_safe_plan_is_recognised_before_solving():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SolverFallbackWarning)
         res = planner.plan(obs, None)
-    assert res.emergency and res.iterations <= planner.config.bounded_max_iter
+    assert res.emergency and res.iterations <= planner.config.realtime.bounded_max_iter
     assert res.status is PlanStatus.FALLBACK and res.fallback == "maximum braking"
     # a milder one: the bounded solver's plan is the QP's optimum
     mild = leader_obs(8.0, 18.0, 8.0)
     assert planner.qp_data(mild, None).no_safe_plan
     planner.reset()
     solved = planner.plan(mild, None)
-    exact = MPCPlanner(MPCConfig(backend="clarabel")).plan(mild, None)
+    exact = MPCPlanner(MPCConfig(solver=SolverConfig(backend="clarabel"))).plan(mild, None)
     assert solved.emergency and solved.solver == "piqp"
     assert solved.accel_mps2 == pytest.approx(exact.accel_mps2, abs=0.01)
     # the shortcut brakes as hard as the bounds allow, without a solve
-    short = MPCPlanner(MPCConfig(emergency_shortcut=True)).plan(obs, None)
+    short = MPCPlanner(MPCConfig(realtime=RealTimeConfig(emergency_shortcut=True))).plan(obs, None)
     assert short.emergency and short.status is PlanStatus.OK and short.iterations == 0
     assert short.accel_mps2 == pytest.approx(max(-6.0, -1.0 - 15.0 * 0.1))
     assert short.planned_s_m.shape == (100,) and np.all(np.diff(short.planned_v_mps) <= 1e-12)
@@ -329,14 +332,14 @@ def test_a_failed_solve_follows_the_previous_plan_while_it_keeps_the_bounds(monk
 def test_high_speed_with_positive_acceleration_is_not_infeasible():
     """33 m/s accelerating: the jerk limit cannot keep v ≤ v_max; the speed bound is relaxed."""
     obs = Observation(t_s=0.0, ego=VehicleState(0.0, 32.9, 1.9), others=(), ego_length_m=4.6)
-    for cfg in (MPCConfig(), MPCConfig(bounded_solver=None, deadline_ms=None)):
+    for cfg in (MPCConfig(), MPCConfig(realtime=RealTimeConfig(bounded_solver=None, deadline_ms=None))):
         res = MPCPlanner(cfg).plan(obs, None)
         assert res.status is not PlanStatus.FALLBACK and res.accel_mps2 < 1.9
 
 
 def test_cold_start_states_never_fall_back():
     # by iteration budgets alone: on a loaded machine the clock may stop a solve (benchmarks time it)
-    planner = MPCPlanner(MPCConfig(wall_clock_guard=False))
+    planner = MPCPlanner(MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False)))
     ref = TightReference()
     p = planner.config.strategy
     for obs, pred in cold_start_states(150, seed=1):
@@ -356,7 +359,7 @@ def test_cold_start_states_never_fall_back():
 )  # fmt: skip
 def test_deadline_settings_are_checked(field, value):
     with pytest.raises(ConfigError, match=field):
-        MPCConfig(**{field: value})
+        RealTimeConfig(**{field: value})
 
 
 def test_bench_worst_case_writes_its_table(tmp_path):
@@ -377,8 +380,8 @@ def test_the_closed_loops_planners_decide_by_iteration_budgets_alone():
     from mpcmerge.planning.registry import make_planner
 
     planner = make_planner("mpc")
-    assert planner.config.deadline_ms == 10.0 and not planner.config.clocked
-    assert MPCConfig().clocked and planner._qp.max_iter == MPCConfig().osqp_budget_iter
+    assert planner.config.realtime.deadline_ms == 10.0 and not planner.config.clocked
+    assert MPCConfig().clocked and planner._qp.max_iter == MPCConfig().realtime.osqp_budget_iter
     # a budget, not the clock: the same steps give the same commands, however slow the machine
     runs = []
     for _ in range(2):

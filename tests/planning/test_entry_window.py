@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from mpcmerge.planning.base import DrivingState, Observation, SurroundingVehicle, VehicleState
+from mpcmerge.planning.config import RealTimeConfig
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.rule import RuleBasedPlanner
@@ -129,7 +130,7 @@ def test_the_ads_does_not_run_up_beside_a_slower_vehicle_that_must_merge(name):
     def make():
         if name == "rule":
             return RuleBasedPlanner(P)
-        return MPCPlanner(MPCConfig(strategy=P, wall_clock_guard=False))
+        return MPCPlanner(MPCConfig(strategy=P, realtime=RealTimeConfig(wall_clock_guard=False)))
 
     with_ = make().plan(with_road, pred)
     without = make().plan(_obs(None, 480.0, 22.0, ramp), pred)

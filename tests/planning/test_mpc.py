@@ -8,17 +8,18 @@ from hypothesis import strategies as st
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState, Observation, PlanStatus, SurroundingVehicle, VehicleState
+from mpcmerge.planning.config import DecisionConfig, RealTimeConfig, SafetyConfig, SolverConfig
 from mpcmerge.planning.model import actuator_lag_model, jerk_integrator
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.qp import BIG, QPLayout, QPWeights, build_matrices, cost_vector
 from mpcmerge.prediction.base import Prediction
 
-UNCLOCKED = MPCConfig(wall_clock_guard=False)
+UNCLOCKED = MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False))
 """The default MPC deciding by its iteration budgets alone: these tests are about decisions, and a
 loaded machine must not make a step fall back (test_deadline.py tests the clock)."""
 
-OSQP_ONLY = {"bounded_solver": None, "deadline_ms": None, "emergency_shortcut": False}
+OSQP_ONLY = {"realtime": RealTimeConfig(bounded_solver=None, deadline_ms=None)}
 """OSQP's own solves and budgets (the default's deadline and bounded solver:
 tests/planning/test_deadline.py)."""
 
@@ -95,7 +96,11 @@ def test_unconstrained_mpc_equals_finite_horizon_lqr():
         x = a @ x + b[:, 0] * u
         np.testing.assert_allclose(z[3 * (k + 1) : 3 * (k + 2)], x, atol=1e-8)
     # and OSQP, with every inequality inactive, finds the same first input
-    planner = MPCPlanner(MPCConfig(horizon_steps=n, weights=w, eps_abs=1e-9, eps_rel=1e-9, max_iter=100000))
+    planner = MPCPlanner(
+        MPCConfig(
+            horizon_steps=n, weights=w, solver=SolverConfig(eps_abs=1e-9, eps_rel=1e-9, max_iter=100000)
+        )
+    )
     lower = np.full(layout.n_con, -BIG)
     upper = np.full(layout.n_con, BIG)
     lower[:3] = upper[:3] = x0
@@ -156,7 +161,9 @@ def test_rta_brakes_as_needed_or_at_the_maximum_and_aia_bound_starts_at_the_merg
     slower = planner.qp_data(obs_with_hdv(gap=1.0, v_ego=16.0, v_hdv=14.0), None)
     assert slower.lower[a_lo] == pytest.approx(-5.5)
     # the paper's RTA brakes at a_d
-    paper = MPCPlanner(MPCConfig.paper(wall_clock_guard=False)).qp_data(obs_with_hdv(gap=2.0), None)
+    paper = MPCPlanner(MPCConfig.paper(realtime=RealTimeConfig(wall_clock_guard=False))).qp_data(
+        obs_with_hdv(gap=2.0), None
+    )
     assert paper.lower[a_lo] == pytest.approx(-6.0)
     follow = planner.qp_data(obs_with_hdv(gap=30.0), None)
     assert follow.lower[lay.rows_state.start + 2] == pytest.approx(-3.0)
@@ -173,7 +180,9 @@ def test_leaving_rta_stays_feasible_thanks_to_the_reachability_guard(v_ego, v_hd
     # the jerk limit cannot bring a from -6 to -3 in one step, and at low speed v >= 0 is not
     # reachable exactly either; the guard relaxes exactly those bounds
     obs = obs_with_hdv(gap=25.0, v_ego=v_ego, a_ego=-6.0, v_hdv=v_hdv)
-    exact = MPCPlanner(MPCConfig(backend="clarabel"))  # an interior-point solver decides feasibility
+    exact = MPCPlanner(
+        MPCConfig(solver=SolverConfig(backend="clarabel"))
+    )  # an interior-point solver decides feasibility
     data = exact.qp_data(obs, None)
     assert data.situation.state is DrivingState.FOLLOW
     z, status, _ = exact._solve(data)
@@ -227,7 +236,7 @@ def test_config_validation():
     with pytest.raises(ConfigError, match="horizon_steps"):
         MPCConfig(horizon_steps=1)
     with pytest.raises(ConfigError, match="not an installed qpsolvers solver"):
-        MPCPlanner(MPCConfig(backend="no-such-solver"))
+        MPCPlanner(MPCConfig(solver=SolverConfig(backend="no-such-solver")))
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -271,7 +280,7 @@ def test_comfort_braking_escalates_when_it_cannot_keep_the_headway():
     # the paper's law (braking "maximum") up to a_d
     assert hard.lower[planner.layout.rows_state.start + 2] == pytest.approx(-4.5)
     assert hard.brake_limit_mps2 == pytest.approx(StrategyParams().a_advance_mps2)
-    paper = MPCPlanner(MPCConfig.paper(wall_clock_guard=False))
+    paper = MPCPlanner(MPCConfig.paper(realtime=RealTimeConfig(wall_clock_guard=False)))
     paper_hard = paper.qp_data(obs, pred, emergency=True)
     assert paper_hard.lower[paper.layout.rows_state.start + 2] == pytest.approx(-6.0)
     # far enough for comfort braking: no escalation
@@ -284,13 +293,24 @@ def test_comfort_braking_escalates_when_it_cannot_keep_the_headway():
     # runs to its iteration budgets, and the
     # last iterate (which passes the check: the headway row is soft) brakes far less (without
     # yield_gap_m, whose larger gap changes how many iterations that takes)
-    never = MPCPlanner(MPCConfig(escalate_slack_m=float("inf"), yield_gap_m=0.0, **OSQP_ONLY)).plan(obs, pred)
+    never = MPCPlanner(
+        MPCConfig(
+            **OSQP_ONLY,
+            safety=SafetyConfig(escalate_slack_m=float("inf")),
+            decision=DecisionConfig(yield_gap_m=0.0),
+        )
+    ).plan(obs, pred)
     assert not never.braking_escalated and never.status is PlanStatus.INACCURATE
-    assert never.iterations == 2 * MPCConfig().max_iter
+    assert never.iterations == 2 * MPCConfig().solver.max_iter
     assert res.accel_mps2 < never.accel_mps2 - 0.5
     # an iterate at the budget that fails the check, refined within too small a budget: the fallback
     with pytest.warns(SolverFallbackWarning, match="maximum iterations"):
         failed = MPCPlanner(
-            MPCConfig(escalate_slack_m=float("inf"), refine_max_iter=50, yield_gap_m=0.0, **OSQP_ONLY)
+            MPCConfig(
+                **OSQP_ONLY,
+                safety=SafetyConfig(escalate_slack_m=float("inf")),
+                solver=SolverConfig(refine_max_iter=50),
+                decision=DecisionConfig(yield_gap_m=0.0),
+            )
         ).plan(obs, pred)
     assert failed.status is PlanStatus.FALLBACK and failed.accel_mps2 == pytest.approx(-1.5)

@@ -8,12 +8,13 @@ from hypothesis import strategies as st
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning import NMPCReference as ExportedNMPC
 from mpcmerge.planning.base import DrivingState, Observation, Planner, PlanStatus, VehicleState
+from mpcmerge.planning.config import DecisionConfig, SafetyConfig, SolverConfig
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
 from mpcmerge.planning.nmpc import NMPCConfig, NMPCReference, NMPCSolution
 from mpcmerge.planning.params import StrategyParams
 from tests.planning.test_mpc import obs_with_hdv, straight_prediction
 
-TIGHT = {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iter": 100000}
+TIGHT = {"solver": SolverConfig(eps_abs=1e-7, eps_rel=1e-7, max_iter=100000)}
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +87,11 @@ def test_ttc_constraint_holds_when_active(headway_row):
     # below T* = 5 s; the reference keeps TTC >= T* on every active step without slack
     t_star = 5.0
     # (the follow references alone: above v_C the cruise cap would slow the QP's plan by itself)
-    mpc_cfg = MPCConfig(ttc_time_s=t_star, horizon_steps=60, keep_to_cruise=False)
+    mpc_cfg = MPCConfig(
+        horizon_steps=60,
+        safety=SafetyConfig(ttc_time_s=t_star),
+        decision=DecisionConfig(keep_to_cruise=False),
+    )
     obs = obs_with_hdv(gap=40.0, v_ego=14.0, v_hdv=8.0, a_ego=1.0)
     ref = NMPCReference(NMPCConfig(mpc=mpc_cfg, headway_row=headway_row))
     data = ref.qp_data(obs, None)
@@ -105,7 +110,14 @@ def test_ttc_constraint_holds_when_active(headway_row):
     ttc_plan = gap[closing > 1e-3] / closing[closing > 1e-3]
     assert len(ttc_plan) > 0 and ttc_plan.min() >= t_star - 1e-3  # eq. 24 itself
     # the QP alone violates it, so the constraint is what changed the plan
-    qp = MPCPlanner(MPCConfig(ttc_time_s=t_star, horizon_steps=60, keep_to_cruise=False, **TIGHT))
+    qp = MPCPlanner(
+        MPCConfig(
+            horizon_steps=60,
+            **TIGHT,
+            safety=SafetyConfig(ttc_time_s=t_star),
+            decision=DecisionConfig(keep_to_cruise=False),
+        )
+    )
     z_qp, _, _ = qp._solve(qp.qp_data(obs, None))
     assert z_qp is not None and ref.ttc_residual(z_qp, ttc).min() < -1.0
     assert sol.cost > float(0.5 * z_qp @ (ref._p_full @ z_qp) + data.q @ z_qp)  # a smaller feasible set

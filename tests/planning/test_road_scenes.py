@@ -5,6 +5,7 @@ import pandas as pd
 import pytest
 
 from mpcmerge.planning.base import DrivingState, Observation, SurroundingVehicle, VehicleState
+from mpcmerge.planning.config import RealTimeConfig
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.rule import RuleBasedPlanner
@@ -91,7 +92,7 @@ def _closed_loop(planner, predictor, road, seconds=6.0, dt=0.1):
 def _make(name, params):
     if name == "rule":
         return RuleBasedPlanner(params)
-    return MPCPlanner(MPCConfig(strategy=params, wall_clock_guard=False))
+    return MPCPlanner(MPCConfig(strategy=params, realtime=RealTimeConfig(wall_clock_guard=False)))
 
 
 @pytest.mark.parametrize("name", ["rule", "mpc"])

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from mpcmerge.exceptions import ConfigError
 from mpcmerge.planning.base import DrivingState, Observation, PlanStatus, SurroundingVehicle, VehicleState
+from mpcmerge.planning.config import DecisionConfig, RealTimeConfig, SolverConfig
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.qp import BIG
@@ -29,8 +30,10 @@ from tests.planning.golden.make_qp_digest import OUT as QP_DIGEST
 from tests.planning.golden.make_qp_digest import digest, qp_vectors, step_inputs
 from tests.planning.golden.make_qp_digest import sequences as qp_sequences
 
-UNCLOCKED = MPCConfig(wall_clock_guard=False)
-UNCAPPED = MPCConfig(wall_clock_guard=False, keep_to_cruise=False)
+UNCLOCKED = MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False))
+UNCAPPED = MPCConfig(
+    realtime=RealTimeConfig(wall_clock_guard=False), decision=DecisionConfig(keep_to_cruise=False)
+)
 """The follow references alone: the scene tests below run the ADS above v_C (13.72 m/s)."""
 """The default MPC deciding by its iteration budgets alone: these tests are about decisions, and a
 loaded machine must not make a step fall back (test_deadline.py tests the clock)."""
@@ -87,7 +90,7 @@ def test_one_vehicle_scenes_give_the_stored_qp_data():
     cruising's) and braked at ``a_d`` in RTA (``braking="maximum"``): the paper's preset,
     :meth:`MPCConfig.paper`."""
     z = np.load(QP_DIGEST)
-    planner = MPCPlanner(MPCConfig.paper(yield_gap_m=0.0))
+    planner = MPCPlanner(MPCConfig.paper(decision=DecisionConfig(keep_to_cruise=False, yield_gap_m=0.0)))
     n_steps = 0
     for k, seq in enumerate(qp_sequences()):
         proj, norm = digest(qp_vectors(planner, seq))
@@ -102,7 +105,7 @@ def test_the_yield_gap_changes_only_the_steps_with_a_slow_merger():
     """The default MPCPlanner (yield_gap_m = 4 m) on the stored steps: where it keeps no extra
     room its QP data are those without the yield gap; 32 of the 1200 steps keep some."""
     default = MPCPlanner(MPCConfig.paper())
-    plain = MPCPlanner(MPCConfig.paper(yield_gap_m=0.0))
+    plain = MPCPlanner(MPCConfig.paper(decision=DecisionConfig(keep_to_cruise=False, yield_gap_m=0.0)))
     n_room = 0
     for seq in qp_sequences():
         for i in range(len(seq["t"])):
@@ -145,19 +148,12 @@ def test_one_vehicle_scenes_give_the_stored_decisions():
     assert len(seqs) == 10
     kinds = {str(seq["kind"]) for _, seq in seqs}
     assert kinds == {"oracle", "cv", "none"}
-    settings = {
-        "shift_warm_start": False,
-        "keep_to_cruise": False,
-        "braking": "maximum",
-        "bounded_solver": None,
-        "deadline_ms": None,
-        "emergency_shortcut": False,
-    }
+    osqp_only = RealTimeConfig(bounded_solver=None, deadline_ms=None)
     states = set()
     stored, replayed = [], []
     for _, seq in seqs:
-        out = replay(seq, MPCConfig(**settings))
-        exact = replay(seq, MPCConfig(backend="clarabel", **settings))
+        out = replay(seq, MPCConfig.paper(realtime=osqp_only))
+        exact = replay(seq, MPCConfig.paper(realtime=osqp_only, solver=SolverConfig(backend="clarabel")))
         assert np.max(np.abs(out["rule_a"] - seq["rule_a"])) <= 1e-9
         assert (out["mpc_state"] == seq["mpc_state"]).all()
         assert (exact["mpc_state"] == seq["mpc_state"]).all()
@@ -176,7 +172,7 @@ def test_one_vehicle_scenes_give_the_stored_decisions():
 
 
 def test_a_braking_leader_is_taken_to_brake_until_it_stops():
-    """MPCConfig.braking_leaders: the headway bound follows the leader's braking path, not CV."""
+    """The headway bound follows a braking leader's braking path, not CV (planning.decision)."""
     braking = SurroundingVehicle(1, VehicleState(30.0, 12.0, -2.0), d_m=1.75, length_m=L, in_ego_lane=True)
     steady = car(1, 30.0, 12.0)
     planner = MPCPlanner(UNCAPPED)
@@ -187,18 +183,13 @@ def test_a_braking_leader_is_taken_to_brake_until_it_stops():
         data = planner.qp_data(scene_obs(braking, v_ego=15.0), pred)
         bound = data.upper[planner.layout.rows_headway]
         np.testing.assert_allclose(
-            bound, s_brake - HALF - P.d_s0_m - planner.config.headway_buffer_m, atol=1e-9
+            bound, s_brake - HALF - P.d_s0_m - planner.config.safety.headway_buffer_m, atol=1e-9
         )
         res = planner.plan(scene_obs(braking, v_ego=15.0), pred)
         planner.reset()
         plain = planner.plan(scene_obs(steady, v_ego=15.0), pred)
         planner.reset()
         assert res.accel_mps2 < plain.accel_mps2 - 0.2  # it brakes for the stop ahead
-    off = MPCPlanner(MPCConfig(braking_leaders=False))
-    np.testing.assert_array_equal(
-        off.qp_data(scene_obs(braking, v_ego=15.0), None).upper,
-        off.qp_data(scene_obs(steady, v_ego=15.0), None).upper,
-    )
     # accelerating leaders and braking mergers keep their forecast
     faster = SurroundingVehicle(1, VehicleState(30.0, 12.0, 1.0), d_m=1.75, length_m=L, in_ego_lane=True)
     np.testing.assert_array_equal(
@@ -215,31 +206,30 @@ def test_a_braking_leader_is_taken_to_brake_until_it_stops():
 
 
 def test_a_margin_never_puts_the_bound_behind_where_the_vehicle_is_or_was_bound_to_be():
-    """MPCConfig.monotone_margins: ŝ − margin floored at the station and kept non-decreasing."""
+    """ŝ − margin floored at the station and kept non-decreasing (planning.decision)."""
     slow = car(1, 40.0, 2.0)
     pred = line(0.0, 40.0, 2.0, 1.75, 0.0)
     grow = {1: replace(pred, s_margin_m=6.0 * (pred.t_s - pred.t_s[0]))}  # 6 m/s of margin, 2 m/s of motion
     obs = scene_obs(slow, v_ego=5.0)
     planner = MPCPlanner(UNCLOCKED)
-    raw = MPCPlanner(MPCConfig(monotone_margins=False))
     lay = planner.layout
+    t = planner._t_rel
     bound = planner.qp_data(obs, grow).upper[lay.rows_headway]
-    floor = 40.0 - HALF - P.d_s0_m - planner.config.headway_buffer_m
+    floor = 40.0 - HALF - P.d_s0_m - planner.config.safety.headway_buffer_m
     assert np.all(np.diff(bound) >= -1e-12) and bound.min() >= floor - 1e-12
     # the margin outgrows the motion everywhere: the first step's bound (margin 0 there) holds on
     np.testing.assert_allclose(bound, floor + 2.0 * 0.1, atol=1e-9)
-    raw_bound = raw.qp_data(obs, grow).upper[lay.rows_headway]
-    assert raw_bound[-1] < floor - 35.0  # without it the bound falls behind the vehicle at 4 m/s
-    # a margin slower than the motion, and no margin, are unchanged
+    since = t - t[0]  # the margins grow from the forecast's first step, the QP's first
+    raw_bound = floor + 2.0 * since - 6.0 * since  # ŝ − margin as forecast
+    assert raw_bound[-1] < floor - 35.0  # taken as it is, the bound would fall behind the vehicle at 4 m/s
+    # a margin slower than the motion, and no margin, are kept as they are
     for m in (0.0, 0.5):
         fc = {1: replace(pred, s_margin_m=m * (pred.t_s - pred.t_s[0]))}
         np.testing.assert_allclose(
-            planner.qp_data(obs, fc).upper, raw.qp_data(obs, fc).upper, rtol=0.0, atol=1e-9
+            planner.qp_data(obs, fc).upper[lay.rows_headway], floor + 2.0 * t - m * since, rtol=0.0, atol=1e-9
         )
-    # with the raw margin braking at comfort cannot keep the bound: the step escalates
-    res, res_raw = planner.plan(obs, grow), raw.plan(obs, grow)
-    assert res_raw.braking_escalated and not res.braking_escalated
-    assert res.accel_mps2 > res_raw.accel_mps2 + 1.0
+    # braking at comfort keeps the floored bound: no escalation
+    assert not planner.plan(obs, grow).braking_escalated
 
 
 def test_two_leaders_the_lower_bound_binds_at_each_step():
@@ -250,8 +240,8 @@ def test_two_leaders_the_lower_bound_binds_at_each_step():
     data = planner.qp_data(obs, None)
     lay = planner.layout
     t = planner._t_rel
-    bound_a = 30.0 + 10.0 * t - HALF - P.d_s0_m - planner.config.headway_buffer_m
-    bound_b = 20.0 + 14.0 * t - HALF - P.d_s0_m - planner.config.headway_buffer_m
+    bound_a = 30.0 + 10.0 * t - HALF - P.d_s0_m - planner.config.safety.headway_buffer_m
+    bound_b = 20.0 + 14.0 * t - HALF - P.d_s0_m - planner.config.safety.headway_buffer_m
     np.testing.assert_allclose(data.upper[lay.rows_headway], np.minimum(bound_a, bound_b), atol=1e-12)
     assert data.situation.state is DrivingState.FOLLOW
     # the distance reference follows the binding vehicle: y_ref = rear − D_f0
@@ -282,7 +272,7 @@ def test_a_merger_behind_a_slower_leader():
     assert t_merge == pytest.approx(3.0, abs=0.051)  # d = -1.75 + 0.6 t crosses 0 at 2.92 s
     lay = planner.layout
     t = planner._t_rel
-    buf = P.d_s0_m + planner.config.headway_buffer_m
+    buf = P.d_s0_m + planner.config.safety.headway_buffer_m
     lead_bound = 45.0 + 10.0 * t - HALF - buf
     merge_bound = np.where(t >= t_merge - 1e-9, 15.0 + 12.0 * t - HALF - buf, BIG)
     np.testing.assert_allclose(data.upper[lay.rows_headway], np.minimum(lead_bound, merge_bound), atol=1e-9)
@@ -384,13 +374,13 @@ def test_close_follower_keeps_comfort_braking_when_it_suffices():
     comfort_step = -P.jerk_max_mps3 * 0.1  # the most the comfort jerk allows in one step from a = 0
     assert guarded.state is DrivingState.RTA and guarded.rear_limited
     assert guarded.accel_mps2 >= comfort_step - 1e-6
-    free = MPCPlanner(MPCConfig(rear_guard=False)).plan(obs, None)
-    assert not free.rear_limited
-    assert free.accel_mps2 < comfort_step - 0.1  # RTA's braking jerk
     alone = MPCPlanner(UNCLOCKED).plan(scene_obs(leader), None)
-    assert not alone.rear_limited  # no follower: RTA's maximum-braking bounds
-    data = MPCPlanner(MPCConfig(rear_guard=False)).qp_data(obs, None)
+    assert not alone.rear_limited  # no follower: RTA's braking bounds
+    assert alone.accel_mps2 < comfort_step - 0.1  # RTA's braking jerk
+    far = MPCPlanner(UNCLOCKED).plan(scene_obs(leader, car(2, -(40.0 + L), 15.0)), None)
+    assert not far.rear_limited  # a follower far behind (rear TTC 20 s, outside D_S) is not close
     lay = MPCPlanner(UNCLOCKED).layout
+    data = MPCPlanner(UNCLOCKED).qp_data(scene_obs(leader), None)
     assert data.lower[lay.rows_jerk][0] == -P.jerk_emergency_mps3
     assert MPCPlanner(UNCLOCKED).qp_data(obs, None).lower[lay.rows_jerk][0] == -P.jerk_max_mps3
 
@@ -545,7 +535,7 @@ def test_a_likely_merge_counts_before_the_mean_trajectory_enters():
 def test_a_slow_merger_gets_the_yield_gap_and_a_fast_one_the_plain_bound():
     """MPCConfig.yield_gap_m: toward a slow merger the ADS keeps D_s0 + buffer + ∂ v̂ ≥ yield_gap_m."""
     planner = MPCPlanner(UNCLOCKED)
-    plain = MPCPlanner(MPCConfig(yield_gap_m=0.0))
+    plain = MPCPlanner(MPCConfig(decision=DecisionConfig(yield_gap_m=0.0)))
     cfg = planner.config
     lay = planner.layout
     # a driver waiting at the end of the acceleration lane, forecast to enter at 0.8 s, 3.8 m
@@ -559,17 +549,17 @@ def test_a_slow_merger_gets_the_yield_gap_and_a_fast_one_the_plain_bound():
     head = data.upper[lay.rows_headway]
     on = head < BIG
     assert on.any() and not on[0]
-    np.testing.assert_allclose(head[on], 10.0 - HALF - cfg.yield_gap_m, atol=1e-9)
+    np.testing.assert_allclose(head[on], 10.0 - HALF - cfg.decision.yield_gap_m, atol=1e-9)
     np.testing.assert_allclose(
-        data.headway_room_m[on], cfg.yield_gap_m - P.d_s0_m - cfg.headway_buffer_m, atol=1e-12
+        data.headway_room_m[on], cfg.decision.yield_gap_m - P.d_s0_m - cfg.safety.headway_buffer_m, atol=1e-12
     )
     # the plan stops with the yield gap left in front of the ADS; the rule planner's logic does not yield
     res = planner.plan(obs, fc)
     assert res.status is PlanStatus.OK and res.state is DrivingState.AIA
     # (braking as needed keeps the bound within escalate_slack_m; the paper's law to 0.05 m)
-    assert res.planned_s_m[-1] <= 10.0 - HALF - cfg.yield_gap_m + cfg.escalate_slack_m
-    paper = MPCPlanner(MPCConfig.paper(wall_clock_guard=False)).plan(obs, fc)
-    assert paper.planned_s_m[-1] <= 10.0 - HALF - cfg.yield_gap_m + 0.05
+    assert res.planned_s_m[-1] <= 10.0 - HALF - cfg.decision.yield_gap_m + cfg.safety.escalate_slack_m
+    paper = MPCPlanner(MPCConfig.paper(realtime=RealTimeConfig(wall_clock_guard=False))).plan(obs, fc)
+    assert paper.planned_s_m[-1] <= 10.0 - HALF - cfg.decision.yield_gap_m + 0.05
     assert RuleBasedPlanner().plan(obs, fc).state is DrivingState.CRUISE
     # a vehicle merging at speed, and a stopped leader in the lane, keep the plain bound
     fast = car(2, 12.0, 12.0, d=-1.6, in_lane=False)
@@ -583,18 +573,21 @@ def test_a_slow_merger_gets_the_yield_gap_and_a_fast_one_the_plain_bound():
         plain.qp_data(scene_obs(leader, v_ego=2.0), None).upper,
     )
     with pytest.raises(ConfigError, match="yield_gap_m"):
-        MPCConfig(yield_gap_m=float("nan"))
+        MPCConfig(decision=DecisionConfig(yield_gap_m=float("nan")))
 
 
 def test_a_merger_the_ads_cannot_get_behind_goes_behind_it():
-    """MPCConfig.go_first: the standoff of docs/cosim.md. A driver stopped half-way through its lane
-    change beside a standing ADS (its rear 7.9 m behind the ADS's front), forecast to stay there and
-    enter the lane in 5 s: the ADS cannot get behind it, so it goes first instead of waiting."""
+    """The MPC leaves a merge it cannot yield to to the merger: the standoff of docs/cosim.md.
+
+    A driver stopped half-way through its lane change beside a standing ADS (its rear 7.9 m behind
+    the ADS's front), forecast to stay there and enter the lane in 5 s: the ADS cannot get behind
+    it, so it goes first instead of waiting.
+    """
     beside = car(2, -3.3, 0.0, d=-0.7, in_lane=False)
     fc = {2: line(0.0, -3.3, 0.0, -0.7, 0.2)}
     obs = scene_obs(beside, v_ego=0.0)
-    paper = MPCPlanner(MPCConfig(go_first=False)).plan(obs, fc)
-    assert paper.state is DrivingState.AIA and paper.accel_mps2 <= 1e-6  # waits for room it cannot give
+    # the paper's decision (the rule planner's) waits for room it cannot give
+    assert assess_scene(obs, fc, P, {}).state is DrivingState.AIA
     res = MPCPlanner(UNCLOCKED).plan(obs, fc)
     assert res.state is DrivingState.CRUISE and res.accel_mps2 > 0.1
     # the same driver ahead of the ADS's front, or an ADS fast enough to brake behind it: AIA as before
@@ -645,14 +638,15 @@ def test_the_conflict_probability_weighs_where_the_ads_is_when_the_vehicle_may_e
     fast = replace(mean, p_merge=np.minimum(0.1 * mean.t_s, 1.0))
     res = MPCPlanner(UNCLOCKED).plan(obs, {7: fast})
     assert res.state is DrivingState.AIA and res.planned_s_m[-1] <= 70.0 - HALF - P.d_s0_m
-    paper = MPCPlanner(MPCConfig(conflict_probability=None)).plan(obs, {7: fast})
-    assert paper.state is DrivingState.CRUISE and paper.planned_s_m[-1] > 70.0
+    assert assess_scene(obs, {7: fast}, P, {}).state is DrivingState.CRUISE  # the p* rule (rule planner)
+    with pytest.raises(ConfigError, match="p\\* rule"):
+        DecisionConfig(conflict_probability=None)
     # all of the probability before the ADS arrives (entering far ahead of it): no conflict
     early = replace(mean, p_merge=np.minimum(mean.t_s, 1.0))  # all of it within 1 s
     assert assess_scene(obs, {7: early}, P, {}, conflict_probability=0.1).roles[7] is Role.OTHER
     for bad in (0.0, 1.5, float("nan")):
         with pytest.raises(ConfigError, match="conflict_probability"):
-            MPCConfig(conflict_probability=bad)
+            MPCConfig(decision=DecisionConfig(conflict_probability=bad))
 
 
 def test_yielding_never_speeds_the_ads_up():
@@ -664,7 +658,7 @@ def test_yielding_never_speeds_the_ads_up():
     fc = replace(fc, p_merge=np.minimum(0.1 * fc.t_s, 1.0))
     obs = scene_obs(standing, v_ego=14.0)
     capped = MPCPlanner(UNCLOCKED).plan(obs, {7: fc})
-    free = MPCPlanner(MPCConfig(keep_to_cruise=False)).plan(obs, {7: fc})
+    free = MPCPlanner(MPCConfig(decision=DecisionConfig(keep_to_cruise=False))).plan(obs, {7: fc})
     assert capped.state is DrivingState.AIA and free.state is DrivingState.AIA
     assert np.max(free.planned_v_mps) > P.v_cruise_mps + 1.0
     assert np.max(capped.planned_v_mps) <= 14.0 + 0.05 and capped.accel_mps2 <= free.accel_mps2

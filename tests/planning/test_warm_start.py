@@ -1,17 +1,26 @@
-"""The shifted warm start (``MPCConfig.shift_warm_start``, on by default)."""
+"""The shifted warm start (``SolverConfig.warm_start``: the last solution moved by the steps elapsed)."""
 
 import dataclasses
 import warnings
 
 import numpy as np
 
+from mpcmerge.planning.config import RealTimeConfig
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner, SolverFallbackWarning
 from tests.planning.golden.make_one_vehicle import OUT as GOLDEN
 from tests.planning.golden.make_qp_digest import step_inputs
 
-OSQP_ONLY = {"bounded_solver": None, "deadline_ms": None, "emergency_shortcut": False}
+OSQP_ONLY = {"realtime": RealTimeConfig(bounded_solver=None, deadline_ms=None)}
 """OSQP's own warm-started solves, as the stored sequences were made (the default also takes the
 bounded solver on cold steps: tests/planning/test_deadline.py)."""
+
+
+class _Unshifted(MPCPlanner):
+    """The unshifted warm start, for comparison: OSQP continues from the previous step's solution,
+    one step out of phase with the new horizon (what the planner did before the shift)."""
+
+    def _shift_iterate(self, obs):
+        return False
 
 
 def _sequence(k):
@@ -44,7 +53,7 @@ def test_shifted_warm_start_needs_fewer_iterations_for_the_same_decisions():
     for k in (0, 4, 7):
         seq = _sequence(k)
         runs = {
-            s: _run(MPCPlanner(MPCConfig(shift_warm_start=s, **OSQP_ONLY)), _steps(seq))
+            s: _run((MPCPlanner if s else _Unshifted)(MPCConfig(**OSQP_ONLY)), _steps(seq))
             for s in (False, True)
         }
         assert [r.state for r in runs[True]] == [r.state for r in runs[False]]
@@ -61,7 +70,7 @@ def test_no_shift_when_the_step_is_not_a_whole_number_of_qp_steps():
     """Observations 0.15 s apart (QP steps of 0.1 s): the solve starts from OSQP's own iterate."""
     seq = _sequence(4)
     steps = list(_steps(seq, time_scale=1.5))[:40]
-    plain = _run(MPCPlanner(MPCConfig(shift_warm_start=False, **OSQP_ONLY)), steps)
+    plain = _run(_Unshifted(MPCConfig(**OSQP_ONLY)), steps)
     shifted = _run(MPCPlanner(MPCConfig(**OSQP_ONLY)), steps)
     assert [r.accel_mps2 for r in shifted] == [r.accel_mps2 for r in plain]
     assert [r.iterations for r in shifted] == [r.iterations for r in plain]
@@ -83,7 +92,7 @@ def test_reset_forgets_the_step_to_shift():
     """After ``reset()`` the first solve starts from a new OSQP workspace's iterate (zero); the next
     ones are shifted."""
     steps = list(_steps(_sequence(0)))[:14]
-    planner = MPCPlanner(MPCConfig(shift_warm_start=True, **OSQP_ONLY))
+    planner = MPCPlanner(MPCConfig(**OSQP_ONLY))
     calls = _spy(planner)
     _run(planner, steps[:10])
     assert len(calls) == 9  # every step but the first
@@ -95,17 +104,12 @@ def test_reset_forgets_the_step_to_shift():
     assert len(calls) == 0
     _run(planner, steps[11:14])
     assert len(calls) == 3
-    assert MPCConfig().shift_warm_start  # on by default
-    plain = MPCPlanner(MPCConfig(shift_warm_start=False, **OSQP_ONLY))
-    plain_calls = _spy(plain)
-    _run(plain, steps)
-    assert plain_calls == []
 
 
 def test_shift_moves_the_plan_forward_and_reexpresses_stations():
     seq = _sequence(0)
     steps = list(_steps(seq))[:12]
-    planner = MPCPlanner(MPCConfig(shift_warm_start=True, **OSQP_ONLY))
+    planner = MPCPlanner(MPCConfig(**OSQP_ONLY))
     _run(planner, steps[:11])
     x, _, origin, t_prev = planner._last_step
     lay, n = planner.layout, planner.layout.n_steps

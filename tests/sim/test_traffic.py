@@ -10,6 +10,7 @@ import pytest
 from mpcmerge.data.dataset import build_from_tracks, load_dataset
 from mpcmerge.data.events import EventConfig
 from mpcmerge.exceptions import ConfigError
+from mpcmerge.planning.config import RealTimeConfig
 from mpcmerge.prediction.models.kinematic import ConstantVelocityPredictor
 from mpcmerge.sim.closed_loop import episode_metrics, make_scenario, run_episode
 from mpcmerge.sim.commands import add_commands
@@ -95,7 +96,12 @@ def test_every_step_perceives_the_scene_and_forecasts_it_in_one_call(data_dir):
     scenario, traffic, _ = _traffic(data_dir)
     predictor = CountingCV()
     # iteration budgets only: a loaded machine must not make a step fall back
-    ep = run_episode(scenario, MPCPlanner(MPCConfig(wall_clock_guard=False)), predictor, traffic=traffic)
+    ep = run_episode(
+        scenario,
+        MPCPlanner(MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False))),
+        predictor,
+        traffic=traffic,
+    )
     steps = len(ep.series)
     assert len(predictor.calls) == steps  # one batched call per step
     assert max(len(c) for c in predictor.calls) == 3  # HDV, leader and the lane-2 car
@@ -271,7 +277,13 @@ def test_recorded_traffic_with_style_estimates_and_a_refreshed_forecast(data_dir
     inner = CountingCV()
     predictor = RefreshingPredictor(inner, interval_s=0.5)
     # iteration budgets only: a loaded machine must not make a step fall back
-    ep = run_episode(scenario, MPCPlanner(MPCConfig(wall_clock_guard=False)), predictor, classifier, traffic)
+    ep = run_episode(
+        scenario,
+        MPCPlanner(MPCConfig(realtime=RealTimeConfig(wall_clock_guard=False))),
+        predictor,
+        classifier,
+        traffic,
+    )
     p = ep.series["p_aggressive"].to_numpy()
     after_a = ep.series["t_s"].to_numpy() > scenario.t_a_s + 0.05  # a sample after A
     assert np.isnan(p[~after_a]).all()
