@@ -275,7 +275,7 @@ class PlanResult:
     """Solver iterations (0 for the rule planner)."""
     braking_escalated: bool = False
     """The MPC solved this step with the maximum-braking bounds although the state is not RTA
-    (comfort braking could not keep the headway; see ``MPCConfig.escalate_slack_m``)."""
+    (comfort braking could not keep the headway; see ``SafetyConfig.escalate_slack_m``)."""
     critical_vehicle_id: int | None = None
     """The vehicle whose own state is the scene's (the most severe); ``None`` when the scene
     cruises."""
@@ -285,7 +285,7 @@ class PlanResult:
     rear_limited: bool = False
     """Maximum braking was not used although the state (RTA) or an escalation called for it: a
     follower is close behind and braking at comfort limits still avoids the vehicle ahead
-    (``MPCConfig.rear_guard``)."""
+    (the close-follower rule, ``SafetyConfig.rear_ttc_s``)."""
     branches: int = 1
     """How many futures the step planned for: 1, or the contingency MPC's nominal branch plus
     its contingency branches (:class:`~mpcmerge.planning.contingency.ContingencyMPCPlanner`)."""
@@ -306,7 +306,7 @@ class PlanResult:
     emergency: bool = False
     """The MPC recognised before solving that no plan keeps the headway (braking as hard as the
     step's bounds allow still violates it): the bounded solver solved the step at once, or, with
-    ``MPCConfig.emergency_shortcut``, the command is that braking path without a solve (status OK,
+    ``RealTimeConfig.emergency_shortcut``, the command is that braking path without a solve (status OK,
     ``solver`` empty)."""
     solver: str = ""
     """The solver whose solution gave the command (``"osqp"``, ``"piqp"``, a qpsolvers name); ``""``

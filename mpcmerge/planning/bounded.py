@@ -6,7 +6,7 @@ OSQP (ADMM) is the planner's hot path: warm-started from the last step's shifted
 or the active set: PIQP (a proximal interior-point method for sparse QPs) solves the MPC's QP in
 9–20 iterations, 1–2 ms (``benchmarks/bench_worst_case.py``). :class:`MPCPlanner` uses it for
 cold starts and when OSQP does not finish within its share of the step's deadline
-(:attr:`~mpcmerge.planning.mpc.MPCConfig.deadline_ms`).
+(:attr:`~mpcmerge.planning.config.RealTimeConfig.deadline_ms`).
 
 The problem is PIQP's form of the MPC's ``l ≤ A z ≤ u``: the initial-state and dynamics rows are
 its equalities, the state, jerk and slack rows (each on one variable) its box constraints, the
@@ -84,7 +84,7 @@ class PIQPProblem:
             import piqp
         except ImportError as exc:  # a core dependency; a broken install says so
             raise ConfigError(
-                "MPCConfig.bounded_solver='piqp' needs the piqp package (pip install piqp), "
+                "RealTimeConfig.bounded_solver='piqp' needs the piqp package (pip install piqp), "
                 "or set bounded_solver=None"
             ) from exc
         self._piqp = piqp

@@ -39,7 +39,7 @@ from mpcmerge.planning.scene import predictions_by_id
 __all__ = ["BINDING_PULL", "ContingencyMPCPlanner"]
 
 BRANCHED_SHARE = 0.7
-"""Share of ``MPCConfig.deadline_ms`` the branched solve may use (the rest is left for the
+"""Share of ``RealTimeConfig.deadline_ms`` the branched solve may use (the rest is left for the
 single-forecast MPC's step that follows a failed branched solve)."""
 BINDING_PULL = 1.0
 """Least multiplier of a coupling row for its branch to bind the first input (cost per m/s³ of

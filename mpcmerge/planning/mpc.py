@@ -107,7 +107,7 @@ class MPCPlanner:
     merger in AIA) with its own length and margin, and the row's bound at step k is the lowest
     of theirs. The references follow, at each step, the vehicle with the lowest target position.
     Only ``q, l, u`` change: the QP and its factorisation are the same for any number of
-    vehicles. With a follower close behind (:attr:`MPCConfig.rear_guard`), maximum braking is
+    vehicles. With a follower close behind (:attr:`SafetyConfig.rear_ttc_s`), maximum braking is
     used only when braking at the comfort limits would run into a vehicle ahead.
 
     Every step returns a finite command within the actuator limits: if the solve fails (no
@@ -270,7 +270,7 @@ class MPCPlanner:
         """Solve, check the solution, refine once if OSQP's answer fails the check.
 
         ``until``: the :attr:`clock` time by which the solve must end (``None``: no deadline).
-        OSQP gets :attr:`MPCConfig.osqp_share` of the time left; if its answer fails the check (or
+        OSQP gets :attr:`RealTimeConfig.osqp_share` of the time left; if its answer fails the check (or
         at once, for a ``cold`` step) the bounded solver solves the QP and its solution becomes
         OSQP's warm start. ``self._solver_used`` names the solver whose solution passed.
         """
@@ -294,7 +294,7 @@ class MPCPlanner:
     def _shift_iterate(self, obs: Observation) -> bool:
         """Warm-start from the last step's solution moved forward by the elapsed steps.
 
-        See :attr:`MPCConfig.shift_warm_start`. Whether it did.
+        See :attr:`SolverConfig.warm_start`. Whether it did.
         """
         last = self._last_step
         if last is None or self._solver is None:
@@ -394,7 +394,7 @@ class MPCPlanner:
         solve_s = self.clock() - t_solve
         escalated = data.emergency_braking
         lay = self.layout
-        # the plan keeps too little of the row (MPCConfig.braking): as needed, its slack exceeds
+        # the plan keeps too little of the row (SafetyConfig.braking): as needed, its slack exceeds
         # the row's ∂ v term (it comes within the standstill distance); maximum, any slack
         term = cfg.strategy.ds_coef_s if cfg.safety.braking == "as_needed" else 0.0
         needs_slack = (

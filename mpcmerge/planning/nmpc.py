@@ -17,8 +17,8 @@ with the same numbers, built by that planner's :meth:`~mpcmerge.planning.mpc.MPC
 for the steps ``k`` where the QP's headway row is active (FOLLOW and RTA: all steps; AIA: from the
 predicted merge on; CRUISE: none). ``g_k = ŝ_k − L − m_k − s_k`` is the predicted bumper-to-bumper
 gap (``L`` half the sum of the lengths, ``m_k`` the prediction's margin if
-:attr:`MPCConfig.use_margins`), ``v̂_k`` the predicted HDV speed (constant speed without a prediction,
-as the QP) and ``T* =`` :attr:`MPCConfig.ttc_time_s`.
+:attr:`SafetyConfig.use_margins`), ``v̂_k`` the predicted HDV speed (constant speed without a prediction,
+as the QP) and ``T* =`` :attr:`SafetyConfig.ttc_time_s`.
 
 The TTC constraint is eq. 24 of the paper, ``TTC = gap / (v_ADS − v_HDV) ≥ T*`` whenever the ADS
 is closing in (``v_k > v̂_k``), and no constraint otherwise; for a positive gap that is exactly
@@ -27,7 +27,7 @@ is closing in (``v_k > v̂_k``), and no constraint otherwise; for a positive gap
 by at most μ/2: the smoothed constraint is conservative by at most ``T*·μ/2`` metres (1.5 cm with
 the defaults). It is soft through the QP's own slack ε_k and its penalties, shared with the headway
 row, so both problems pay for a violation the same way. The QP's optional linear TTC row
-(:attr:`MPCConfig.ttc_row`, the same constraint without the ``max``) is replaced by the exact one.
+(:attr:`SafetyConfig.ttc_row`, the same constraint without the ``max``) is replaced by the exact one.
 
 With the headway row kept (the default) the D_S row already forces ``g_k ≥ D_S(v_k) − ε_k``;
 then the exact constraint and the linear TTC row cut out the same set (for the same slack), and
@@ -494,7 +494,7 @@ class NMPCReference:
         return True
 
     def _short_of_row(self, sol: NMPCSolution) -> float:
-        """How far the plan falls short of the headway row as :attr:`MPCConfig.braking` judges it.
+        """How far the plan falls short of the headway row as :attr:`SafetyConfig.braking` judges it.
 
         ``"as_needed"``: the slack beyond the row's ``∂ v`` term; ``"maximum"``: the slack (NaN
         without a solution).

@@ -67,7 +67,7 @@ class StrategyParams:
     forecasts without ``p_merge`` are unaffected."""
     a_advance_mps2: float = 4.5
     """Largest deceleration for a vehicle that is not in the lane yet [m/s^2]: the MPC's avoidance
-    in advance with braking as needed (:attr:`~mpcmerge.planning.mpc.MPCConfig.braking`) brakes
+    in advance with braking as needed (:attr:`~mpcmerge.planning.config.SafetyConfig.braking`) brakes
     harder than comfort for a forecast entry up to this (clipped into ``[a_comfort, a_d]``), and up
     to ``a_d`` only for a vehicle in the lane. A forecast entry is uncertain; a merger that accepts
     a gap expects the follower's normal braking (SUMO's lane-change model checks a follower against

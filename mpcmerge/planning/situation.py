@@ -302,11 +302,11 @@ def assess_entry(
     enter at any step from ``index`` to ``last``: the merge is a conflict at the first of them at
     which the gap would be one (the ADS keeping its speed), and is predicted at ``last`` if none
     is. With ``yield_gap_m`` (the MPC's
-    :attr:`~mpcmerge.planning.mpc.MPCConfig.yield_gap_m`) a merge is a conflict also when the
+    :attr:`~mpcmerge.planning.config.DecisionConfig.yield_gap_m`) a merge is a conflict also when the
     predicted gap is below ``yield_gap_m − ∂ v̂`` (``v̂`` the forecast speed at the merge): a slow
     merger needs more room than ``D_S`` in front of the ADS; 0 (the rule planner): ``D_S`` alone.
 
-    With ``go_first`` (the MPC's :attr:`~mpcmerge.planning.mpc.MPCConfig.go_first`) a conflict the
+    With ``go_first`` (the MPC's, always; the rule planner's paper decision without) a conflict the
     ADS cannot yield to is left to the merger: when even braking at ``a_d`` from now the ADS's
     front would not be behind the vehicle's rear at the predicted merge (:func:`can_yield`, on the
     QP's jerk-limited kinematic model), and
@@ -316,7 +316,7 @@ def assess_entry(
     (docs/cosim.md, "What holds the teleported ADSs").
 
     With ``conflict_probability`` (the MPC's
-    :attr:`~mpcmerge.planning.mpc.MPCConfig.conflict_probability`) and a forecast carrying
+    :attr:`~mpcmerge.planning.config.DecisionConfig.conflict_probability`) and a forecast carrying
     ``p_merge``, a merge is a conflict also when the probability that the vehicle enters while the
     ADS would be too close reaches it (:func:`conflict_entry`), whether or not the mean enters; the
     merge then counts from the first such step (the earlier of the two when the mean's entry is a
