@@ -69,6 +69,43 @@ def test_lane_cv_follows_a_converging_lane_and_leaves_an_ending_one_by_its_end()
     assert short.extra["latest_entry_t_s"][0] == pytest.approx(200.0 / 29.0)
 
 
+def _changing_history(s_now, v, d_now, vd, t_now=0.0, seconds=2.0, dt=0.1):
+    """A vehicle at constant speed ``v`` whose offset ``d`` changes at ``vd`` (a lane change)."""
+    t = t_now + dt * np.arange(-round(seconds / dt), 1)
+    d = d_now + vd * (t - t_now)
+    return pd.DataFrame(
+        {
+            "t_s": t,
+            "s_m": s_now + v * (t - t_now),
+            "d_m": d,
+            "v_mps": np.hypot(v, vd),
+            "vs_mps": v,
+            "vd_mps": vd,
+        }
+    )
+
+
+def test_lane_cv_carries_a_lane_change_in_progress_on_to_the_next_lane():
+    """A vehicle of lane 2 moving right at 0.8 m/s, 1.2 m from its lane's centre (recorded traffic,
+    seed 42, event 163): lane_cv's forecast enters lane 1 and stays on its centre; the offset held,
+    it never would. A drift of 0.1 m/s is no lane change."""
+    road = converging_road()
+    lane_cv = LaneConstantVelocityPredictor(road)
+    moving = lane_cv.predict(_changing_history(100.0, 20.0, 4.05, -0.8), 10.0)
+    assert moving.d_m[0] < 4.05  # carried on from the first step
+    k_in = int(np.argmax(moving.d_m < W))  # the first step in lane 1 (d < 3.5)
+    assert moving.d_m[k_in] < W and moving.t_s[k_in] == pytest.approx((4.05 - W) / 0.8, abs=0.11)
+    np.testing.assert_allclose(moving.d_m[moving.t_s > (4.05 - W / 2) / 0.8 + 0.1], W / 2, atol=1e-9)
+    held = lane_cv.predict(_changing_history(100.0, 20.0, 4.05, -0.1), 10.0)
+    np.testing.assert_allclose(held.d_m, 4.05, atol=1e-9)  # lane keeping: the offset held
+    # leaving the ADS's lane to the left: carried on to lane 2's centre, then held
+    leaving = lane_cv.predict(_changing_history(100.0, 20.0, 2.5, 0.8), 10.0)
+    assert leaving.d_m[-1] == pytest.approx(1.5 * W) and np.all(np.diff(leaving.d_m) >= -1e-12)
+    # no lane on that side (lane 2 moving left, off the road): the offset held
+    edge = lane_cv.predict(_changing_history(100.0, 20.0, 5.5, 0.8), 10.0)
+    np.testing.assert_allclose(edge.d_m, 5.5, atol=1e-9)
+
+
 def _closed_loop(planner, predictor, road, seconds=6.0, dt=0.1):
     """ADS at 29 m/s in lane 1, the ramp vehicle 20 m ahead on the converging lane at 29 m/s."""
     ego = VehicleState(0.0, 29.0, 0.0)
