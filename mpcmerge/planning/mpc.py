@@ -92,10 +92,13 @@ class MPCPlanner:
     | CRUISE | BIG | speed → v_C (first order) | comfort |
     | AIA | BIG before the predicted merge, then ŝ_HDV − L − D_s0 − margin | follow the HDV | comfort |
     | FOLLOW | ŝ_HDV − L − D_s0 − margin | follow the predicted HDV | comfort |
-    | RTA | as FOLLOW | as FOLLOW | maximum braking |
+    | RTA | as FOLLOW | as FOLLOW | braking as needed (the paper's preset: maximum braking) |
 
     Outside RTA a plan that needs more than ``escalate_slack_m`` of headway slack at comfort braking
-    (or whose solve fails) is solved again with the maximum-braking bounds.
+    (or whose solve fails) is solved again with harder braking bounds (as needed,
+    :attr:`SafetyConfig.braking`). The data of a step come from the decision model
+    (:class:`~mpcmerge.planning.decision.DecisionModel`, :attr:`model`); this class solves them
+    (:mod:`mpcmerge.planning.solve`), checks, escalates and falls back.
 
     "Follow" references: ``v_ref = v̂_HDV`` and ``s + τ v = ŝ_HDV − L − D_f0`` (with τ = γ this is
     the gap D_f of eq. 16). The headway row ``s + ∂ v − ε ≤ ŝ_HDV − L − D_s0`` is the gap D_S of
