@@ -6,6 +6,7 @@ import pytest
 
 from mpcmerge.planning.base import DrivingState, Observation, SurroundingVehicle, VehicleState
 from mpcmerge.planning.config import RealTimeConfig
+from mpcmerge.planning.contingency import ContingencyMPCPlanner
 from mpcmerge.planning.mpc import MPCConfig, MPCPlanner
 from mpcmerge.planning.params import StrategyParams
 from mpcmerge.planning.rule import RuleBasedPlanner
@@ -129,10 +130,11 @@ def _closed_loop(planner, predictor, road, seconds=6.0, dt=0.1):
 def _make(name, params):
     if name == "rule":
         return RuleBasedPlanner(params)
-    return MPCPlanner(MPCConfig(strategy=params, realtime=RealTimeConfig(wall_clock_guard=False)))
+    config = MPCConfig(strategy=params, realtime=RealTimeConfig(wall_clock_guard=False))
+    return ContingencyMPCPlanner(config) if name == "cmpc" else MPCPlanner(config)
 
 
-@pytest.mark.parametrize("name", ["rule", "mpc"])
+@pytest.mark.parametrize("name", ["rule", "mpc", "cmpc"])
 def test_a_vehicle_on_a_converging_lane_causes_no_braking_with_lane_cv(name):
     """The phantom case: a vehicle 9 m to the right on a lane that converges and goes on beside
     the ADS's (it does not end into it), moving laterally at exactly the convergence rate, the
@@ -146,7 +148,7 @@ def test_a_vehicle_on_a_converging_lane_causes_no_braking_with_lane_cv(name):
     assert DrivingState.AIA in cv_states and np.min(cv_cmds) < np.min(lane_cmds)  # the phantom
 
 
-@pytest.mark.parametrize("name", ["rule", "mpc"])
+@pytest.mark.parametrize("name", ["rule", "mpc", "cmpc"])
 def test_a_vehicle_on_a_converging_ramp_that_ends_causes_no_hard_braking(name):
     """The same vehicle on a ramp that ends into the ADS's lane 900 m on: once its lane lies
     beside the ADS's (from s = 140 m, 4 s on) it may enter at any step, 15 m ahead at the ADS's
